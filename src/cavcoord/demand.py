@@ -1,0 +1,165 @@
+"""Demand: Poisson arrivals per road and CAV assignment with common random numbers.
+
+For a given seed, each road's arrivals come from its own random stream and do not depend on the
+penetration rate; each vehicle also has its own fixed uniform draw, and it is a CAV iff that
+draw is below the penetration rate. So the CAV set at 50 % is a subset of the one at 60 %, and
+a longer duration only appends vehicles (study.md section 2).
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT, NetworkFiles
+from cavcoord.scenario import Scenario
+
+ROAD_ORDER = (ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT)
+"""Roads in a fixed order: each one's index selects its random streams."""
+
+KIND_HDV = "hdv"
+KIND_CAV = "cav"
+
+_BLOCK = 256  # arrivals are drawn in fixed blocks so that a longer horizon extends a shorter one
+
+
+def road_rates_vph(scenario: Scenario, volume: str) -> dict[str, float]:
+    """Arrival rate of each road at a volume level [veh/h]."""
+    level = scenario.demand.volumes[volume]
+    share = scenario.demand.ramp_share
+    return {
+        ROUTE_MAIN: level.main_vph,
+        ROUTE_RAMP: level.adjacent_vph * share,
+        ROUTE_ROUNDABOUT: level.adjacent_vph * (1.0 - share),
+    }
+
+
+def poisson_arrivals(rate_vph: float, duration_s: float, rng: np.random.Generator) -> np.ndarray:
+    """Arrival times of a Poisson process on [0, duration) [s]."""
+    if rate_vph <= 0:
+        return np.empty(0)
+    mean_gap_s = 3600.0 / rate_vph
+    times: list[np.ndarray] = []
+    last = 0.0
+    while last < duration_s:
+        block = last + np.cumsum(rng.exponential(mean_gap_s, size=_BLOCK))
+        times.append(block)
+        last = block[-1]
+    arrivals = np.concatenate(times)
+    return arrivals[arrivals < duration_s]
+
+
+def generate_demand(
+    scenario: Scenario, volume: str, penetration_pct: float, seed: int, duration_s: float
+) -> pd.DataFrame:
+    """Every vehicle of a run: id, route, kind, scheduled depart time [s], CAV draw."""
+    if volume not in scenario.demand.volumes:
+        raise KeyError(volume)
+    frames = []
+    for road_index, (road, rate) in enumerate(road_rates_vph(scenario, volume).items()):
+        arrivals_rng = np.random.default_rng([seed, road_index, 0])
+        draws_rng = np.random.default_rng([seed, road_index, 1])
+        # SUMO reads depart times to 0.01 s; keep the table identical to the route file.
+        times = np.round(poisson_arrivals(rate, duration_s, arrivals_rng), 2)
+        # Draw in the same blocks as the arrivals so vehicle k's draw never depends on duration.
+        count = len(times)
+        blocks = -(-count // _BLOCK) if count else 0
+        draws = draws_rng.random(blocks * _BLOCK)[:count]
+        frames.append(
+            pd.DataFrame(
+                {
+                    "vehicle_id": [f"{road}.{k}" for k in range(count)],
+                    "route": road,
+                    "scheduled_s": times,
+                    "cav_draw": draws,
+                }
+            )
+        )
+    table = pd.concat(frames, ignore_index=True)
+    is_cav = table["cav_draw"] < penetration_pct / 100.0
+    table["kind"] = np.where(is_cav, KIND_CAV, KIND_HDV)
+    order = np.lexsort((table["vehicle_id"].to_numpy(), table["scheduled_s"].to_numpy()))
+    return table.iloc[order].reset_index(drop=True)
+
+
+@dataclass(frozen=True)
+class VehicleTypes:
+    """SUMO vType attributes of HDVs and CAVs for a scenario."""
+
+    hdv: dict[str, str]
+    cav: dict[str, str]
+
+
+def vehicle_types(scenario: Scenario) -> VehicleTypes:
+    """vTypes: W99 with the scenario's parameters; CAVs keep the speed limit exactly.
+
+    SUMO's W99 uses cc8 as its acceleration cap and ignores ``accel``, so the effective cc8 is
+    min(cc8, u_max): the study's limit u_max applies to every vehicle.
+    """
+    v = scenario.vehicles
+    w = v.w99
+    sd = v.speed_factor_sd
+    common = {
+        "vClass": "passenger",
+        "length": f"{v.length_m:g}",
+        "minGap": f"{w.cc0_m:g}",
+        "accel": f"{v.u_max_mps2:g}",
+        "decel": f"{-v.u_min_mps2:g}",
+        "emergencyDecel": f"{v.emergency_decel_mps2:g}",
+        "carFollowModel": "W99",
+        "cc1": f"{w.cc1_s:g}",
+        "cc2": f"{w.cc2_m:g}",
+        "cc3": f"{w.cc3_s:g}",
+        "cc4": f"{w.cc4_mps:g}",
+        "cc5": f"{w.cc5_mps:g}",
+        "cc6": f"{w.cc6:g}",
+        "cc7": f"{w.cc7_mps2:g}",
+        "cc8": f"{min(w.cc8_mps2, v.u_max_mps2):g}",
+        "cc9": f"{w.cc9_mps2:g}",
+        "laneChangeModel": "LC2013",
+    }
+    hdv_speed = f"normc(1,{sd:g},{max(0.2, 1 - 2 * sd):g},{1 + 2 * sd:g})" if sd > 0 else "1"
+    hdv = {"id": KIND_HDV, **common, "speedFactor": hdv_speed, "color": "200,200,200"}
+    cav = {"id": KIND_CAV, **common, "speedFactor": "1", "color": "30,120,220"}
+    return VehicleTypes(hdv=hdv, cav=cav)
+
+
+def write_routes(
+    scenario: Scenario,
+    network: NetworkFiles,
+    demand: pd.DataFrame,
+    path: Path,
+    as_hdv: bool = False,
+) -> None:
+    """Write a SUMO route file with the vTypes, the routes and every vehicle of the demand.
+
+    With ``as_hdv`` every vehicle gets the HDV type (the replay files of a run directory).
+    """
+    root = ET.Element("routes")
+    types = vehicle_types(scenario)
+    ET.SubElement(root, "vType", types.hdv)
+    ET.SubElement(root, "vType", types.cav)
+    for name, edges in network.routes.items():
+        ET.SubElement(root, "route", id=name, edges=" ".join(edges))
+    depart_speed = scenario.demand.depart_speed
+    depart_pos = scenario.demand.depart_pos
+    for vehicle_id, route, scheduled, kind in zip(
+        demand["vehicle_id"], demand["route"], demand["scheduled_s"], demand["kind"], strict=True
+    ):
+        ET.SubElement(
+            root,
+            "vehicle",
+            id=vehicle_id,
+            type=KIND_HDV if as_hdv else kind,
+            route=route,
+            depart=f"{scheduled:.2f}",
+            departSpeed=depart_speed,
+            departPos=depart_pos,
+            departLane="first",
+        )
+    ET.indent(root)
+    ET.ElementTree(root).write(path, encoding="utf-8", xml_declaration=True)

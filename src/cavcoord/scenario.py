@@ -1,0 +1,443 @@
+"""The typed, frozen scenario model: corridor geometry, vehicles, demand and simulation settings.
+
+A scenario is loaded from TOML (`load_scenario`), validated by pydantic and frozen. Every field
+carries its unit in its name and a description; `scenario_to_toml` writes a file that loads back
+to an equal scenario. The built-in scenarios live in ``cavcoord/scenarios/*.toml``.
+
+Corridor positions are metres along the test route from its start. The three scenarios are
+indexed z = 1 (on-ramp merge), 2 (speed reduction zone), 3 (roundabout); each has a control
+zone of length L_z upstream of its merging zone.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class ScenarioError(ValueError):
+    """A scenario file or name that cannot be used; the message is one sentence for the user."""
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+class OnRampMerge(_Frozen):
+    """Scenario z = 1: an on-ramp joins the single-lane main road."""
+
+    merge_position_m: float = Field(
+        400.0, gt=0, description="corridor position where the ramp joins (merging zone start) [m]"
+    )
+    merging_zone_length_m: float = Field(
+        30.0, gt=0, description="length S_1 of the merging zone downstream of the merge point [m]"
+    )
+    control_zone_length_m: float = Field(
+        150.0, gt=0, description="length L_1 of the control zone upstream of the merge point [m]"
+    )
+    speed_limit_mps: float = Field(
+        40.0, gt=0, description="speed limit of the main road from the start to the SRZ [m/s]"
+    )
+    ramp_length_m: float = Field(
+        250.0, gt=0, description="length of the on-ramp up to the merge point [m]"
+    )
+    ramp_speed_limit_mps: float = Field(40.0, gt=0, description="speed limit on the on-ramp [m/s]")
+    ramp_angle_deg: float = Field(
+        12.0, gt=0, lt=90, description="angle between the ramp and the main road (drawing) [deg]"
+    )
+    ramp_visibility_m: float = Field(
+        150.0,
+        gt=0,
+        description="distance before the merge from which ramp drivers see main-road traffic "
+        "(SUMO connection visibility) [m]",
+    )
+
+
+class SpeedReductionZone(_Frozen):
+    """Scenario z = 2: the speed limit drops; there is no crossing traffic."""
+
+    start_position_m: float = Field(
+        700.0, gt=0, description="corridor position where the reduced limit begins [m]"
+    )
+    length_m: float = Field(120.0, gt=0, description="length of the reduced-speed section [m]")
+    speed_limit_mps: float = Field(
+        18.6, gt=0, description="speed limit inside the speed reduction zone [m/s]"
+    )
+    control_zone_length_m: float = Field(
+        150.0, gt=0, description="length L_2 of the control zone upstream of the zone [m]"
+    )
+
+
+class Roundabout(_Frozen):
+    """Scenario z = 3: a single-lane roundabout; entries yield to circulating traffic.
+
+    The test route enters from the west arm and leaves by the east arm (half a turn,
+    anticlockwise). The adjacent road enters upstream of the test route's entry, circulates
+    past it and leaves at a later exit, so its vehicles have priority over the test route's.
+    """
+
+    entry_position_m: float = Field(
+        1000.0, gt=0, description="corridor position of the test route's yield line [m]"
+    )
+    radius_m: float = Field(20.0, gt=0, description="radius of the circulating lane [m]")
+    merging_zone_length_m: float = Field(
+        15.0, gt=0, description="length S_3 of the merging (conflict) zone after the entry [m]"
+    )
+    control_zone_length_m: float = Field(
+        150.0, gt=0, description="length L_3 of the control zone upstream of the entry [m]"
+    )
+    speed_limit_mps: float = Field(
+        25.0,
+        gt=0,
+        description="speed limit from the end of the SRZ through the roundabout to the end [m/s]",
+    )
+    curvature_caps_speed: bool = Field(
+        False,
+        description="whether the circulating and turning speeds are capped by curvature "
+        "(v <= sqrt(a_lat * r)); false reproduces the study's uniform 25 m/s",
+    )
+    max_lateral_accel_mps2: float = Field(
+        5.5, gt=0, description="lateral acceleration used by the curvature cap [m/s^2]"
+    )
+    exit_length_m: float = Field(
+        120.0, gt=0, description="length of the test route after the roundabout's east exit [m]"
+    )
+    adjacent_entry_arm: Literal["north", "east", "south"] = Field(
+        "north", description="arm by which the adjacent road enters the roundabout"
+    )
+    adjacent_exit_arm: Literal["north", "east", "south", "west"] = Field(
+        "south", description="arm by which the adjacent road leaves the roundabout"
+    )
+    adjacent_approach_length_m: float = Field(
+        200.0, gt=0, description="length of the adjacent road before the roundabout [m]"
+    )
+    adjacent_exit_length_m: float = Field(
+        100.0, gt=0, description="length of the adjacent road after the roundabout [m]"
+    )
+
+    @model_validator(mode="after")
+    def _adjacent_passes_entry(self) -> Roundabout:
+        # Arms in anticlockwise (driving) order from the test route's west entry. The adjacent
+        # flow must pass the west entry, so it leaves after west and before its own entry arm.
+        entry = ARMS.index(self.adjacent_entry_arm)
+        exit_ = ARMS.index(self.adjacent_exit_arm)
+        if not 0 < exit_ < entry:
+            raise ValueError(
+                f"an adjacent road entering at '{self.adjacent_entry_arm}' must leave at an arm "
+                "it reaches after circulating past the west entry: "
+                + (", ".join(f"'{a}'" for a in ARMS[1:entry]) or "none exists, enter further on")
+            )
+        return self
+
+
+ARMS = ("west", "south", "east", "north")
+"""Roundabout arms in anticlockwise driving order, starting at the test route's entry."""
+
+
+class Wiedemann99(_Frozen):
+    """Wiedemann 99 car-following parameters (VISSIM defaults, `models.md` 1.1)."""
+
+    cc0_m: float = Field(1.5, ge=0, description="CC0 standstill distance (SUMO minGap) [m]")
+    cc1_s: float = Field(0.9, ge=0, description="CC1 headway time [s]")
+    cc2_m: float = Field(4.0, ge=0, description="CC2 following oscillation distance [m]")
+    cc3_s: float = Field(-8.0, le=0, description="CC3 threshold for entering deceleration [s]")
+    cc4_mps: float = Field(-0.35, le=0, description="CC4 negative speed difference threshold [m/s]")
+    cc5_mps: float = Field(0.35, ge=0, description="CC5 positive speed difference threshold [m/s]")
+    cc6: float = Field(
+        11.44, ge=0, description="CC6 distance dependency of oscillation [10^-4 1/(m s)]"
+    )
+    cc7_mps2: float = Field(0.25, ge=0, description="CC7 oscillation acceleration [m/s^2]")
+    cc8_mps2: float = Field(
+        3.5, gt=0, description="CC8 desired acceleration from standstill [m/s^2]"
+    )
+    cc9_mps2: float = Field(1.5, gt=0, description="CC9 desired acceleration at 80 km/h [m/s^2]")
+
+
+class Vehicles(_Frozen):
+    """Limits and car-following of every vehicle (double integrator, study.md section 2)."""
+
+    length_m: float = Field(5.0, gt=0, description="vehicle length [m]")
+    u_max_mps2: float = Field(1.5, gt=0, description="maximum acceleration u_max [m/s^2]")
+    u_min_mps2: float = Field(
+        -3.0, lt=0, description="minimum acceleration u_min (braking) [m/s^2]"
+    )
+    emergency_decel_mps2: float = Field(
+        9.0, gt=0, description="emergency deceleration SUMO may use to avoid a collision [m/s^2]"
+    )
+    v_min_mps: float = Field(2.0, gt=0, description="minimum speed v_min in control zones [m/s]")
+    gamma_m: float = Field(1.5, ge=0, description="standstill distance gamma of delta [m]")
+    phi_s: float = Field(
+        1.2, gt=0, description="safe time headway phi of delta = gamma + phi v [s]"
+    )
+    speed_factor_sd: float = Field(
+        0.1,
+        ge=0,
+        lt=0.5,
+        description="standard deviation of the HDVs' desired-speed factor (mean 1, truncated to "
+        "+-2 sd); CAVs always use 1 [-]",
+    )
+    hdv_model: Literal["W99"] = Field("W99", description="car-following model of HDVs")
+    w99: Wiedemann99 = Field(default_factory=Wiedemann99, description="W99 parameters")
+
+
+class VolumeLevel(_Frozen):
+    """Hourly demand of one volume level."""
+
+    main_vph: float = Field(gt=0, description="arrivals on the test route [veh/h]")
+    adjacent_vph: float = Field(
+        ge=0, description="arrivals on the adjacent roads, ramp and roundabout together [veh/h]"
+    )
+
+
+def _default_volumes() -> dict[str, VolumeLevel]:
+    return {
+        "high": VolumeLevel(main_vph=500, adjacent_vph=800),
+        "medium": VolumeLevel(main_vph=400, adjacent_vph=600),
+        "low": VolumeLevel(main_vph=300, adjacent_vph=400),
+    }
+
+
+class Demand(_Frozen):
+    """Poisson arrivals per road and how vehicles enter the network."""
+
+    volumes: dict[str, VolumeLevel] = Field(
+        default_factory=_default_volumes, description="volume levels by name"
+    )
+    ramp_share: float = Field(
+        0.5, ge=0, le=1, description="share of the adjacent volume that uses the on-ramp [-]"
+    )
+    depart_speed: Literal["max", "desired", "avg", "last", "speedLimit"] = Field(
+        "max",
+        description="SUMO departSpeed: 'max' enters as fast as the gap ahead safely allows, "
+        "as a driver joining the road would",
+    )
+    depart_pos: Literal["base", "last", "free", "random_free"] = Field(
+        "base", description="SUMO departPos on the first edge of each road"
+    )
+
+
+class Simulation(_Frozen):
+    """Time stepping of the simulator."""
+
+    step_s: float = Field(0.1, gt=0, le=1, description="simulation step [s]")
+
+
+class Scenario(_Frozen):
+    """One corridor with its vehicles and demand."""
+
+    name: str = Field(min_length=1, description="short name of the scenario")
+    description: str = Field("", description="what the scenario represents")
+    merge: OnRampMerge = Field(default_factory=OnRampMerge, description="z = 1, on-ramp merge")
+    speed_reduction: SpeedReductionZone = Field(
+        default_factory=SpeedReductionZone, description="z = 2, speed reduction zone"
+    )
+    roundabout: Roundabout = Field(default_factory=Roundabout, description="z = 3, roundabout")
+    vehicles: Vehicles = Field(default_factory=Vehicles, description="vehicle limits and models")
+    demand: Demand = Field(default_factory=Demand, description="traffic demand")
+    simulation: Simulation = Field(default_factory=Simulation, description="time stepping")
+
+    @model_validator(mode="after")
+    def _ordered_layout(self) -> Scenario:
+        m, s, r = self.merge, self.speed_reduction, self.roundabout
+        checks = [
+            (
+                m.merge_position_m - m.control_zone_length_m >= 0,
+                "merge.control_zone_length_m must fit between the corridor start and "
+                "merge.merge_position_m",
+            ),
+            (
+                m.merge_position_m + m.merging_zone_length_m
+                <= s.start_position_m - s.control_zone_length_m,
+                "the merge's merging zone must end before the SRZ control zone starts "
+                "(speed_reduction.start_position_m - speed_reduction.control_zone_length_m)",
+            ),
+            (
+                s.start_position_m + s.length_m <= r.entry_position_m - r.control_zone_length_m,
+                "the speed reduction zone must end before the roundabout control zone starts "
+                "(roundabout.entry_position_m - roundabout.control_zone_length_m)",
+            ),
+            (
+                r.merging_zone_length_m < math.pi * r.radius_m / 2,
+                "roundabout.merging_zone_length_m must be shorter than a quarter of the circle",
+            ),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+        return self
+
+    # --- derived geometry (nominal; the built network is measured in network.py) ---
+
+    @property
+    def test_route_length_m(self) -> float:
+        """Nominal length of the test route: entry position + half circle + exit [m]."""
+        r = self.roundabout
+        return r.entry_position_m + math.pi * r.radius_m + r.exit_length_m
+
+    def zones(self) -> list[Zone]:
+        """The three scenario zones with their control and merging intervals (nominal)."""
+        m, s, r = self.merge, self.speed_reduction, self.roundabout
+        return [
+            Zone(
+                index=1,
+                name="merge",
+                kind="merge",
+                control_start_m=m.merge_position_m - m.control_zone_length_m,
+                merge_start_m=m.merge_position_m,
+                merge_end_m=m.merge_position_m + m.merging_zone_length_m,
+                speed_limit_mps=m.speed_limit_mps,
+            ),
+            Zone(
+                index=2,
+                name="speed_reduction",
+                kind="speed_reduction",
+                control_start_m=s.start_position_m - s.control_zone_length_m,
+                merge_start_m=s.start_position_m,
+                merge_end_m=s.start_position_m + s.length_m,
+                speed_limit_mps=s.speed_limit_mps,
+            ),
+            Zone(
+                index=3,
+                name="roundabout",
+                kind="roundabout",
+                control_start_m=r.entry_position_m - r.control_zone_length_m,
+                merge_start_m=r.entry_position_m,
+                merge_end_m=r.entry_position_m + r.merging_zone_length_m,
+                speed_limit_mps=r.speed_limit_mps,
+            ),
+        ]
+
+    def speed_limits(self) -> list[tuple[float, float, float]]:
+        """Nominal speed limits along the test route as (start_m, end_m, limit_mps)."""
+        m, s, r = self.merge, self.speed_reduction, self.roundabout
+        return [
+            (0.0, s.start_position_m, m.speed_limit_mps),
+            (s.start_position_m, s.start_position_m + s.length_m, s.speed_limit_mps),
+            (s.start_position_m + s.length_m, self.test_route_length_m, r.speed_limit_mps),
+        ]
+
+    def content_hash(self) -> str:
+        """SHA-256 of the scenario's canonical JSON (stable across runs and machines)."""
+        text = json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+class Zone(_Frozen):
+    """A scenario zone as corridor intervals: control zone then merging zone [m]."""
+
+    index: int
+    name: str
+    kind: Literal["merge", "speed_reduction", "roundabout"]
+    control_start_m: float
+    merge_start_m: float
+    merge_end_m: float
+    speed_limit_mps: float
+
+    @property
+    def control_length_m(self) -> float:
+        return self.merge_start_m - self.control_start_m
+
+    @property
+    def merging_length_m(self) -> float:
+        return self.merge_end_m - self.merge_start_m
+
+
+# ---------------------------------------------------------------------------- loading
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the scenarios shipped with the package."""
+    folder = resources.files("cavcoord") / "scenarios"
+    return sorted(
+        p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
+    )
+
+
+def _format_location(loc: tuple) -> str:
+    return ".".join(str(part) for part in loc) if loc else "(top level)"
+
+
+def _describe_error(error: dict) -> str:
+    kind = error["type"]
+    key = _format_location(error["loc"])
+    if kind == "extra_forbidden":
+        return f"unknown key '{key}'"
+    if kind == "missing":
+        return f"missing key '{key}'"
+    ctx = error.get("ctx", {})
+    bounds = {
+        "greater_than": "greater than {gt}",
+        "greater_than_equal": "at least {ge}",
+        "less_than": "less than {lt}",
+        "less_than_equal": "at most {le}",
+    }
+    if kind in bounds:
+        allowed = bounds[kind].format(**ctx)
+        return f"'{key}' is {error.get('input')!r} but must be {allowed}"
+    if kind == "literal_error":
+        return f"'{key}' is {error.get('input')!r} but must be one of {ctx.get('expected')}"
+    if kind == "value_error":
+        message = str(ctx.get("error", error["msg"]))
+        return message if not error["loc"] else f"'{key}': {message}"
+    return f"'{key}' is {error.get('input')!r}: {error['msg'].lower()}"
+
+
+def scenario_from_dict(data: dict, source: str) -> Scenario:
+    """Validate a parsed scenario mapping; errors name the source and the key."""
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        more = len(exc.errors()) - 1
+        suffix = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
+        raise ScenarioError(f"{source}: {_describe_error(first)}{suffix}.") from None
+
+
+def load_scenario(spec: str | Path | None = None) -> Scenario:
+    """Load a built-in scenario by name, or a TOML file by path (default: ``mcity``)."""
+    spec = "mcity" if spec is None else spec
+    path = Path(spec)
+    names = builtin_scenarios()
+    if not path.suffix and str(spec) in names:
+        text = (resources.files("cavcoord") / "scenarios" / f"{spec}.toml").read_text()
+        source = f"built-in scenario '{spec}'"
+    elif path.suffix or path.exists():
+        if not path.is_file():
+            raise ScenarioError(f"scenario file {path} does not exist.")
+        text = path.read_text()
+        source = str(path)
+    else:
+        raise ScenarioError(
+            f"unknown scenario '{spec}': give a TOML file or one of {', '.join(names)}."
+        )
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source} is not valid TOML: {exc}.") from None
+    return scenario_from_dict(data, source)
+
+
+def scenario_to_toml(scenario: Scenario) -> str:
+    """The resolved scenario as TOML that loads back to an equal scenario."""
+    data = scenario.model_dump(mode="json", exclude_none=True)
+    return tomli_w.dumps(data)
+
+
+def field_docs(model: type[BaseModel] = Scenario, prefix: str = "") -> dict[str, str]:
+    """Every field of the scenario model with its description (for docs and tests)."""
+    out: dict[str, str] = {}
+    for name, info in model.model_fields.items():
+        key = f"{prefix}{name}"
+        out[key] = info.description or ""
+        annotation = info.annotation
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            out.update(field_docs(annotation, key + "."))
+    return out

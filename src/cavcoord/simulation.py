@@ -1,0 +1,492 @@
+"""One run: SUMO in-process through libsumo, all vehicles read in bulk each step.
+
+The loop reads every vehicle's speed, acceleration and odometer each step into arrays, samples
+them into the trajectory buffer every ``record_interval_s``, and keeps the per-vehicle book
+(depart, arrival, distance). Vehicles that SUMO could not insert before the end are reported as
+unserved. The result is written as a run directory (see `write_run` and the README's output
+contract). libsumo allows one simulation per process; parallel runs need processes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import shutil
+import tempfile
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cavcoord import __version__, sumo_version
+from cavcoord.demand import generate_demand, write_routes
+from cavcoord.network import (
+    ROUTE_MAIN,
+    Corridor,
+    NetworkFiles,
+    build_network,
+    load_corridor,
+    sumo_binary,
+)
+from cavcoord.recorder import TrajectoryBuffer
+from cavcoord.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+OUTPUT_FORMAT_VERSION = "1"
+
+COLLISION_COLUMNS = {
+    "time_s": pa.float64(),
+    "collider": pa.string(),
+    "victim": pa.string(),
+    "collider_kind": pa.string(),
+    "victim_kind": pa.string(),
+    "type": pa.string(),
+    "lane": pa.string(),
+    "position_m": pa.float64(),
+}
+EVENT_COLUMNS = {
+    "vehicle_id": pa.string(),
+    "zone": pa.string(),
+    "t0_s": pa.float64(),
+    "v0_mps": pa.float64(),
+    "p0_m": pa.float64(),
+    "planned_tm_s": pa.float64(),
+    "realised_tm_s": pa.float64(),
+    "switched": pa.bool_(),
+    "switch_time_s": pa.float64(),
+    "plan": pa.string(),
+}
+
+
+class RunError(RuntimeError):
+    """A run that cannot be started or written; the message is one sentence for the user."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that determines a run's results."""
+
+    scenario: Scenario
+    volume: str
+    penetration_pct: float
+    seed: int
+    duration_s: float
+    record_interval_s: float | None = None  # None: every step
+
+    def __post_init__(self) -> None:
+        if self.volume not in self.scenario.demand.volumes:
+            names = ", ".join(self.scenario.demand.volumes)
+            raise RunError(f"unknown volume '{self.volume}': the scenario defines {names}.")
+        if not 0 <= self.penetration_pct <= 100:
+            raise RunError(
+                f"penetration {self.penetration_pct:g} is out of range: give a percentage "
+                "from 0 to 100."
+            )
+        if self.seed < 0:
+            raise RunError(f"seed {self.seed} is negative: give a non-negative integer.")
+        if not self.duration_s > 0:
+            raise RunError(f"duration {self.duration_s:g} s must be positive.")
+        step = self.scenario.simulation.step_s
+        if self.record_interval_s is not None and self.record_interval_s < step - 1e-9:
+            raise RunError(
+                f"record interval {self.record_interval_s:g} s is shorter than the "
+                f"simulation step {step:g} s."
+            )
+
+    @property
+    def record_every_steps(self) -> int:
+        """Record every this many steps (at least 1)."""
+        if self.record_interval_s is None:
+            return 1
+        return max(1, round(self.record_interval_s / self.scenario.simulation.step_s))
+
+    def identity(self) -> dict:
+        """The JSON-able description that two equal runs share."""
+        return {
+            "scenario_hash": self.scenario.content_hash(),
+            "volume": self.volume,
+            "penetration_pct": float(self.penetration_pct),
+            "seed": int(self.seed),
+            "duration_s": float(self.duration_s),
+            "record_interval_s": self.record_every_steps * self.scenario.simulation.step_s,
+        }
+
+
+@dataclass
+class RunResult:
+    """Tables and metadata of one finished run."""
+
+    vehicles: pd.DataFrame
+    trajectories: pa.Table
+    events: pa.Table
+    collisions: pa.Table
+    meta: dict = field(default_factory=dict)
+
+
+def sumo_arguments(scenario: Scenario, seed: int, duration_s: float) -> list[str]:
+    """The SUMO options shared by a libsumo run and its replay configuration."""
+    return [
+        "--step-length",
+        f"{scenario.simulation.step_s:g}",
+        "--step-method.ballistic",
+        "true",
+        "--collision.check-junctions",
+        "true",
+        "--collision.action",
+        "warn",
+        # A collision is physical contact (gap < 0). SUMO's W99 default (0.1 minGap) also
+        # counts queued vehicles that stop within 15 cm of their leader, which W99 does at
+        # yield lines with the ballistic update; the minimum gaps are measured separately.
+        "--collision.mingap-factor",
+        "0",
+        "--seed",
+        str(seed),
+        "--end",
+        f"{duration_s:g}",
+        "--no-step-log",
+        "true",
+        "--no-warnings",
+        "true",
+        "--time-to-teleport",
+        "-1",
+    ]
+
+
+def write_sumo_files(
+    config: RunConfig, network: NetworkFiles, demand: pd.DataFrame, folder: Path
+) -> dict[str, Path]:
+    """The run's SUMO inputs: network, routes (with kinds, and all-HDV for replay), .sumocfg."""
+    folder.mkdir(parents=True, exist_ok=True)
+    net = folder / "corridor.net.xml"
+    shutil.copy(network.net_file, net)
+    run_routes = folder / "run.rou.xml"
+    replay_routes = folder / "replay.rou.xml"
+    write_routes(config.scenario, network, demand, run_routes)
+    write_routes(config.scenario, network, demand, replay_routes, as_hdv=True)
+    cfg = folder / "replay.sumocfg"
+    root = ET.Element("configuration")
+    inputs = ET.SubElement(root, "input")
+    ET.SubElement(inputs, "net-file", value=net.name)
+    ET.SubElement(inputs, "route-files", value=replay_routes.name)
+    arguments = sumo_arguments(config.scenario, config.seed, config.duration_s)
+    groups = {
+        "step-length": "time",
+        "end": "time",
+        "step-method.ballistic": "processing",
+        "collision.check-junctions": "processing",
+        "collision.action": "processing",
+        "time-to-teleport": "processing",
+        "seed": "random_number",
+        "collision.mingap-factor": "processing",
+        "no-step-log": "report",
+        "no-warnings": "report",
+    }
+    sections: dict[str, ET.Element] = {}
+    for name, value in zip(arguments[::2], arguments[1::2], strict=True):
+        key = name.removeprefix("--")
+        group = groups[key]
+        if group not in sections:
+            sections[group] = ET.SubElement(root, group)
+        ET.SubElement(sections[group], key, value=value)
+    ET.indent(root)
+    ET.ElementTree(root).write(cfg, encoding="utf-8", xml_declaration=True)
+    return {"net": net, "run_routes": run_routes, "replay_routes": replay_routes, "cfg": cfg}
+
+
+ProgressCallback = Callable[[float, float], None]
+
+
+def simulate(
+    config: RunConfig,
+    sumo_folder: Path,
+    progress: ProgressCallback | None = None,
+) -> RunResult:
+    """Run one simulation; SUMO inputs and SUMO's own tripinfo go to ``sumo_folder``."""
+    import libsumo
+
+    scenario = config.scenario
+    started = time.perf_counter()
+    network = build_network(scenario)
+    corridor = load_corridor(scenario, network)
+    demand = generate_demand(
+        scenario, config.volume, config.penetration_pct, config.seed, config.duration_s
+    )
+    files = write_sumo_files(config, network, demand, sumo_folder)
+    step_s = scenario.simulation.step_s
+    steps = int(round(config.duration_s / step_s))
+    record_every = config.record_every_steps
+
+    index_of = {vid: k for k, vid in enumerate(demand["vehicle_id"])}
+    count = len(demand)
+    depart = np.full(count, np.nan)
+    arrival = np.full(count, np.nan)
+    offset = np.zeros(count)  # lane position of the front bumper at insertion [m]
+    distance = np.full(count, np.nan)  # odometer at the last step the vehicle was seen [m]
+    buffer = TrajectoryBuffer()
+    collisions: dict[tuple[str, str], dict] = {}
+
+    vehicle = libsumo.vehicle
+    get_speed = vehicle.getSpeed
+    get_accel = vehicle.getAcceleration
+    get_distance = vehicle.getDistance
+    get_lane_position = vehicle.getLanePosition
+    simulation = libsumo.simulation
+
+    libsumo.start(
+        [
+            sumo_binary(),
+            "-n",
+            str(files["net"]),
+            "-r",
+            str(files["run_routes"]),
+            "--tripinfo-output",
+            str(sumo_folder / "tripinfo.xml"),
+            *sumo_arguments(scenario, config.seed, config.duration_s),
+        ]
+    )
+    try:
+        ids: tuple[str, ...] = ()
+        index = np.empty(0, dtype=np.int32)
+        report_every = max(1, int(round(10.0 / step_s)))
+        for step in range(1, steps + 1):
+            libsumo.simulationStep()
+            now = step * step_s
+            departed = simulation.getDepartedIDList()
+            arrived = simulation.getArrivedIDList()
+            if arrived:
+                for vid in arrived:
+                    k = index_of[vid]
+                    arrival[k] = now
+            if departed or arrived:
+                ids = vehicle.getIDList()
+                index = np.fromiter((index_of[v] for v in ids), dtype=np.int32, count=len(ids))
+                for vid in departed:
+                    k = index_of[vid]
+                    depart[k] = now
+                    offset[k] = get_lane_position(vid)
+            if ids:
+                odometer = np.fromiter(map(get_distance, ids), dtype=np.float64, count=len(ids))
+                distance[index] = odometer
+                if step % record_every == 0:
+                    speed = np.fromiter(map(get_speed, ids), dtype=np.float64, count=len(ids))
+                    accel = np.fromiter(map(get_accel, ids), dtype=np.float64, count=len(ids))
+                    buffer.append(index, now, odometer + offset[index], speed, accel)
+            if simulation.getCollidingVehiclesNumber():
+                for c in simulation.getCollisions():
+                    key = (c.collider, c.victim)
+                    if key not in collisions:
+                        collisions[key] = {
+                            "time_s": now,
+                            "collider": c.collider,
+                            "victim": c.victim,
+                            "collider_kind": c.colliderType,
+                            "victim_kind": c.victimType,
+                            "type": c.type,
+                            "lane": c.lane,
+                            "position_m": c.pos,
+                        }
+            if progress is not None and step % report_every == 0:
+                progress(now, config.duration_s)
+        if progress is not None:
+            progress(config.duration_s, config.duration_s)
+    finally:
+        libsumo.close()
+    wall_s = time.perf_counter() - started
+
+    vehicles = _vehicle_table(demand, depart, arrival, offset, distance, corridor)
+    trajectories = _trajectory_table(buffer, demand, corridor)
+    meta = {
+        "format_version": OUTPUT_FORMAT_VERSION,
+        **config.identity(),
+        "scenario": scenario.model_dump(mode="json"),
+        "step_s": step_s,
+        "cavcoord_version": __version__,
+        "sumo_version": sumo_version(),
+        "python_version": platform.python_version(),
+        "network_key": network.key,
+        "simulated_s": steps * step_s,
+        "wall_s": wall_s,
+        "vehicles_scheduled": int(count),
+        "vehicles_unserved": int(vehicles["unserved"].sum()),
+        "collisions": len(collisions),
+    }
+    return RunResult(
+        vehicles=vehicles,
+        trajectories=trajectories,
+        events=pa.table({k: pa.array([], type=t) for k, t in EVENT_COLUMNS.items()}),
+        collisions=_collision_table(list(collisions.values()), index_of, demand),
+        meta=meta,
+    )
+
+
+def _vehicle_table(
+    demand: pd.DataFrame,
+    depart: np.ndarray,
+    arrival: np.ndarray,
+    offset: np.ndarray,
+    distance: np.ndarray,
+    corridor: Corridor,
+) -> pd.DataFrame:
+    route_length = demand["route"].map(corridor.route_lengths_m).to_numpy()
+    arrived = ~np.isnan(arrival)
+    # An arrived vehicle drove from its insertion point to the end of its route; for the others
+    # the odometer of their last step counts.
+    driven = np.where(arrived, route_length - offset, distance)
+    unserved = np.isnan(depart)
+    status = np.where(unserved, "unserved", np.where(arrived, "arrived", "running"))
+    return pd.DataFrame(
+        {
+            "vehicle_id": demand["vehicle_id"].to_numpy(),
+            "kind": demand["kind"].to_numpy(),
+            "route": demand["route"].to_numpy(),
+            "scheduled_s": demand["scheduled_s"].to_numpy(),
+            "depart_s": depart,
+            "arrival_s": arrival,
+            "unserved": unserved,
+            "status": status,
+            "insertion_delay_s": depart - demand["scheduled_s"].to_numpy(),
+            "travel_time_s": arrival - depart,
+            "distance_m": np.where(unserved, 0.0, driven),
+            "cav_draw": demand["cav_draw"].to_numpy(),
+        }
+    )
+
+
+def _trajectory_table(
+    buffer: TrajectoryBuffer, demand: pd.DataFrame, corridor: Corridor
+) -> pa.Table:
+    columns = buffer.columns()
+    vehicle = columns["vehicle"]
+    routes = demand["route"].to_numpy()
+    row_route = routes[vehicle]
+    edges = np.empty(len(vehicle), dtype=object)
+    for route in np.unique(routes):
+        mask = row_route == route
+        edges[mask] = corridor.edges_at(route, columns["position_m"][mask])
+    ids = demand["vehicle_id"].to_numpy()
+    kinds = demand["kind"].to_numpy()
+
+    def dictionary(values: np.ndarray) -> pa.DictionaryArray:
+        return pa.array(values, type=pa.string()).dictionary_encode()
+
+    return pa.table(
+        {
+            "vehicle_id": pa.DictionaryArray.from_arrays(
+                pa.array(vehicle, pa.int32()), pa.array(ids, pa.string())
+            ),
+            "kind": dictionary(kinds[vehicle]),
+            "route": dictionary(row_route),
+            "time_s": columns["time_s"],
+            "position_m": columns["position_m"],
+            "speed_mps": columns["speed_mps"],
+            "accel_mps2": columns["accel_mps2"],
+            "edge": dictionary(edges),
+        }
+    )
+
+
+def _collision_table(rows: list[dict], index_of: dict, demand: pd.DataFrame) -> pa.Table:
+    if not rows:
+        return pa.table({k: pa.array([], type=t) for k, t in COLLISION_COLUMNS.items()})
+    return pa.Table.from_pylist(rows, schema=pa.schema(COLLISION_COLUMNS))
+
+
+# ------------------------------------------------------------------------- run directory
+
+
+def check_output_dir(out: Path, config: RunConfig) -> None:
+    """Refuse an output directory that holds something other than this same run."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise RunError(f"output path {out} exists and is not a directory.")
+    meta_path = out / "run.json"
+    if not any(out.iterdir()):
+        return
+    if not meta_path.is_file():
+        raise RunError(
+            f"output directory {out} is not empty and holds no cavcoord run: choose another --out."
+        )
+    try:
+        previous = json.loads(meta_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        raise RunError(f"output directory {out} holds an unreadable run.json: remove it.") from None
+    mine = config.identity()
+    theirs = {k: previous.get(k) for k in mine}
+    if theirs != mine:
+        differing = ", ".join(k for k in mine if theirs[k] != mine[k])
+        raise RunError(
+            f"output directory {out} already holds a different run ({differing} differ): "
+            "choose another --out or remove it."
+        )
+
+
+def run_to_directory(
+    config: RunConfig, out: Path, progress: ProgressCallback | None = None
+) -> RunResult:
+    """Simulate and write the run directory atomically (a same-config run is replaced)."""
+    out = Path(out)
+    check_output_dir(out, config)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        result = simulate(config, staging / "sumo", progress=progress)
+        write_tables(result, staging)
+        if out.exists():
+            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.replace(out, trash / "run")
+            os.replace(staging, out)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return result
+
+
+def write_tables(result: RunResult, folder: Path) -> None:
+    """Write the Parquet tables and run.json of a result into a folder."""
+    pq.write_table(
+        pa.Table.from_pandas(result.vehicles, preserve_index=False), folder / "vehicles.parquet"
+    )
+    pq.write_table(result.trajectories, folder / "trajectories.parquet")
+    pq.write_table(result.events, folder / "events.parquet")
+    pq.write_table(result.collisions, folder / "collisions.parquet")
+    (folder / "run.json").write_text(json.dumps(result.meta, indent=2, sort_keys=True) + "\n")
+
+
+def summary_lines(result: RunResult) -> list[str]:
+    """A short human summary: served/unserved per route, travel times, collisions."""
+    v = result.vehicles
+    lines = []
+    for route, group in v.groupby("route", sort=False):
+        served = int((~group["unserved"]).sum())
+        unserved = int(group["unserved"].sum())
+        share = unserved / len(group) if len(group) else 0.0
+        lines.append(
+            f"route {route:<10} vehicles {len(group):5d}  served {served:5d}  "
+            f"unserved {unserved:4d} ({share:.1%})"
+        )
+    main = v[(v["route"] == ROUTE_MAIN) & v["arrival_s"].notna()]["travel_time_s"]
+    if len(main):
+        lines.append(
+            f"test route travel time: mean {main.mean():.1f} s, "
+            f"90th percentile {np.percentile(main, 90):.1f} s ({len(main)} arrived)"
+        )
+    else:
+        lines.append("test route travel time: no vehicle arrived")
+    lines.append(f"collisions: {result.meta['collisions']}")
+    lines.append(
+        f"wall time {result.meta['wall_s']:.1f} s for {result.meta['simulated_s']:g} s simulated"
+    )
+    return lines
