@@ -373,7 +373,7 @@ def build_network(scenario: Scenario, cache: Path | None = None) -> NetworkFiles
         folder.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=folder.parent))
         try:
-            for name, path in final.items():
+            for path in final.values():
                 shutil.copy(path, staging / path.name)
             _run_netconvert(final, options, staging / "corridor.net.xml")
             try:

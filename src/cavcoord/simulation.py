@@ -209,17 +209,23 @@ def simulate(
     config: RunConfig,
     sumo_folder: Path,
     progress: ProgressCallback | None = None,
+    demand: pd.DataFrame | None = None,
 ) -> RunResult:
-    """Run one simulation; SUMO inputs and SUMO's own tripinfo go to ``sumo_folder``."""
+    """Run one simulation; SUMO inputs and SUMO's own tripinfo go to ``sumo_folder``.
+
+    ``demand`` replaces the generated Poisson demand (columns of `generate_demand`), for
+    experiments with hand-placed vehicles.
+    """
     import libsumo
 
     scenario = config.scenario
     started = time.perf_counter()
     network = build_network(scenario)
     corridor = load_corridor(scenario, network)
-    demand = generate_demand(
-        scenario, config.volume, config.penetration_pct, config.seed, config.duration_s
-    )
+    if demand is None:
+        demand = generate_demand(
+            scenario, config.volume, config.penetration_pct, config.seed, config.duration_s
+        )
     files = write_sumo_files(config, network, demand, sumo_folder)
     step_s = scenario.simulation.step_s
     steps = int(round(config.duration_s / step_s))
@@ -431,7 +437,10 @@ def check_output_dir(out: Path, config: RunConfig) -> None:
 
 
 def run_to_directory(
-    config: RunConfig, out: Path, progress: ProgressCallback | None = None
+    config: RunConfig,
+    out: Path,
+    progress: ProgressCallback | None = None,
+    demand: pd.DataFrame | None = None,
 ) -> RunResult:
     """Simulate and write the run directory atomically (a same-config run is replaced)."""
     out = Path(out)
@@ -439,7 +448,7 @@ def run_to_directory(
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
-        result = simulate(config, staging / "sumo", progress=progress)
+        result = simulate(config, staging / "sumo", progress=progress, demand=demand)
         write_tables(result, staging)
         if out.exists():
             trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
