@@ -252,6 +252,21 @@ def _write_plain_xml(
         "connection",
         {"from": "main_in", "to": "main_mid", "fromLane": "0", "toLane": "0"},
     )
+    r = scenario.roundabout
+    entry_arm = ARMS.index(r.adjacent_entry_arm)
+    adjacent_ring = f"rb_{ARMS[entry_arm][0]}_{ARMS[(entry_arm + 1) % len(ARMS)][0]}"
+    for from_edge, to_edge in (("approach", "rb_w_s"), (ADJ_IN_EDGE, adjacent_ring)):
+        ET.SubElement(
+            connections,
+            "connection",
+            {
+                "from": from_edge,
+                "to": to_edge,
+                "fromLane": "0",
+                "toLane": "0",
+                "visibility": f"{r.entry_visibility_m:.2f}",
+            },
+        )
     paths = {}
     for name, root in (("nod", nodes), ("edg", edges), ("con", connections)):
         ET.indent(root)
@@ -398,6 +413,7 @@ class LaneSpan:
     edge_id: str
     start_m: float
     length_m: float
+    speed_limit_mps: float
 
     @property
     def end_m(self) -> float:
@@ -472,12 +488,18 @@ def _route_spans(net, edges: tuple[str, ...]) -> list[LaneSpan]:
     position = 0.0
     for k, edge_id in enumerate(edges):
         lane = net.getEdge(edge_id).getLane(0)
-        spans.append(LaneSpan(lane.getID(), edge_id, position, lane.getLength()))
+        spans.append(LaneSpan(lane.getID(), edge_id, position, lane.getLength(), lane.getSpeed()))
         position += lane.getLength()
         if k + 1 < len(edges):
             for via in _via_lanes(net, edge_id, edges[k + 1]):
                 spans.append(
-                    LaneSpan(via.getID(), via.getEdge().getID(), position, via.getLength())
+                    LaneSpan(
+                        via.getID(),
+                        via.getEdge().getID(),
+                        position,
+                        via.getLength(),
+                        via.getSpeed(),
+                    )
                 )
                 position += via.getLength()
     return spans

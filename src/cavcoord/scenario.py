@@ -110,6 +110,12 @@ class Roundabout(_Frozen):
     exit_length_m: float = Field(
         120.0, gt=0, description="length of the test route after the roundabout's east exit [m]"
     )
+    entry_visibility_m: float = Field(
+        100.0,
+        gt=0,
+        description="distance before an entry's yield line from which drivers see circulating "
+        "traffic (SUMO connection visibility; VISSIM's conflict-area default is 100 m) [m]",
+    )
     adjacent_entry_arm: Literal["north", "east", "south"] = Field(
         "north", description="arm by which the adjacent road enters the roundabout"
     )

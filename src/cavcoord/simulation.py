@@ -264,8 +264,10 @@ def simulate(
         index = np.empty(0, dtype=np.int32)
         report_every = max(1, int(round(10.0 / step_s)))
         for step in range(1, steps + 1):
+            # SUMO labels a step with the time at its start (tripinfo, FCD): insertions,
+            # arrivals and the states after this step's movement all carry that time.
+            now = (step - 1) * step_s
             libsumo.simulationStep()
-            now = step * step_s
             departed = simulation.getDepartedIDList()
             arrived = simulation.getArrivedIDList()
             if arrived:
@@ -301,7 +303,7 @@ def simulate(
                             "position_m": c.pos,
                         }
             if progress is not None and step % report_every == 0:
-                progress(now, config.duration_s)
+                progress(step * step_s, config.duration_s)
         if progress is not None:
             progress(config.duration_s, config.duration_s)
     finally:

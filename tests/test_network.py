@@ -1,0 +1,118 @@
+"""The built SUMO network: lengths, priorities and zone positions where the scenario puts them."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import sumolib
+
+from cavcoord.network import (
+    MAIN_EDGES,
+    ROUTE_MAIN,
+    ROUTE_RAMP,
+    ROUTE_ROUNDABOUT,
+    build_network,
+    load_corridor,
+)
+from cavcoord.scenario import scenario_from_dict
+
+
+@pytest.fixture(scope="module")
+def net(network):
+    return sumolib.net.readNet(str(network.net_file), withInternal=True)
+
+
+def _state(net, from_edge: str, to_edge: str) -> str:
+    connections = net.getEdge(from_edge).getConnections(net.getEdge(to_edge))
+    assert connections, f"no connection {from_edge} -> {to_edge}"
+    return connections[0].getState()
+
+
+def test_test_route_length_matches_scenario(scenario, corridor):
+    assert corridor.length_m == pytest.approx(scenario.test_route_length_m, rel=0.01)
+    # the two-pass build makes it exact to the rounding of lane lengths in the net file
+    assert abs(corridor.length_m - scenario.test_route_length_m) < 0.1
+
+
+def test_roundabout_is_a_real_roundabout_with_circulating_priority(net, scenario):
+    roundabouts = net.getRoundabouts()
+    assert len(roundabouts) == 1
+    assert set(roundabouts[0].getEdges()) == {"rb_w_s", "rb_s_e", "rb_e_n", "rb_n_w"}
+    # circulating traffic passing the test route's entry has priority (M) ...
+    assert _state(net, "rb_n_w", "rb_w_s") == "M"
+    # ... and the test route's entry yields (m)
+    assert _state(net, "approach", "rb_w_s") == "m"
+    # the adjacent road's own entry yields too
+    assert _state(net, "adj_in", "rb_n_w") == "m"
+
+
+def test_ramp_is_minor_and_main_road_has_priority(net, scenario):
+    assert _state(net, "ramp", "main_mid") == "m"
+    assert _state(net, "main_in", "main_mid") == "M"
+
+
+def test_ramp_visibility_is_written(network, scenario):
+    text = network.net_file.read_text()
+    assert f'visibility="{scenario.merge.ramp_visibility_m:.2f}"' in text
+
+
+def test_adjacent_flow_circulates_past_the_test_route_entry(network):
+    route = network.routes[ROUTE_ROUNDABOUT]
+    assert route[0] == "adj_in"
+    # it drives on the ring through the west node, where the test route enters
+    assert "rb_n_w" in route and "rb_w_s" in route
+    assert network.routes[ROUTE_MAIN] == MAIN_EDGES
+    assert network.routes[ROUTE_RAMP][1:] == MAIN_EDGES[1:]
+
+
+def test_zone_intervals_sit_where_the_scenario_puts_them(scenario, corridor):
+    merge, srz, roundabout = scenario.zones()
+    # the merge junction begins at the merge position, the reduced limit at the SRZ start,
+    # the roundabout junction at the entry position
+    assert corridor.lane_offset(":merge_1") == pytest.approx(merge.merge_start_m, abs=0.01)
+    assert corridor.span_at(srz.merge_start_m + 0.5).speed_limit_mps == pytest.approx(18.6)
+    assert corridor.span_at(srz.merge_start_m - 1.0).speed_limit_mps == pytest.approx(40.0)
+    assert corridor.span_at(srz.merge_end_m + 1.0).speed_limit_mps == pytest.approx(25.0)
+    assert corridor.span_at(roundabout.merge_start_m + 0.5).edge_id.startswith(":rb_w")
+    assert corridor.span_at(roundabout.merge_start_m - 0.5).edge_id == "approach"
+    for zone in (merge, srz, roundabout):
+        assert corridor.zone_of(zone.control_start_m + 1)[1] == "control"
+        assert corridor.zone_of(zone.merge_start_m + 0.01) == (zone, "merging")
+    assert corridor.zone_of(100.0) is None
+
+
+def test_ramp_zones_end_at_the_merge_junction(corridor, net):
+    ramp_merge = corridor.route_zones[ROUTE_RAMP][0]
+    ramp_length = net.getEdge("ramp").getLane(0).getLength()
+    assert ramp_merge.merge_start_m == pytest.approx(ramp_length)
+    assert ramp_merge.control_length_m == pytest.approx(150.0)
+
+
+def test_corridor_position_mapping(corridor):
+    assert corridor.position("main_in_0", 12.5) == 12.5
+    assert corridor.position("srz", 0.0) == pytest.approx(700.1, abs=0.01)
+    with pytest.raises(KeyError):
+        corridor.position("ramp_0", 1.0)
+    edges = corridor.edges_at(ROUTE_MAIN, [0.0, 399.9, 400.1, 1182.0])
+    assert list(edges) == ["main_in", "main_in", ":merge_1", "exit"]
+
+
+def test_network_is_cached_by_content(scenario, network):
+    again = build_network(scenario)
+    assert again.key == network.key
+    assert again.net_file.stat().st_mtime == network.net_file.stat().st_mtime
+
+
+def test_curvature_cap_option_limits_circulating_speed(scenario):
+    data = scenario.model_dump(mode="json")
+    data["roundabout"]["curvature_caps_speed"] = True
+    capped = scenario_from_dict(data, "test")
+    files = build_network(capped)
+    corridor = load_corridor(capped, files)
+    ring = [s for s in corridor.spans if s.edge_id == "rb_w_s"][0]
+    assert ring.speed_limit_mps == pytest.approx(math.sqrt(5.5 * 20.0), abs=0.01)
+    free = [
+        s for s in load_corridor(scenario, build_network(scenario)).spans if s.edge_id == "rb_w_s"
+    ][0]
+    assert free.speed_limit_mps == pytest.approx(25.0)

@@ -1,0 +1,144 @@
+"""Scenario model: the built-in corridor, round trips through TOML, and every kind of bad input."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from cavcoord.scenario import (
+    Scenario,
+    ScenarioError,
+    builtin_scenarios,
+    field_docs,
+    load_scenario,
+    scenario_from_dict,
+    scenario_to_toml,
+)
+
+
+def cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "cavcoord.cli", *args], capture_output=True, text=True, cwd=cwd
+    )
+
+
+def test_builtin_mcity_has_the_study_layout(scenario):
+    assert "mcity" in builtin_scenarios()
+    zones = scenario.zones()
+    assert [z.name for z in zones] == ["merge", "speed_reduction", "roundabout"]
+    assert all(z.control_length_m == 150.0 for z in zones)
+    assert zones[0].control_start_m >= 250 and zones[0].merge_start_m <= 450
+    assert 950 <= zones[2].merge_start_m <= 1050
+    assert scenario.speed_reduction.speed_limit_mps == 18.6
+    assert scenario.merge.speed_limit_mps == 40.0
+    assert scenario.roundabout.speed_limit_mps == 25.0
+    assert scenario.vehicles.phi_s == 1.2
+    assert scenario.vehicles.w99.cc1_s == 0.9 and scenario.vehicles.w99.cc6 == 11.44
+    assert scenario.simulation.step_s == 0.1
+    assert {k: (v.main_vph, v.adjacent_vph) for k, v in scenario.demand.volumes.items()} == {
+        "high": (500, 800),
+        "medium": (400, 600),
+        "low": (300, 400),
+    }
+    assert 1150 <= scenario.test_route_length_m <= 1250
+
+
+def test_scenario_is_frozen(scenario):
+    with pytest.raises(Exception):
+        scenario.merge.merge_position_m = 1.0  # type: ignore[misc]
+
+
+def test_every_field_is_documented_with_a_unit_where_it_has_one():
+    docs = field_docs(Scenario)
+    assert len(docs) > 40
+    for key, text in docs.items():
+        assert text, f"{key} has no description"
+        suffix = key.rsplit(".", 1)[-1]
+        if suffix.endswith(("_m", "_s", "_mps", "_mps2", "_vph", "_deg")):
+            assert "[" in text and "]" in text, f"{key} has no unit in its description"
+
+
+def test_show_output_loads_back_equal(scenario, tmp_path):
+    result = cli("scenario", "show")
+    assert result.returncode == 0, result.stderr
+    path = tmp_path / "shown.toml"
+    path.write_text(result.stdout)
+    assert load_scenario(path) == scenario
+    # and the TOML writer round-trips a modified scenario too
+    changed = scenario.model_copy(update={"name": "other"})
+    assert scenario_from_dict(tomllib.loads(scenario_to_toml(changed)), "x") == changed
+
+
+def test_content_hash_changes_with_content(scenario):
+    other = scenario_from_dict(
+        {**scenario.model_dump(mode="json"), "roundabout": {"radius_m": 21.0}}, "x"
+    )
+    assert other.content_hash() != scenario.content_hash()
+    assert load_scenario("mcity").content_hash() == scenario.content_hash()
+
+
+BAD_FILES = {
+    "unknown key": ("[merge]\nmerge_positon_m = 400\n", ["merge.merge_positon_m", "unknown"]),
+    "wrong type": ("[roundabout]\nradius_m = 'big'\n", ["roundabout.radius_m", "'big'"]),
+    "negative length": (
+        "[merge]\nramp_length_m = -5.0\n",
+        ["merge.ramp_length_m", "-5.0", "greater than 0"],
+    ),
+    "bad literal": (
+        "[demand]\ndepart_speed = 'fast'\n",
+        ["demand.depart_speed", "'fast'", "'max'"],
+    ),
+    "out of range share": ("[demand]\nramp_share = 1.5\n", ["demand.ramp_share", "at most 1"]),
+    "overlapping zones": (
+        "[speed_reduction]\nstart_position_m = 450.0\n",
+        ["SRZ control zone"],
+    ),
+    "malformed toml": ("[merge\nx = 1\n", ["not valid TOML"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_FILES))
+def test_bad_scenario_file_is_one_sentence_and_exit_2(case, tmp_path):
+    text, expected = BAD_FILES[case]
+    path = tmp_path / "bad.toml"
+    path.write_text('name = "bad"\n' + text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    message = str(info.value)
+    assert str(path) in message
+    for fragment in expected:
+        assert fragment in message
+    result = cli("scenario", "show", str(path))
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    assert result.stderr.strip().count("\n") == 0, result.stderr
+    assert str(path) in result.stderr
+
+
+def test_missing_file_and_unknown_name(tmp_path):
+    missing = tmp_path / "nope.toml"
+    result = cli("scenario", "show", str(missing))
+    assert result.returncode == 2 and "does not exist" in result.stderr
+    assert str(missing) in result.stderr
+    result = cli("scenario", "show", "atlantis")
+    assert result.returncode == 2
+    assert "unknown scenario 'atlantis'" in result.stderr and "mcity" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_missing_name_key_is_reported(tmp_path):
+    path = tmp_path / "noname.toml"
+    path.write_text("[merge]\nmerge_position_m = 400.0\n")
+    with pytest.raises(ScenarioError, match="missing key 'name'"):
+        load_scenario(path)
+
+
+def test_adjacent_road_must_pass_the_entry(scenario):
+    data = scenario.model_dump(mode="json")
+    data["roundabout"]["adjacent_entry_arm"] = "south"
+    with pytest.raises(ScenarioError, match="circulating past the west entry"):
+        scenario_from_dict(data, "test")
