@@ -8,6 +8,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
 
 from cavcoord.scenario import (
     Scenario,
@@ -48,7 +49,7 @@ def test_builtin_mcity_has_the_study_layout(scenario):
 
 
 def test_scenario_is_frozen(scenario):
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError, match="frozen"):
         scenario.merge.merge_position_m = 1.0  # type: ignore[misc]
 
 

@@ -205,6 +205,20 @@ def write_sumo_files(
 ProgressCallback = Callable[[float, float], None]
 
 
+def _bulk_getters(libsumo):
+    """Speed, acceleration and odometer getters for the per-step bulk read.
+
+    libsumo's public functions are thin Python wrappers around the SWIG entry points; calling
+    those directly saves a Python frame per vehicle and value (a third of the read cost).
+    """
+    raw = getattr(libsumo, "_libsumo", None)
+    names = ("vehicle_getSpeed", "vehicle_getAcceleration", "vehicle_getDistance")
+    if raw is not None and all(hasattr(raw, n) for n in names):
+        return tuple(getattr(raw, n) for n in names)
+    v = libsumo.vehicle
+    return v.getSpeed, v.getAcceleration, v.getDistance
+
+
 def simulate(
     config: RunConfig,
     sumo_folder: Path,
@@ -241,9 +255,7 @@ def simulate(
     collisions: dict[tuple[str, str], dict] = {}
 
     vehicle = libsumo.vehicle
-    get_speed = vehicle.getSpeed
-    get_accel = vehicle.getAcceleration
-    get_distance = vehicle.getDistance
+    get_speed, get_accel, get_distance = _bulk_getters(libsumo)
     get_lane_position = vehicle.getLanePosition
     simulation = libsumo.simulation
 

@@ -1,0 +1,343 @@
+"""Real SUMO runs: physics, agreement with SUMO's tripinfo, determinism, congestion, outputs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+import sumolib
+
+from cavcoord.network import ROUTE_MAIN, build_network, load_corridor, sumo_binary
+from cavcoord.scenario import scenario_from_dict
+from cavcoord.simulation import RunConfig, RunError, check_output_dir, simulate
+
+pytestmark = pytest.mark.sumo
+
+
+def _deterministic_drivers(scenario):
+    data = scenario.model_dump(mode="json")
+    data["vehicles"]["speed_factor_sd"] = 0.0
+    return scenario_from_dict(data, "test")
+
+
+def _lone_vehicle(route: str = ROUTE_MAIN) -> pd.DataFrame:
+    return pd.DataFrame(
+        {
+            "vehicle_id": [f"{route}.0"],
+            "route": [route],
+            "scheduled_s": [0.0],
+            "cav_draw": [0.5],
+            "kind": ["hdv"],
+        }
+    )
+
+
+def envelope_travel_time(spans, start_m, v0, accel, decel, dx=0.05):
+    """Minimum time over the route given piecewise limits and accel/decel limits [s]."""
+    end = spans[-1].end_m
+    x = np.arange(start_m, end + dx, dx)
+    starts = np.array([s.start_m for s in spans])
+    limits = np.array([s.speed_limit_mps for s in spans])
+    # SUMO lanes shorter than a metre (the straight-through junctions) take the
+    # neighbouring edges' limits into account; drop them from the envelope.
+    short = np.array([s.length_m < 1.0 for s in spans])
+    limit = limits[np.clip(np.searchsorted(starts, x, side="right") - 1, 0, len(spans) - 1)]
+    for k in np.flatnonzero(short):
+        inside = (x >= spans[k].start_m) & (x < spans[k].end_m)
+        limit[inside] = min(limits[k - 1], limits[k + 1])
+    v = np.minimum(limit, np.inf)
+    v[0] = min(v0, limit[0])
+    for i in range(1, len(x)):  # forward: accelerate at most at `accel`
+        v[i] = min(v[i], np.sqrt(v[i - 1] ** 2 + 2 * accel * dx))
+    for i in range(len(x) - 2, -1, -1):  # backward: brake at most at `decel`
+        v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2 * decel * dx))
+    return float(np.sum(dx / (0.5 * (v[1:] + v[:-1])))), v
+
+
+def test_lone_vehicle_takes_the_time_limits_imply(scenario, tmp_path):
+    scenario = _deterministic_drivers(scenario)
+    corridor = load_corridor(scenario, build_network(scenario))
+    result = simulate(RunConfig(scenario, "high", 0, 1, 200), tmp_path, demand=_lone_vehicle())
+    row = result.vehicles.iloc[0]
+    assert row["status"] == "arrived"
+    trajectory = result.trajectories.to_pandas()
+    start = trajectory["position_m"].iloc[0]
+    v0 = trajectory["speed_mps"].iloc[0]
+    v = scenario.vehicles
+    expected, _ = envelope_travel_time(corridor.spans, start, v0, v.u_max_mps2, -v.u_min_mps2)
+    assert row["travel_time_s"] == pytest.approx(expected, rel=0.01, abs=0.3)
+    # the limits themselves: never above the local speed limit, never beyond u_max / u_min
+    limits = np.array([corridor.span_at(p).speed_limit_mps for p in trajectory["position_m"]])
+    assert (trajectory["speed_mps"] <= limits + 0.05).all()
+    assert trajectory["accel_mps2"].max() <= v.u_max_mps2 + 1e-6
+    assert trajectory["accel_mps2"].min() >= v.u_min_mps2 - 1e-6
+    # at the SRZ the reduced limit is reached exactly
+    srz = trajectory[(trajectory.position_m > 701) & (trajectory.position_m < 819)]
+    assert srz["speed_mps"].max() == pytest.approx(scenario.speed_reduction.speed_limit_mps)
+
+
+def test_lone_vehicle_free_flow_on_the_exit_matches_length_over_speed(scenario, tmp_path):
+    scenario = _deterministic_drivers(scenario)
+    corridor = load_corridor(scenario, build_network(scenario))
+    result = simulate(RunConfig(scenario, "low", 0, 1, 200), tmp_path, demand=_lone_vehicle())
+    t = result.trajectories.to_pandas()
+    exit_span = [s for s in corridor.spans if s.edge_id == "exit"][0]
+    on_exit = t[(t.position_m >= exit_span.start_m) & (t.position_m <= exit_span.end_m)]
+    assert on_exit["speed_mps"].min() == pytest.approx(25.0, abs=0.01)
+    measured = result.vehicles.iloc[0]["arrival_s"] - on_exit["time_s"].iloc[0]
+    remaining = exit_span.end_m - on_exit["position_m"].iloc[0]
+    assert measured == pytest.approx(remaining / 25.0, abs=0.11)
+
+
+def _tripinfo(path):
+    rows = {
+        t.id: (float(t.depart), float(t.arrival), float(t.duration), float(t.routeLength))
+        for t in sumolib.xml.parse(str(path), "tripinfo")
+    }
+    return pd.DataFrame(rows, index=["depart", "arrival", "duration", "length"]).T
+
+
+def test_travel_times_agree_with_sumo_tripinfo(high_run):
+    out, result = high_run
+    trips = _tripinfo(out / "sumo" / "tripinfo.xml")
+    ours = result.vehicles.set_index("vehicle_id")
+    arrived = ours[ours["status"] == "arrived"]
+    assert len(arrived) == len(trips) > 1000
+    joined = arrived.join(trips, how="inner")
+    assert len(joined) == len(trips)
+    np.testing.assert_allclose(joined["depart_s"], joined["depart"], atol=1e-6)
+    np.testing.assert_allclose(joined["arrival_s"], joined["arrival"], atol=1e-6)
+    np.testing.assert_allclose(joined["travel_time_s"], joined["duration"], atol=1e-6)
+    np.testing.assert_allclose(joined["distance_m"], joined["length"], atol=0.01)
+
+
+def test_trajectory_positions_agree_with_sumo_lane_positions(scenario, high_run, tmp_path):
+    """Our corridor positions against SUMO's own FCD (lane, position) of the replayed run."""
+    out, result = high_run
+    fcd = tmp_path / "fcd.xml"
+    subprocess.run(
+        [
+            sumo_binary(),
+            "-c",
+            str(out / "sumo" / "replay.sumocfg"),
+            "--end",
+            "200",
+            "--fcd-output",
+            str(fcd),
+            "--fcd-output.attributes",
+            "lane,pos,speed",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    corridor = load_corridor(scenario, build_network(scenario))
+    rows = []
+    for step in sumolib.xml.parse(str(fcd), "timestep"):
+        for veh in step.vehicle or []:
+            if veh.id.startswith("main."):
+                rows.append(
+                    (veh.id, round(float(step.time), 1), veh.lane, float(veh.pos), float(veh.speed))
+                )
+    fcd_table = pd.DataFrame(rows, columns=["vehicle_id", "time_s", "lane", "pos", "speed"])
+    assert len(fcd_table) > 500
+    fcd_table["corridor_m"] = [
+        corridor.position(lane, pos)
+        for lane, pos in zip(fcd_table.lane, fcd_table.pos, strict=True)
+    ]
+    ours = result.trajectories.to_pandas()
+    ours["vehicle_id"] = ours["vehicle_id"].astype(str)
+    ours["time_s"] = ours["time_s"].round(1)
+    joined = fcd_table.merge(ours, on=["vehicle_id", "time_s"])
+    assert len(joined) == len(fcd_table)
+    np.testing.assert_allclose(joined["position_m"], joined["corridor_m"], atol=0.01)
+    np.testing.assert_allclose(joined["speed_mps"], joined["speed"], atol=0.01)
+
+
+def test_same_configuration_and_seed_give_identical_tables(scenario, tmp_path):
+    config = RunConfig(scenario, "high", 50, seed=3, duration_s=300)
+    a = simulate(config, tmp_path / "a")
+    b = simulate(config, tmp_path / "b")
+    pd.testing.assert_frame_equal(a.vehicles, b.vehicles)
+    assert a.trajectories.equals(b.trajectories)
+    other = simulate(RunConfig(scenario, "high", 50, seed=4, duration_s=300), tmp_path / "c")
+    assert not other.vehicles["scheduled_s"].equals(a.vehicles["scheduled_s"])
+
+
+def _approach(result, lo=850.0, hi=1000.0):
+    t = result.trajectories.to_pandas()
+    t = t[(t.route == ROUTE_MAIN) & (t.position_m >= lo) & (t.position_m < hi)]
+    return t["speed_mps"].mean(), (t["speed_mps"] < 0.5).mean()
+
+
+def test_congestion_is_real_at_high_volume_and_much_less_at_low(high_run, low_run, scenario):
+    high_speed, high_stopped = _approach(high_run[1])
+    low_speed, low_stopped = _approach(low_run[1])
+    limit = scenario.roundabout.speed_limit_mps
+    assert high_speed < 0.5 * limit
+    assert high_stopped > 0.05
+    assert low_speed > 1.6 * high_speed
+    assert low_stopped < 0.3 * high_stopped
+    # under capacity over the hour: at most a few percent unserved
+    for _, result in (high_run, low_run):
+        assert result.vehicles["unserved"].mean() < 0.03
+        assert result.meta["collisions"] == 0
+
+
+def test_unserved_vehicles_are_counted_not_dropped(scenario, tmp_path):
+    data = scenario.model_dump(mode="json")
+    data["demand"]["volumes"]["jam"] = {"main_vph": 6000, "adjacent_vph": 0}
+    jammed = scenario_from_dict(data, "test")
+    result = simulate(RunConfig(jammed, "jam", 0, 1, 300), tmp_path)
+    v = result.vehicles
+    assert v["unserved"].sum() > 50
+    assert len(v) == len(v["vehicle_id"].unique())
+    assert v.loc[v["unserved"], "depart_s"].isna().all()
+    assert (v.loc[v["unserved"], "status"] == "unserved").all()
+    assert result.meta["vehicles_unserved"] == v["unserved"].sum()
+    assert result.meta["vehicles_scheduled"] == len(v)
+
+
+def test_run_directory_follows_the_output_contract(high_run, scenario):
+    out, result = high_run
+    vehicles = pq.read_table(out / "vehicles.parquet")
+    for column in (
+        "vehicle_id",
+        "kind",
+        "route",
+        "depart_s",
+        "arrival_s",
+        "unserved",
+        "travel_time_s",
+        "distance_m",
+    ):
+        assert column in vehicles.column_names
+    trajectories = pq.read_table(out / "trajectories.parquet")
+    assert trajectories.column_names == [
+        "vehicle_id",
+        "kind",
+        "route",
+        "time_s",
+        "position_m",
+        "speed_mps",
+        "accel_mps2",
+        "edge",
+    ]
+    times = np.unique(trajectories.column("time_s").to_numpy())
+    assert np.allclose(np.diff(times[:100]), scenario.simulation.step_s)
+    assert set(pq.read_table(out / "events.parquet").column_names) >= {
+        "vehicle_id",
+        "zone",
+        "t0_s",
+        "planned_tm_s",
+        "realised_tm_s",
+        "switched",
+    }
+    assert set(pq.read_table(out / "collisions.parquet").column_names) >= {
+        "time_s",
+        "collider",
+        "victim",
+        "collider_kind",
+        "victim_kind",
+        "type",
+        "lane",
+        "position_m",
+    }
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["scenario_hash"] == scenario.content_hash()
+    assert scenario_from_dict(meta["scenario"], "run.json") == scenario
+    assert meta["seed"] == 1 and meta["sumo_version"].startswith("1.")
+    assert meta["simulated_s"] == pytest.approx(3600.0)
+    assert meta["wall_s"] > 0
+    for name in ("replay.sumocfg", "corridor.net.xml", "replay.rou.xml"):
+        assert (out / "sumo" / name).is_file()
+
+
+def test_replay_configuration_reproduces_the_baseline_traffic(high_run, tmp_path):
+    out, result = high_run
+    tripinfo = tmp_path / "replay-tripinfo.xml"
+    subprocess.run(
+        [
+            sumo_binary(),
+            "-c",
+            str(out / "sumo" / "replay.sumocfg"),
+            "--tripinfo-output",
+            str(tripinfo),
+        ],
+        check=True,
+        capture_output=True,
+    )
+    replay = _tripinfo(tripinfo)
+    ours = result.vehicles.set_index("vehicle_id")
+    ours = ours[ours["status"] == "arrived"]
+    # at 0 % penetration the replay is the same traffic: the same trips to the step
+    assert len(replay) == len(ours)
+    np.testing.assert_allclose(replay.loc[ours.index, "duration"], ours["travel_time_s"])
+
+
+def test_record_interval_thins_trajectories(low_run, scenario):
+    _, result = low_run
+    times = np.unique(result.trajectories.column("time_s").to_numpy())
+    assert np.allclose(np.diff(times), 1.0)
+
+
+def test_output_dir_holding_another_run_is_refused(scenario, high_run, tmp_path):
+    out, _ = high_run
+    other = RunConfig(scenario, "low", 0, 1, 3600)
+    with pytest.raises(RunError, match="already holds a different run"):
+        check_output_dir(out, other)
+    same = RunConfig(scenario, "high", 0, 1, 3600)
+    check_output_dir(out, same)  # the same run may be rewritten
+    stray = tmp_path / "stray"
+    stray.mkdir()
+    (stray / "notes.txt").write_text("mine")
+    with pytest.raises(RunError, match="holds no cavcoord run"):
+        check_output_dir(stray, same)
+
+
+def cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "cavcoord.cli", *args], capture_output=True, text=True
+    )
+
+
+def test_cli_run_end_to_end_and_bad_input(tmp_path):
+    out = tmp_path / "run"
+    result = cli(
+        "run",
+        "--volume",
+        "low",
+        "--penetration",
+        "20",
+        "--duration",
+        "120",
+        "--record-interval",
+        "0.5",
+        "--seed",
+        "2",
+        "--out",
+        str(out),
+        "--quiet",
+    )
+    assert result.returncode == 0, result.stderr
+    assert "route main" in result.stdout and "collisions: 0" in result.stdout
+    assert "90th percentile" in result.stdout
+    vehicles = pd.read_parquet(out / "vehicles.parquet")
+    assert set(vehicles["kind"]) <= {"hdv", "cav"} and (vehicles["kind"] == "cav").any()
+    before = sorted(p.name for p in tmp_path.iterdir())
+    for args, fragment in (
+        (["--penetration", "120"], "penetration 120 is out of range"),
+        (["--volume", "rush"], "unknown volume 'rush'"),
+        (["--scenario", str(tmp_path / "missing.toml")], "does not exist"),
+        (["--volume", "high"], "already holds a different run"),
+    ):
+        bad = cli("run", "--duration", "120", "--out", str(out), "--quiet", *args)
+        assert bad.returncode == 2, bad.stderr
+        assert fragment in bad.stderr
+        assert "Traceback" not in bad.stderr
+    # nothing half-written left behind
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
