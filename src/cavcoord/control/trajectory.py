@@ -1,0 +1,409 @@
+"""Energy-optimal trajectories, min 1/2 * integral of u^2 dt with p' = v, v' = u (pure, no SUMO).
+
+Notation follows `models.md` section 4: t0, p0, v0 at control-zone entry, the merging time tm
+and the merging-zone entry position pz; T = tm - t0 and D = pz - p0.
+
+A trajectory is a sequence of arcs on each of which u is linear in time (a constant-u arc and a
+cruise arc are special cases). `plan` returns the optimal trajectory that respects every limit:
+
+1. the unconstrained solution (u linear on [t0, tm], u(tm) = 0, or v(tm) fixed), if feasible;
+2. otherwise the constrained arcs of `models.md` 4.4: a bound on u active from t0 followed by a
+   linear ramp to u = 0, a speed bound reached with u = 0 and then held, or both;
+3. otherwise the earliest later merging time for which one of these is feasible ("delayed").
+
+It never returns a trajectory that breaks a limit: every candidate is checked analytically
+(u is linear and v quadratic per arc, so their extremes are at arc ends or where u = 0), and a
+problem with no feasible candidate raises `InfeasibleError`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+TOL = 1e-7  # slack on limits for round-off [m/s, m/s^2]
+
+
+class InfeasibleError(ValueError):
+    """No trajectory meets the boundary conditions within the limits."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Control and state bounds of a vehicle in one control zone."""
+
+    u_min: float  # [m/s^2], negative
+    u_max: float  # [m/s^2], positive
+    v_min: float  # [m/s]
+    v_max: float  # [m/s]
+
+    def __post_init__(self) -> None:
+        if not (self.u_min < 0 < self.u_max and 0 <= self.v_min < self.v_max):
+            raise ValueError(f"inconsistent limits {self}")
+
+
+@dataclass(frozen=True)
+class Arc:
+    """u(t) = u0 + jerk * (t - t_start) on [t_start, t_end], starting at (p0, v0)."""
+
+    t_start: float
+    t_end: float
+    p0: float
+    v0: float
+    u0: float
+    jerk: float
+
+    @property
+    def duration(self) -> float:
+        return self.t_end - self.t_start
+
+    def end_state(self) -> tuple[float, float, float]:
+        tau = self.duration
+        u = self.u0 + self.jerk * tau
+        v = self.v0 + self.u0 * tau + 0.5 * self.jerk * tau**2
+        p = self.p0 + self.v0 * tau + 0.5 * self.u0 * tau**2 + self.jerk * tau**3 / 6.0
+        return p, v, u
+
+    def cost(self) -> float:
+        """1/2 * integral of u^2 over the arc [m^2/s^3]."""
+        tau, a, j = self.duration, self.u0, self.jerk
+        return 0.5 * (a * a * tau + a * j * tau**2 + j * j * tau**3 / 3.0)
+
+    def speed_extremes(self) -> tuple[float, float]:
+        """Minimum and maximum speed on the arc."""
+        candidates = [self.v0, self.end_state()[1]]
+        if self.jerk != 0.0:
+            tau = -self.u0 / self.jerk
+            if 0.0 < tau < self.duration:
+                candidates.append(self.v0 + self.u0 * tau + 0.5 * self.jerk * tau**2)
+        return min(candidates), max(candidates)
+
+    def control_extremes(self) -> tuple[float, float]:
+        end = self.u0 + self.jerk * self.duration
+        return min(self.u0, end), max(self.u0, end)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A piecewise trajectory from t0 to tm; after tm it cruises at its terminal speed."""
+
+    arcs: tuple[Arc, ...]
+    case: str  # which solution: 'unconstrained', 'u_min', 'v_min', 'u_min+v_min', ...
+
+    @property
+    def t0(self) -> float:
+        return self.arcs[0].t_start
+
+    @property
+    def tm(self) -> float:
+        return self.arcs[-1].t_end
+
+    def terminal_state(self) -> tuple[float, float, float]:
+        return self.arcs[-1].end_state()
+
+    def cost(self) -> float:
+        """1/2 * integral of u^2 from t0 to tm [m^2/s^3]."""
+        return sum(arc.cost() for arc in self.arcs)
+
+    def state(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position [m], speed [m/s] and control [m/s^2] at times t (vectorised).
+
+        Before t0 the entry state holds; after tm the vehicle keeps its terminal speed (it
+        crosses the merging zone at constant speed, study.md 4.4).
+        """
+        t = np.asarray(t, dtype=float)
+        starts = np.array([arc.t_start for arc in self.arcs])
+        index = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(self.arcs) - 1)
+        p0 = np.array([a.p0 for a in self.arcs])[index]
+        v0 = np.array([a.v0 for a in self.arcs])[index]
+        u0 = np.array([a.u0 for a in self.arcs])[index]
+        jerk = np.array([a.jerk for a in self.arcs])[index]
+        ends = np.array([a.t_end for a in self.arcs])[index]
+        tau = np.clip(t - starts[index], 0.0, ends - starts[index])
+        u = u0 + jerk * tau
+        v = v0 + u0 * tau + 0.5 * jerk * tau**2
+        p = p0 + v0 * tau + 0.5 * u0 * tau**2 + jerk * tau**3 / 6.0
+        after = t > self.tm
+        if np.any(after):
+            pm, vm, _ = self.terminal_state()
+            p = np.where(after, pm + vm * (t - self.tm), p)
+            v = np.where(after, vm, v)
+            u = np.where(after, 0.0, u)
+        before = t < self.t0
+        if np.any(before):
+            u = np.where(before, 0.0, u)
+        return p, v, u
+
+    def violations(self, limits: Limits, v_terminal_max: float | None = None) -> list[str]:
+        """Which limits the trajectory breaks (exact, per arc), empty if it is feasible."""
+        found = []
+        v_low = min(a.speed_extremes()[0] for a in self.arcs)
+        v_high = max(a.speed_extremes()[1] for a in self.arcs)
+        u_low = min(a.control_extremes()[0] for a in self.arcs)
+        u_high = max(a.control_extremes()[1] for a in self.arcs)
+        if v_low < limits.v_min - TOL:
+            found.append("v_min")
+        if v_high > limits.v_max + TOL:
+            found.append("v_max")
+        if u_low < limits.u_min - TOL:
+            found.append("u_min")
+        if u_high > limits.u_max + TOL:
+            found.append("u_max")
+        if v_terminal_max is not None and self.terminal_state()[1] > v_terminal_max + TOL:
+            found.append("terminal_speed")
+        return found
+
+
+def _chain(t0: float, p0: float, v0: float, pieces: list[tuple[float, float, float]]) -> tuple:
+    """Arcs from (duration, u at start, jerk) pieces; zero-length pieces are dropped."""
+    arcs = []
+    t, p, v = t0, p0, v0
+    for duration, u0, jerk in pieces:
+        if duration <= 0:
+            continue
+        arc = Arc(t, t + duration, p, v, u0, jerk)
+        arcs.append(arc)
+        p, v, _ = arc.end_state()
+        t += duration
+    return tuple(arcs)
+
+
+# ----------------------------------------------------------------- unconstrained solutions
+
+
+def unconstrained_free(t0: float, p0: float, v0: float, tm: float, pz: float) -> Trajectory:
+    """Free terminal speed (u(tm) = 0): u(tau) = u0 (1 - tau / T), u0 = 3 (D - v0 T) / T^2."""
+    T, D = tm - t0, pz - p0
+    if T <= 0:
+        raise InfeasibleError("the merging time must be after the entry time")
+    u0 = 3.0 * (D - v0 * T) / T**2
+    return Trajectory(_chain(t0, p0, v0, [(T, u0, -u0 / T)]), "unconstrained")
+
+
+def unconstrained_fixed(
+    t0: float, p0: float, v0: float, tm: float, pz: float, vm: float
+) -> Trajectory:
+    """Fixed terminal speed v(tm) = vm (`models.md` 4.2)."""
+    T, D = tm - t0, pz - p0
+    if T <= 0:
+        raise InfeasibleError("the merging time must be after the entry time")
+    u_start = 2.0 * (3.0 * D - T * (2.0 * v0 + vm)) / T**2
+    jerk = 6.0 * ((v0 + vm) * T - 2.0 * D) / T**3
+    return Trajectory(_chain(t0, p0, v0, [(T, u_start, jerk)]), "unconstrained_fixed")
+
+
+def free_cost(T: float, D: float, v0: float) -> float:
+    """Cost of the unconstrained free-terminal-speed trajectory, 3 (D - v0 T)^2 / (2 T^3)."""
+    return 3.0 * (D - v0 * T) ** 2 / (2.0 * T**3)
+
+
+def free_feasible(T: float, D: float, v0: float, limits: Limits) -> bool:
+    """Analytic feasibility of the free-terminal-speed trajectory (`models.md` 4.3)."""
+    if T <= 0:
+        return False
+    excess = D - v0 * T
+    if excess > 0:  # accelerating: speed and control peak at the ends
+        if 3.0 * D / (2.0 * limits.v_max + v0) - TOL > T:
+            return False
+        if limits.u_max * T**2 + 3.0 * v0 * T - 3.0 * D < -TOL:
+            return False
+    elif excess < 0:  # decelerating
+        if 3.0 * D / (2.0 * limits.v_min + v0) + TOL < T:
+            return False
+        if -limits.u_min * T**2 - 3.0 * v0 * T + 3.0 * D < -TOL:
+            return False
+    return True
+
+
+# -------------------------------------------------------------------- constrained arcs
+
+
+def _bound_then_ramp(t0, p0, v0, T, D, bound) -> Trajectory | None:
+    """u = bound on [0, T - r], then a linear ramp to u = 0 at T; r^2 = 3T^2 - 6(D - v0 T)/bound."""
+    r2 = 3.0 * T**2 - 6.0 * (D - v0 * T) / bound
+    if r2 < 0:
+        return None
+    r = math.sqrt(r2)
+    if r > T + 1e-12:
+        return None
+    r = min(r, T)
+    return Trajectory(_chain(t0, p0, v0, [(T - r, bound, 0.0), (r, bound, -bound / r)]), "")
+
+
+def _ramp_then_cruise(t0, p0, v0, T, D, v_cruise) -> Trajectory | None:
+    """Linear u reaching v_cruise with u = 0 at tau1, then cruise: tau1 = 3(D - vc T)/(v0 - vc)."""
+    if abs(v0 - v_cruise) < 1e-12:
+        return None
+    tau1 = 3.0 * (D - v_cruise * T) / (v0 - v_cruise)
+    if not 0 < tau1 <= T + 1e-12:
+        return None
+    tau1 = min(tau1, T)
+    u0 = 2.0 * (v_cruise - v0) / tau1
+    return Trajectory(_chain(t0, p0, v0, [(tau1, u0, -u0 / tau1), (T - tau1, 0.0, 0.0)]), "")
+
+
+def _bound_ramp_cruise(t0, p0, v0, T, D, bound, v_cruise) -> Trajectory | None:
+    """u = bound, a ramp to u = 0 reaching v_cruise, then cruise [derived].
+
+    With k = (vc - v0)/bound, the ramp length r solves D = vc T - bound k^2 / 2 - bound r^2 / 24.
+    """
+    k = (v_cruise - v0) / bound
+    if k <= 0:
+        return None
+    r2 = 24.0 * (v_cruise * T - bound * k * k / 2.0 - D) / bound
+    if r2 < 0:
+        return None
+    r = math.sqrt(r2)
+    tau1 = k - r / 2.0
+    cruise = T - tau1 - r
+    if tau1 < -1e-12 or cruise < -1e-12 or r <= 0:
+        return None
+    tau1, cruise = max(tau1, 0.0), max(cruise, 0.0)
+    pieces = [(tau1, bound, 0.0), (r, bound, -bound / r), (cruise, 0.0, 0.0)]
+    return Trajectory(_chain(t0, p0, v0, pieces), "")
+
+
+def _candidates(t0, p0, v0, tm, pz, limits: Limits):
+    """Free-terminal-speed solution structures, from the least to the most constrained."""
+    T, D = tm - t0, pz - p0
+    yield "unconstrained", unconstrained_free(t0, p0, v0, tm, pz)
+    yield "u_min", _bound_then_ramp(t0, p0, v0, T, D, limits.u_min)
+    yield "u_max", _bound_then_ramp(t0, p0, v0, T, D, limits.u_max)
+    yield "v_min", _ramp_then_cruise(t0, p0, v0, T, D, limits.v_min)
+    yield "v_max", _ramp_then_cruise(t0, p0, v0, T, D, limits.v_max)
+    yield "u_min+v_min", _bound_ramp_cruise(t0, p0, v0, T, D, limits.u_min, limits.v_min)
+    yield "u_max+v_max", _bound_ramp_cruise(t0, p0, v0, T, D, limits.u_max, limits.v_max)
+
+
+def _terminal_candidates(t0, p0, v0, tm, pz, limits: Limits, v_cap: float):
+    """Solutions that end at most at v_cap (the SRZ): fixed terminal speed v(tm) = v_cap."""
+    T, D = tm - t0, pz - p0
+    yield "terminal_speed", unconstrained_fixed(t0, p0, v0, tm, pz, v_cap)
+    # u_min from t0, then a ramp that ends exactly at v_cap: u jumps to 0 at tm only if the
+    # ramp ends at zero; here the arc u_min -> constant-jerk -> v_cap is solved for its split.
+    for name, trajectory in _capped_braking(t0, p0, v0, T, D, limits, v_cap):
+        yield name, trajectory
+
+
+def _capped_braking(t0, p0, v0, T, D, limits, v_cap):
+    """u = u_min for s, then the fixed-terminal-speed cubic from there to (pz, v_cap)."""
+
+    # Search the length s of the u_min arc on a bracket where the remaining fixed-speed cubic
+    # starts at u_min (continuity of u); the cubic's start control decreases in s.
+    def start_control(s: float) -> float:
+        p1 = v0 * s + 0.5 * limits.u_min * s * s
+        v1 = v0 + limits.u_min * s
+        rest = T - s
+        if rest <= 0:
+            return math.inf
+        return 2.0 * (3.0 * (D - p1) - rest * (2.0 * v1 + v_cap)) / rest**2 - limits.u_min
+
+    low, high = 0.0, min(T, (v0 - v_cap) / -limits.u_min if v0 > v_cap else 0.0)
+    if high <= 0 or start_control(low) * start_control(high * (1 - 1e-9)) > 0:
+        return
+    for _ in range(80):
+        mid = 0.5 * (low + high)
+        if start_control(low) * start_control(mid) <= 0:
+            high = mid
+        else:
+            low = mid
+    s = 0.5 * (low + high)
+    first = _chain(t0, p0, v0, [(s, limits.u_min, 0.0)])
+    p1, v1, _ = first[-1].end_state() if first else (p0, v0, 0.0)
+    rest = unconstrained_fixed(t0 + s, p1, v1, t0 + T, p0 + D, v_cap)
+    yield "u_min+terminal_speed", Trajectory(first + rest.arcs, "")
+
+
+def solve(
+    t0: float,
+    p0: float,
+    v0: float,
+    tm: float,
+    pz: float,
+    limits: Limits,
+    v_terminal_max: float | None = None,
+) -> Trajectory | None:
+    """The optimal feasible trajectory reaching pz exactly at tm, or None if there is none."""
+    if tm - t0 <= 0:
+        return None
+    best: Trajectory | None = None
+    for name, candidate in _candidates(t0, p0, v0, tm, pz, limits):
+        if candidate is None or candidate.violations(limits, v_terminal_max):
+            continue
+        if best is None or candidate.cost() < best.cost() - 1e-12:
+            best = Trajectory(candidate.arcs, name)
+        if name == "unconstrained":
+            return best  # the unconstrained optimum is the optimum when it is feasible
+    if best is None and v_terminal_max is not None:
+        for name, candidate in _terminal_candidates(t0, p0, v0, tm, pz, limits, v_terminal_max):
+            if candidate is None or candidate.violations(limits, v_terminal_max):
+                continue
+            if best is None or candidate.cost() < best.cost() - 1e-12:
+                best = Trajectory(candidate.arcs, name)
+    return best
+
+
+def earliest_feasible(
+    t0: float,
+    p0: float,
+    v0: float,
+    tm_request: float,
+    pz: float,
+    limits: Limits,
+    v_terminal_max: float | None = None,
+    horizon_s: float = 600.0,
+    resolution_s: float = 1e-3,
+) -> Trajectory | None:
+    """The feasible trajectory with the earliest merging time at or after ``tm_request``.
+
+    The feasible merging times form an interval for these solution families; the search steps
+    forward to find it, then bisects its lower end to ``resolution_s``.
+    """
+    direct = solve(t0, p0, v0, tm_request, pz, limits, v_terminal_max)
+    if direct is not None:
+        return direct
+    step = max(0.05, 0.01 * max(tm_request - t0, 1.0))
+    low = tm_request
+    high = None
+    t = tm_request
+    while t < tm_request + horizon_s:
+        t += step
+        if solve(t0, p0, v0, t, pz, limits, v_terminal_max) is not None:
+            high = t
+            break
+        low = t
+    if high is None:
+        return None
+    while high - low > resolution_s:
+        mid = 0.5 * (low + high)
+        if solve(t0, p0, v0, mid, pz, limits, v_terminal_max) is not None:
+            high = mid
+        else:
+            low = mid
+    found = solve(t0, p0, v0, high, pz, limits, v_terminal_max)
+    return Trajectory(found.arcs, f"delayed:{found.case}")
+
+
+def plan(
+    t0: float,
+    p0: float,
+    v0: float,
+    tm_request: float,
+    pz: float,
+    limits: Limits,
+    v_terminal_max: float | None = None,
+) -> Trajectory:
+    """The trajectory a CAV drives: optimal for tm_request if feasible, else the earliest later.
+
+    Raises `InfeasibleError` when no merging time within 10 minutes admits a feasible
+    trajectory (for instance a zone too short to brake to the SRZ limit at u_min).
+    """
+    found = earliest_feasible(t0, p0, v0, tm_request, pz, limits, v_terminal_max)
+    if found is None:
+        raise InfeasibleError(
+            f"no feasible trajectory from v0={v0:.2f} m/s over {pz - p0:.1f} m "
+            f"at or after T={tm_request - t0:.2f} s"
+        )
+    return found

@@ -1,0 +1,216 @@
+"""Closed-form trajectories against theory and against a numerical optimum (scipy)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize
+
+from cavcoord.control.trajectory import (
+    InfeasibleError,
+    Limits,
+    free_cost,
+    free_feasible,
+    plan,
+    solve,
+    unconstrained_fixed,
+    unconstrained_free,
+)
+
+LIMITS = Limits(u_min=-3.0, u_max=1.5, v_min=2.0, v_max=25.0)
+
+
+def test_models_md_example():
+    # T = 10, D = 150, v0 = 13 gives u0 = 0.6 and v(tm) = 16 (models.md 4.1)
+    tr = unconstrained_free(0.0, 0.0, 13.0, 10.0, 150.0)
+    p, v, u = tr.state(np.array([0.0, 10.0]))
+    assert u[0] == pytest.approx(0.6) and u[1] == pytest.approx(0.0, abs=1e-12)
+    assert v[1] == pytest.approx(16.0) and p[1] == pytest.approx(150.0)
+    assert tr.cost() == pytest.approx(free_cost(10.0, 150.0, 13.0))
+
+
+def numerical_optimum(T, D, v0, limits, vm=None, steps=60):
+    """Discretised problem: piecewise-constant u, exact integration, SLSQP."""
+    dt = T / steps
+    k = np.arange(steps)
+    # p(T) = v0 T + sum_k u_k dt (T - (k + 1/2) dt), v_j = v0 + dt * sum_{k<j} u_k
+    weights = dt * (T - (k + 0.5) * dt)
+    lower = np.tril(np.ones((steps, steps))) * dt
+    cons = [{"type": "eq", "fun": lambda u: v0 * T + weights @ u - D, "jac": lambda u: weights}]
+    if vm is not None:
+        cons.append(
+            {
+                "type": "eq",
+                "fun": lambda u: v0 + dt * u.sum() - vm,
+                "jac": lambda u: np.full(steps, dt),
+            }
+        )
+    cons.append(
+        {"type": "ineq", "fun": lambda u: v0 + lower @ u - limits.v_min, "jac": lambda u: lower}
+    )
+    cons.append(
+        {"type": "ineq", "fun": lambda u: limits.v_max - v0 - lower @ u, "jac": lambda u: -lower}
+    )
+    start = np.full(steps, 2 * (D - v0 * T) / T**2)
+    start = np.clip(start, limits.u_min, limits.u_max)
+    result = minimize(
+        lambda u: 0.5 * dt * u @ u,
+        start,
+        jac=lambda u: dt * u,
+        method="SLSQP",
+        bounds=[(limits.u_min, limits.u_max)] * steps,
+        constraints=cons,
+        options={"maxiter": 500, "ftol": 1e-12},
+    )
+    return result
+
+
+boundary = st.tuples(
+    st.floats(3.0, 24.0),  # v0
+    st.floats(40.0, 200.0),  # D
+    st.floats(0.3, 3.0),  # T as a multiple of D / v0
+)
+
+
+@settings(max_examples=25, deadline=None)
+@given(boundary)
+def test_closed_form_matches_numerical_optimum(case):
+    v0, D, stretch = case
+    T = stretch * D / v0
+    trajectory = solve(0.0, 0.0, v0, T, D, LIMITS)
+    result = numerical_optimum(T, D, v0, LIMITS)
+    if trajectory is None:
+        # then the discretised problem (a restriction of ours) must be infeasible too
+        assert not result.success or _violates(result, T, D, v0)
+        return
+    assume(result.success)
+    p, v, _ = trajectory.state(np.array([T]))
+    assert p[0] == pytest.approx(D, abs=1e-6)
+    # the continuous optimum lies below the discretised one, by a discretisation error only
+    ours, theirs = trajectory.cost(), result.fun
+    assert ours <= theirs * (1 + 1e-3) + 1e-6
+    assert ours >= theirs * (1 - 2e-2) - 1e-4
+
+
+def _violates(result, T, D, v0) -> bool:
+    u = result.x
+    dt = T / len(u)
+    k = np.arange(len(u))
+    reach = v0 * T + dt * (T - (k + 0.5) * dt) @ u
+    speeds = v0 + np.cumsum(u) * dt
+    return (
+        abs(reach - D) > 1e-3
+        or speeds.min() < LIMITS.v_min - 1e-3
+        or speeds.max() > LIMITS.v_max + 1e-3
+    )
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.floats(5.0, 20.0), st.floats(60.0, 200.0), st.floats(0.8, 2.0), st.floats(3.0, 20.0))
+def test_fixed_terminal_speed_meets_both_ends_and_the_optimum(v0, D, stretch, vm):
+    T = stretch * D / v0
+    tr = unconstrained_fixed(0.0, 0.0, v0, T, D, vm)
+    p, v, _ = tr.state(np.array([0.0, T]))
+    assert p[1] == pytest.approx(D, abs=1e-8) and v[1] == pytest.approx(vm, abs=1e-9)
+    assume(not tr.violations(LIMITS))
+    result = numerical_optimum(T, D, v0, LIMITS, vm=vm)
+    assume(result.success)
+    assert tr.cost() <= result.fun * (1 + 1e-3) + 1e-6
+    assert tr.cost() >= result.fun * (1 - 2e-2) - 1e-4
+    # the closed form of models.md 4.2
+    J = 2 * (3 * D**2 - 3 * D * T * (v0 + vm) + T**2 * (v0**2 + v0 * vm + vm**2)) / T**3
+    assert tr.cost() == pytest.approx(J, rel=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(0.5, 30.0), st.floats(10.0, 300.0), st.floats(0.2, 6.0))
+def test_every_returned_trajectory_respects_every_limit_on_a_fine_grid(v0, D, stretch):
+    limits = Limits(u_min=-3.0, u_max=1.5, v_min=1.0, v_max=30.0)
+    T = stretch * D / v0
+    trajectory = solve(0.0, 0.0, v0, T, D, limits)
+    if trajectory is None:
+        return
+    t = np.linspace(0.0, T, 4001)
+    p, v, u = trajectory.state(t)
+    assert v.min() >= limits.v_min - 1e-6 and v.max() <= limits.v_max + 1e-6
+    assert u.min() >= limits.u_min - 1e-6 and u.max() <= limits.u_max + 1e-6
+    assert p[-1] == pytest.approx(D, abs=1e-6)
+    assert p[0] == 0.0 and v[0] == pytest.approx(v0)
+    # position, speed and control are continuous across arcs
+    assert np.abs(np.diff(p)).max() <= v.max() * (t[1] - t[0]) * 1.01 + 1e-9
+    assert np.abs(np.diff(v)).max() <= 3.0 * (t[1] - t[0]) * 1.01 + 1e-9
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(1.0, 30.0), st.floats(10.0, 300.0), st.floats(0.2, 6.0))
+def test_analytic_free_feasibility_agrees_with_the_grid(v0, D, stretch):
+    limits = Limits(u_min=-3.0, u_max=1.5, v_min=1.0, v_max=30.0)
+    assume(v0 <= limits.v_max)
+    T = stretch * D / v0
+    t = np.linspace(0.0, T, 2001)
+    _, v, u = unconstrained_free(0.0, 0.0, v0, T, D).state(t)
+    on_grid = (
+        v.min() >= limits.v_min - 1e-6
+        and v.max() <= limits.v_max + 1e-6
+        and u.min() >= limits.u_min - 1e-6
+        and u.max() <= limits.u_max + 1e-6
+    )
+    margin = min(
+        abs(v.min() - limits.v_min),
+        abs(v.max() - limits.v_max),
+        abs(u.min() - limits.u_min),
+        abs(u.max() - limits.u_max),
+    )
+    assume(margin > 1e-4)
+    assert free_feasible(T, D, v0, limits) == on_grid
+
+
+def test_known_infeasible_conditions_are_reported():
+    # 40 -> 18.6 m/s over 50 m needs 12.5 m/s^2 of braking: no merging time helps
+    with pytest.raises(InfeasibleError):
+        plan(0.0, 0.0, 40.0, 5.0, 50.0, Limits(-3.0, 1.5, 2.0, 40.0), v_terminal_max=18.6)
+    # a merging time so late that even crawling at v_min arrives early
+    assert solve(0.0, 0.0, 10.0, 500.0, 100.0, LIMITS) is None
+    with pytest.raises(InfeasibleError):
+        plan(0.0, 0.0, 10.0, 500.0, 100.0, LIMITS)
+
+
+def test_u_min_active_arc():
+    # a long wait from a high speed: unconstrained u0 = 3 (D - v0 T) / T^2 is below u_min
+    v0, D = 24.0, 100.0
+    T = 2 * D / v0  # where the unconstrained u0 is most negative: -3 v0^2 / (4 D)
+    assert 3 * (D - v0 * T) / T**2 < LIMITS.u_min
+    trajectory = solve(0.0, 0.0, v0, T, D, LIMITS)
+    assert trajectory is not None and trajectory.case.startswith("u_min")
+    _, v, u = trajectory.state(np.linspace(0, T, 1001))
+    assert u.min() == pytest.approx(LIMITS.u_min)
+    assert u[-1] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_v_min_active_arc():
+    v0, D = 10.0, 150.0
+    T = 0.9 * D / LIMITS.v_min  # nearly crawling: the speed must stop at v_min
+    trajectory = solve(0.0, 0.0, v0, T, D, LIMITS)
+    assert trajectory is not None and "v_min" in trajectory.case
+    _, v, _ = trajectory.state(np.linspace(0, T, 1001))
+    assert v.min() == pytest.approx(LIMITS.v_min, abs=1e-6)
+
+
+def test_terminal_speed_cap_for_the_speed_reduction_zone():
+    limits = Limits(-3.0, 1.5, 2.0, 40.0)
+    v0, D = 30.0, 150.0
+    trajectory = plan(0.0, 0.0, v0, D / v0, D, limits, v_terminal_max=18.6)
+    _, v, u = trajectory.state(np.linspace(0, trajectory.tm, 2001))
+    assert v[-1] <= 18.6 + 1e-6
+    assert u.min() >= limits.u_min - 1e-6
+    assert trajectory.tm > D / v0  # it had to slow down, so it arrives later
+
+
+def test_delayed_when_the_requested_time_is_too_early():
+    # the recursion never asks for less than D / v0; with a terminal cap it can be too early
+    limits = Limits(-3.0, 1.5, 2.0, 40.0)
+    trajectory = plan(0.0, 0.0, 25.0, 6.0, 150.0, limits, v_terminal_max=18.6)
+    assert trajectory.tm > 6.0 and trajectory.case.startswith("delayed")
+    assert not trajectory.violations(limits, 18.6)
