@@ -281,10 +281,8 @@ def _terminal_candidates(t0, p0, v0, tm, pz, limits: Limits, v_cap: float):
     """Solutions that end at most at v_cap (the SRZ): fixed terminal speed v(tm) = v_cap."""
     T, D = tm - t0, pz - p0
     yield "terminal_speed", unconstrained_fixed(t0, p0, v0, tm, pz, v_cap)
-    # u_min from t0, then a ramp that ends exactly at v_cap: u jumps to 0 at tm only if the
-    # ramp ends at zero; here the arc u_min -> constant-jerk -> v_cap is solved for its split.
-    for name, trajectory in _capped_braking(t0, p0, v0, T, D, limits, v_cap):
-        yield name, trajectory
+    # Braking hard first: u_min, then the fixed-terminal-speed cubic from where u is continuous.
+    yield from _capped_braking(t0, p0, v0, T, D, limits, v_cap)
 
 
 def _capped_braking(t0, p0, v0, T, D, limits, v_cap):
