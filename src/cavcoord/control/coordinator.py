@@ -1,0 +1,216 @@
+"""Zone coordinators and the controller interface (pure, no SUMO).
+
+A `ZoneCoordinator` is the roadside unit of one scenario zone: it keeps the first-in-first-out
+queue of every vehicle in its control zone (HDVs included, as measured at entry, since they do
+not communicate) and hands each CAV, once, on entry, the plan its controller computes.
+
+The controller interface is what a researcher replaces to try another scheduler or trajectory
+planner without touching the simulation loop:
+
+- on zone entry a controller receives a `ZoneEntry` (the CAV's state, the zone, its limits and
+  the queue ahead with the same-lane and conflicting-lane vehicles) and returns a `Plan` (or
+  None to leave the vehicle to the human-driver model in this zone);
+- each step the loop asks ``controller.speed_command(plan, t_next)`` for the speed the CAV must
+  have at the end of the step [m/s]; it crosses the merging zone at the plan's terminal speed.
+
+`OptimalCoordination` is the study's controller: the merging-time recursion of
+`cavcoord.control.schedule` and the energy-optimal trajectory of `cavcoord.control.trajectory`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+from cavcoord.control.schedule import Crossing, hdv_estimate, merging_time
+from cavcoord.control.trajectory import InfeasibleError, Limits, Trajectory, plan
+
+
+@dataclass(frozen=True)
+class ZoneSpec:
+    """What a coordinator knows of its zone."""
+
+    name: str
+    kind: str  # 'merge', 'speed_reduction' or 'roundabout'
+    merging_length_m: float  # S_z
+    conflicts: frozenset[frozenset[str]] = frozenset()  # pairs of approaches that conflict
+
+    def conflicting(self, a: str, b: str) -> bool:
+        """Whether vehicles from approaches a and b conflict laterally in the merging zone."""
+        return a != b and frozenset((a, b)) in self.conflicts
+
+
+@dataclass(frozen=True)
+class ZoneEntry:
+    """What a controller receives when a CAV enters a control zone."""
+
+    vehicle_id: str
+    zone: ZoneSpec
+    approach: str
+    t0: float  # entry time [s]
+    p0: float  # entry position along the vehicle's route [m]
+    v0: float  # entry speed [m/s]
+    pz: float  # merging-zone entry position along the vehicle's route [m]
+    limits: Limits  # u and v bounds in this control zone
+    v_terminal_max: float | None  # speed cap at the merging zone (the SRZ limit) [m/s]
+    gamma: float  # standstill distance of delta [m]
+    phi: float  # time headway of delta [s]
+    queue: tuple[Crossing, ...]  # vehicles ahead in the zone's FIFO queue, oldest first
+
+    @property
+    def predecessor(self) -> Crossing | None:
+        """The vehicle just ahead in the queue (i - 1), if any."""
+        return self.queue[-1] if self.queue else None
+
+    @property
+    def same_lane(self) -> tuple[Crossing, ...]:
+        return tuple(c for c in self.queue if not self.zone.conflicting(c.approach, self.approach))
+
+    @property
+    def conflict_lane(self) -> tuple[Crossing, ...]:
+        return tuple(c for c in self.queue if self.zone.conflicting(c.approach, self.approach))
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A CAV's plan in one zone: the merging time and the trajectory to it."""
+
+    vehicle_id: str
+    zone: str
+    tm_requested: float  # what the scheduler asked for [s]
+    trajectory: Trajectory
+    case: str  # how it was solved: 'unconstrained', 'u_min', ..., 'delayed:...'
+
+    @property
+    def tm(self) -> float:
+        return self.trajectory.tm
+
+    @property
+    def v_m(self) -> float:
+        return self.trajectory.terminal_state()[1]
+
+    def cost(self) -> float:
+        return self.trajectory.cost()
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """The interface between the simulation loop and a CAV control strategy."""
+
+    name: str
+
+    def plan(self, entry: ZoneEntry) -> Plan | None:
+        """The plan of a CAV entering a control zone, or None to leave it uncontrolled."""
+
+    def speed_command(self, plan: Plan, t_next: float) -> float:
+        """The speed the CAV must reach by ``t_next`` [m/s]."""
+
+
+Scheduler = Callable[[ZoneEntry], float]
+Planner = Callable[[ZoneEntry, float], Trajectory]
+
+
+def fifo_recursion(entry: ZoneEntry) -> float:
+    """The study's merging time: the recursion of study.md 4.2 on the zone's FIFO queue."""
+    predecessor = entry.predecessor
+    conflicting = predecessor is not None and entry.zone.conflicting(
+        predecessor.approach, entry.approach
+    )
+    return merging_time(
+        t0=entry.t0,
+        v0=entry.v0,
+        distance=entry.pz - entry.p0,
+        v_min=entry.limits.v_min,
+        v_max=entry.limits.v_max,
+        predecessor=predecessor,
+        approach=entry.approach,
+        conflicting=conflicting,
+        merging_length=entry.zone.merging_length_m,
+        gamma=entry.gamma,
+        phi=entry.phi,
+    )
+
+
+def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
+    """The energy-optimal trajectory to tm, or the earliest feasible later merging time."""
+    return plan(entry.t0, entry.p0, entry.v0, tm, entry.pz, entry.limits, entry.v_terminal_max)
+
+
+@dataclass
+class OptimalCoordination:
+    """The study's controller: FIFO recursion for t^m, energy-optimal trajectory to it."""
+
+    scheduler: Scheduler = fifo_recursion
+    planner: Planner = energy_optimal
+    name: str = "optimal_fifo"
+
+    def plan(self, entry: ZoneEntry) -> Plan | None:
+        tm = self.scheduler(entry)
+        try:
+            trajectory = self.planner(entry, tm)
+        except InfeasibleError:
+            return None
+        return Plan(entry.vehicle_id, entry.zone.name, tm, trajectory, trajectory.case)
+
+    def speed_command(self, plan: Plan, t_next: float) -> float:
+        _, v, _ = plan.trajectory.state(t_next)
+        return float(v)
+
+
+@dataclass
+class ZoneCoordinator:
+    """The roadside unit of one zone: its FIFO queue and the plans it hands out."""
+
+    spec: ZoneSpec
+    controller: Controller
+    gamma: float
+    phi: float
+    queue: list[Crossing] = field(default_factory=list)
+    last: Crossing | None = None  # the most recent vehicle to enter (i - 1 for the next one)
+
+    def enter(
+        self,
+        vehicle_id: str,
+        kind: str,
+        approach: str,
+        t0: float,
+        p0: float,
+        v0: float,
+        pz: float,
+        limits: Limits,
+        v_terminal_max: float | None = None,
+    ) -> tuple[Crossing, Plan | None]:
+        """Register a vehicle entering the control zone; a CAV gets its plan (once)."""
+        plan_ = None
+        if kind == "cav":
+            ahead = tuple(self.queue) if self.queue else ((self.last,) if self.last else ())
+            entry = ZoneEntry(
+                vehicle_id,
+                self.spec,
+                approach,
+                t0,
+                p0,
+                v0,
+                pz,
+                limits,
+                v_terminal_max,
+                self.gamma,
+                self.phi,
+                ahead,
+            )
+            plan_ = self.controller.plan(entry)
+        if plan_ is not None:
+            crossing = Crossing(vehicle_id, "cav", approach, plan_.tm, plan_.v_m)
+        else:
+            # HDVs, and CAVs left to car following, are estimated from their entry state.
+            crossing = hdv_estimate(vehicle_id, approach, t0, v0, pz - p0, limits.v_min)
+            if kind == "cav":
+                crossing = Crossing(vehicle_id, "cav", approach, crossing.tm, crossing.v_m)
+        self.queue.append(crossing)
+        self.last = crossing
+        return crossing, plan_
+
+    def leave(self, vehicle_id: str) -> None:
+        """Remove a vehicle that has left the merging zone (or the network)."""
+        self.queue = [c for c in self.queue if c.vehicle_id != vehicle_id]

@@ -1,0 +1,105 @@
+"""The merging-time recursion on hand-worked examples, and the coordinator's queue."""
+
+from __future__ import annotations
+
+import pytest
+
+from cavcoord.control.coordinator import (
+    OptimalCoordination,
+    ZoneCoordinator,
+    ZoneSpec,
+)
+from cavcoord.control.schedule import Crossing, delta, hdv_estimate, merging_time
+from cavcoord.control.trajectory import Limits
+
+L, S, GAMMA, PHI, V_MIN, V_MAX = 150.0, 30.0, 1.5, 1.2, 2.0, 25.0
+
+
+def tm(t0, v0, predecessor=None, conflicting=False):
+    return merging_time(t0, v0, L, V_MIN, V_MAX, predecessor, "a", conflicting, S, GAMMA, PHI)
+
+
+def test_first_vehicle_keeps_its_speed():
+    assert tm(10.0, 15.0) == pytest.approx(20.0)  # t0 + L / v0
+
+
+def test_same_lane_predecessor_adds_the_rear_end_headway():
+    ahead = Crossing("a", "cav", "a", 20.0, 15.0)
+    # slow follower: its own time dominates (t0 + L/v0 = 22 > 20 + (1.5 + 18) / 15 = 21.3)
+    assert tm(12.0, 15.0, ahead) == pytest.approx(22.0)
+    # fast follower: held back to 20 + delta(20) / 15 = 20 + 25.5 / 15
+    assert tm(12.0, 20.0, ahead) == pytest.approx(20.0 + 25.5 / 15.0)
+    assert delta(20.0, GAMMA, PHI) == pytest.approx(25.5)
+
+
+def test_conflict_lane_predecessor_adds_the_zone_crossing_time():
+    ahead = Crossing("a", "cav", "b", 20.0, 15.0)
+    assert tm(12.0, 20.0, ahead, conflicting=True) == pytest.approx(20.0 + S / 15.0)
+
+
+def test_hdv_predecessor_is_estimated_from_its_entry_state():
+    hdv = hdv_estimate("h", "a", t0=8.0, v0=12.5, distance=L, v_min=V_MIN)
+    assert hdv.tm == pytest.approx(20.0) and hdv.v_m == 12.5 and hdv.kind == "hdv"
+    assert tm(11.0, 20.0, hdv) == pytest.approx(20.0 + 25.5 / 12.5)
+    # a stopped HDV is floored at v_min instead of giving an infinite time
+    stopped = hdv_estimate("h", "a", t0=8.0, v0=0.0, distance=L, v_min=V_MIN)
+    assert stopped.tm == pytest.approx(8.0 + L / V_MIN)
+
+
+def test_the_v_min_cap_can_override_the_headway():
+    far = Crossing("a", "cav", "a", 1000.0, 15.0)
+    assert tm(12.0, 20.0, far) == pytest.approx(12.0 + L / V_MIN)
+
+
+def test_never_earlier_than_the_own_or_the_fastest_time():
+    ahead = Crossing("a", "cav", "a", 0.0, 25.0)  # long gone
+    assert tm(12.0, 10.0, ahead) == pytest.approx(12.0 + L / 10.0)
+
+
+def _coordinator():
+    spec = ZoneSpec("merge", "merge", S, frozenset({frozenset(("main", "ramp"))}))
+    return ZoneCoordinator(spec, OptimalCoordination(), GAMMA, PHI)
+
+
+def test_coordinator_queue_plans_and_sets():
+    coordinator = _coordinator()
+    limits = Limits(-3.0, 1.5, V_MIN, V_MAX)
+    h, _ = coordinator.enter("h1", "hdv", "main", 0.0, 250.0, 20.0, 400.0, limits)
+    assert h.tm == pytest.approx(7.5)
+    c1, plan1 = coordinator.enter("c1", "cav", "ramp", 1.0, 83.0, 20.0, 233.0, limits)
+    # conflicting HDV ahead: c1 enters after h1 has crossed S at its entry speed
+    assert plan1 is not None and c1.tm == pytest.approx(7.5 + S / 20.0)
+    assert plan1.tm == pytest.approx(c1.tm)
+    assert plan1.trajectory.terminal_state()[0] == pytest.approx(233.0)
+    c2, plan2 = coordinator.enter("c2", "cav", "main", 1.5, 250.0, 22.0, 400.0, limits)
+    assert c2.tm == pytest.approx(c1.tm + S / c1.v_m)
+    assert [c.vehicle_id for c in coordinator.queue] == ["h1", "c1", "c2"]
+    coordinator.leave("h1")
+    assert [c.vehicle_id for c in coordinator.queue] == ["c1", "c2"]
+
+
+def test_zone_entry_sets():
+    coordinator = _coordinator()
+    limits = Limits(-3.0, 1.5, V_MIN, V_MAX)
+    coordinator.enter("a", "hdv", "main", 0.0, 250.0, 20.0, 400.0, limits)
+    coordinator.enter("b", "hdv", "ramp", 0.5, 83.0, 20.0, 233.0, limits)
+    seen = {}
+
+    class Recording(OptimalCoordination):
+        def plan(self, entry):
+            seen["same"] = [c.vehicle_id for c in entry.same_lane]
+            seen["conflict"] = [c.vehicle_id for c in entry.conflict_lane]
+            return super().plan(entry)
+
+    coordinator.controller = Recording()
+    coordinator.enter("c", "cav", "main", 1.0, 250.0, 20.0, 400.0, limits)
+    assert seen == {"same": ["a"], "conflict": ["b"]}
+
+
+def test_infeasible_cav_is_left_uncontrolled_and_estimated():
+    coordinator = _coordinator()
+    limits = Limits(-3.0, 1.5, V_MIN, 40.0)
+    # 40 -> 5 m/s over 20 m is impossible at u_min = -3
+    crossing, plan = coordinator.enter("c", "cav", "main", 0.0, 380.0, 40.0, 400.0, limits, 5.0)
+    assert plan is None and crossing.kind == "cav"
+    assert crossing.tm == pytest.approx(0.5)
