@@ -36,12 +36,15 @@ from cavcoord.network import (
     load_corridor,
     sumo_binary,
 )
+from cavcoord.control.coordinator import Controller
+from cavcoord.control.layer import LOOKAHEAD_M, MODE_RELEASE, build_control_layer
 from cavcoord.recorder import TrajectoryBuffer
 from cavcoord.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
 OUTPUT_FORMAT_VERSION = "1"
+DEFAULT_SPEED_MODE = 31  # SUMO's default: all safety checks on
 
 COLLISION_COLUMNS = {
     "time_s": pa.float64(),
@@ -55,15 +58,21 @@ COLLISION_COLUMNS = {
 }
 EVENT_COLUMNS = {
     "vehicle_id": pa.string(),
+    "kind": pa.string(),
     "zone": pa.string(),
+    "approach": pa.string(),
     "t0_s": pa.float64(),
     "v0_mps": pa.float64(),
     "p0_m": pa.float64(),
     "planned_tm_s": pa.float64(),
     "realised_tm_s": pa.float64(),
+    "tm_error_s": pa.float64(),
     "switched": pa.bool_(),
     "switch_time_s": pa.float64(),
+    "switch_reason": pa.string(),
     "plan": pa.string(),
+    "planned_cost": pa.float64(),
+    "realised_cost": pa.float64(),
 }
 
 
@@ -224,11 +233,13 @@ def simulate(
     sumo_folder: Path,
     progress: ProgressCallback | None = None,
     demand: pd.DataFrame | None = None,
+    controller: Controller | None = None,
 ) -> RunResult:
     """Run one simulation; SUMO inputs and SUMO's own tripinfo go to ``sumo_folder``.
 
     ``demand`` replaces the generated Poisson demand (columns of `generate_demand`), for
-    experiments with hand-placed vehicles.
+    experiments with hand-placed vehicles; ``controller`` replaces the study's CAV controller
+    (see `cavcoord.control.coordinator.Controller`).
     """
     import libsumo
 
@@ -257,7 +268,19 @@ def simulate(
     vehicle = libsumo.vehicle
     get_speed, get_accel, get_distance = _bulk_getters(libsumo)
     get_lane_position = vehicle.getLanePosition
+    set_speed = vehicle.setSpeed
+    set_speed_mode = vehicle.setSpeedMode
+    get_leader = vehicle.getLeader
     simulation = libsumo.simulation
+    layer = build_control_layer(scenario, corridor, demand, controller)
+    controlled: dict[str, int] = {}  # CAVs under our speed commands -> their speed mode
+    min_gap = scenario.vehicles.w99.cc0_m
+
+    def leader(vid: str) -> tuple[str, float] | None:
+        found = get_leader(vid, LOOKAHEAD_M)
+        if not found or not found[0]:
+            return None
+        return found[0], found[1] + min_gap  # SUMO's gap excludes minGap: net bumper gap
 
     libsumo.start(
         [
@@ -286,6 +309,8 @@ def simulate(
                 for vid in arrived:
                     k = index_of[vid]
                     arrival[k] = now
+                    layer.vehicle_left(k)
+                    controlled.pop(vid, None)
             if departed or arrived:
                 ids = vehicle.getIDList()
                 index = np.fromiter((index_of[v] for v in ids), dtype=np.int32, count=len(ids))
@@ -294,12 +319,24 @@ def simulate(
                     depart[k] = now
                     offset[k] = get_lane_position(vid)
             if ids:
-                odometer = np.fromiter(map(get_distance, ids), dtype=np.float64, count=len(ids))
+                count_now = len(ids)
+                odometer = np.fromiter(map(get_distance, ids), dtype=np.float64, count=count_now)
+                speed = np.fromiter(map(get_speed, ids), dtype=np.float64, count=count_now)
                 distance[index] = odometer
+                position = odometer + offset[index]
                 if step % record_every == 0:
-                    speed = np.fromiter(map(get_speed, ids), dtype=np.float64, count=len(ids))
-                    accel = np.fromiter(map(get_accel, ids), dtype=np.float64, count=len(ids))
-                    buffer.append(index, now, odometer + offset[index], speed, accel)
+                    accel = np.fromiter(map(get_accel, ids), dtype=np.float64, count=count_now)
+                    buffer.append(index, now, position, speed, accel)
+                for vid, command, mode in layer.step(now, index, position, speed, leader):
+                    if mode == MODE_RELEASE:
+                        set_speed(vid, -1.0)
+                        set_speed_mode(vid, DEFAULT_SPEED_MODE)
+                        controlled.pop(vid, None)
+                        continue
+                    if controlled.get(vid) != mode:
+                        set_speed_mode(vid, mode)
+                        controlled[vid] = mode
+                    set_speed(vid, command)
             if simulation.getCollidingVehiclesNumber():
                 for c in simulation.getCollisions():
                     key = (c.collider, c.victim)
@@ -342,7 +379,7 @@ def simulate(
     return RunResult(
         vehicles=vehicles,
         trajectories=trajectories,
-        events=pa.table({k: pa.array([], type=t) for k, t in EVENT_COLUMNS.items()}),
+        events=_event_table(layer.events),
         collisions=_collision_table(list(collisions.values()), index_of, demand),
         meta=meta,
     )
@@ -412,6 +449,14 @@ def _trajectory_table(
             "edge": dictionary(edges),
         }
     )
+
+
+def _event_table(rows: list[dict]) -> pa.Table:
+    for row in rows:
+        row["tm_error_s"] = row["realised_tm_s"] - row["planned_tm_s"]
+    if not rows:
+        return pa.table({k: pa.array([], type=t) for k, t in EVENT_COLUMNS.items()})
+    return pa.Table.from_pylist(rows, schema=pa.schema(EVENT_COLUMNS))
 
 
 def _collision_table(rows: list[dict], index_of: dict, demand: pd.DataFrame) -> pa.Table:

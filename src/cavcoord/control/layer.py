@@ -1,0 +1,367 @@
+"""The control layer between the simulation loop and the zone coordinators (no SUMO calls).
+
+Each step the loop hands it the vehicles' positions along their routes and their speeds (arrays)
+and a way to ask for a vehicle's leader; it returns the commands for the CAVs. What it does:
+
+- detects zone boundaries with one vectorised comparison per step (each vehicle carries the
+  position of its next boundary), so per-vehicle Python work happens only at events;
+- registers every vehicle entering a control zone with that zone's coordinator (HDVs as
+  measured; CAVs get their plan once, on entry);
+- commands each planned CAV along its trajectory, then at its terminal speed through the
+  merging zone, and hands it back to the car-following model after the merging zone;
+- switches a CAV to safe car following (constant time gap, delta = gamma + phi v) for the rest
+  of the zone when the rear-end constraint to the vehicle physically ahead becomes active;
+- makes a CAV yield (hand it to SUMO's right-of-way rules) when a vehicle on a conflicting
+  approach that is not following a coordinated plan (an HDV, or a switched CAV) is predicted in
+  the merging zone during its own crossing;
+- records one event row per vehicle and zone: entry state, planned and realised merging times,
+  switches, the plan's case, and the planned and realised control effort.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cavcoord.control.coordinator import (
+    Controller,
+    OptimalCoordination,
+    Plan,
+    ZoneCoordinator,
+    ZoneSpec,
+)
+from cavcoord.control.schedule import delta
+from cavcoord.control.trajectory import Limits
+
+ENTER_CONTROL, ENTER_MERGING, EXIT_MERGING = 0, 1, 2
+
+# Speed modes (SUMO bit field) the loop applies with each command.
+MODE_PLAN = 0  # no checks of ours to interfere with the plan; foes already inside a junction
+#               are still regarded (bit 32 unset), a last net under the coordination
+MODE_FOLLOW = 1 + 8 + 16  # switched CAVs: safe speed and right of way, no accel caps
+MODE_RELEASE = -1  # hand back to the car-following model with SUMO's default checks
+
+SWITCH_MARGIN_M = 0.5  # switch to car following this much before the gap reaches delta [m]
+LOOKAHEAD_M = 300.0  # leader search distance [m]
+
+
+def approach_of(zone_kind: str, route: str) -> str:
+    """The approach (lane) a route arrives on at a zone."""
+    if zone_kind == "merge":
+        return route
+    if zone_kind == "roundabout":
+        return "circulating" if route == "roundabout" else "entry"
+    return "main"
+
+
+CONFLICTS = {
+    "merge": frozenset({frozenset(("main", "ramp"))}),
+    "roundabout": frozenset({frozenset(("entry", "circulating"))}),
+    "speed_reduction": frozenset(),
+}
+
+
+@dataclass
+class _RouteZone:
+    """One zone as seen from one route, with the limits that apply there."""
+
+    zone_index: int
+    name: str
+    kind: str
+    approach: str
+    control_start: float
+    merge_start: float
+    merge_end: float
+    limits: Limits
+    v_terminal_max: float | None
+
+
+@dataclass
+class _Active:
+    """A vehicle between its control-zone entry and its merging-zone exit."""
+
+    k: int
+    route_zone: _RouteZone
+    event: dict
+    plan: Plan | None
+    mode: str  # 'plan', 'merging', 'following' (switched), 'yield', 'free' (uncontrolled)
+    last_speed: float = 0.0
+    effort: float = 0.0
+
+
+@dataclass
+class ControlLayer:
+    """Coordinators for every zone plus the per-vehicle bookkeeping of the loop."""
+
+    zones: list[ZoneSpec]
+    route_zones: dict[str, list[_RouteZone]]
+    vehicle_ids: np.ndarray
+    routes: np.ndarray
+    kinds: np.ndarray
+    step_s: float
+    gamma: float
+    phi: float
+    vehicle_length: float
+    controller: Controller = field(default_factory=OptimalCoordination)
+    coordinators: dict[str, ZoneCoordinator] = field(init=False)
+    next_boundary: np.ndarray = field(init=False)
+    _cursor: np.ndarray = field(init=False)
+    _boundaries: dict[str, list[tuple[float, int, int]]] = field(init=False)
+    active: dict[int, _Active] = field(init=False, default_factory=dict)
+    events: list[dict] = field(init=False, default_factory=list)
+    _releases: list[str] = field(init=False, default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.coordinators = {
+            z.name: ZoneCoordinator(z, self.controller, self.gamma, self.phi) for z in self.zones
+        }
+        self._boundaries = {}
+        for route, zones in self.route_zones.items():
+            points = []
+            for i, rz in enumerate(zones):
+                points += [
+                    (rz.control_start, i, ENTER_CONTROL),
+                    (rz.merge_start, i, ENTER_MERGING),
+                    (rz.merge_end, i, EXIT_MERGING),
+                ]
+            self._boundaries[route] = sorted(points)
+        count = len(self.vehicle_ids)
+        self._cursor = np.zeros(count, dtype=np.int64)
+        first = {r: (b[0][0] if b else math.inf) for r, b in self._boundaries.items()}
+        self.next_boundary = np.array([first[r] for r in self.routes], dtype=float)
+
+    # ----------------------------------------------------------------------- the step
+
+    def step(
+        self,
+        now: float,
+        index: np.ndarray,
+        positions: np.ndarray,
+        speeds: np.ndarray,
+        leader: Callable[[str], tuple[str, float] | None],
+    ) -> list[tuple[str, float, int]]:
+        """Process boundary crossings and return this step's commands.
+
+        ``index``, ``positions`` and ``speeds`` are the vehicles in the network (index into the
+        demand table, distance along their own route [m], speed [m/s]); ``leader(id)`` gives
+        the vehicle physically ahead and the net gap to it [m]. A command is (vehicle id,
+        speed for the end of the next step [m/s], SUMO speed mode); speed -1 with mode -1
+        hands the vehicle back to its car-following model.
+        """
+        crossed = np.flatnonzero(positions >= self.next_boundary[index])
+        for j in crossed:
+            self._handle_boundaries(now, int(index[j]), float(positions[j]), float(speeds[j]))
+        commands: list[tuple[str, float, int]] = [
+            (vid, -1.0, MODE_RELEASE) for vid in self._releases
+        ]
+        self._releases.clear()
+        if not self.active:
+            return commands
+        speed_of = dict(zip(index.tolist(), speeds.tolist(), strict=True))
+        positions_of = dict(zip(index.tolist(), positions.tolist(), strict=True))
+        t_next = now + self.step_s
+        for k, act in list(self.active.items()):
+            if act.mode in ("free", "yield"):
+                continue
+            vid = self.vehicle_ids[k]
+            v = speed_of.get(k)
+            if v is None:
+                continue
+            if act.mode == "plan":
+                u = (v - act.last_speed) / self.step_s
+                act.effort += 0.5 * u * u * self.step_s
+            act.last_speed = v
+            found = leader(vid)
+            gap = found[1] if found else math.inf
+            if act.mode in ("plan", "merging") and gap <= delta(v, self.gamma, self.phi) + (
+                SWITCH_MARGIN_M
+            ):
+                act.mode = "following"
+                act.event["switched"] = True
+                act.event["switch_time_s"] = now
+                act.event["switch_reason"] = "rear_end"
+            if act.mode == "plan" and self._must_yield(now, k, act, positions_of, speed_of):
+                act.mode = "yield"
+                act.event["switched"] = True
+                act.event["switch_time_s"] = now
+                act.event["switch_reason"] = "yield"
+                commands.append((vid, -1.0, MODE_RELEASE))
+                continue
+            if act.mode == "plan":
+                command, mode = self.controller.speed_command(act.plan, t_next), MODE_PLAN
+            elif act.mode == "merging":
+                command, mode = act.plan.v_m, MODE_PLAN
+            else:  # following: constant time gap delta, within the acceleration limits
+                command, mode = self._follow(v, gap, found, act), MODE_FOLLOW
+            commands.append((vid, max(0.0, command), mode))
+        return commands
+
+    def _follow(self, v, gap, found, act) -> float:
+        limits = act.route_zone.limits
+        v_free = limits.v_max
+        if found is None or not math.isfinite(gap):
+            target = v_free
+        else:
+            # the speed whose delta fits the gap, approached within one step's braking
+            target = min(v_free, max(0.0, (gap - SWITCH_MARGIN_M - self.gamma) / self.phi))
+        u = (target - v) / self.step_s
+        u = min(max(u, limits.u_min), limits.u_max)
+        return v + u * self.step_s
+
+    def _must_yield(self, now, k, act, positions_of, speed_of) -> bool:
+        """Whether an uncoordinated conflicting vehicle may be in the merging zone with us."""
+        rz = act.route_zone
+        coordinator = self.coordinators[rz.name]
+        window_start = act.plan.tm
+        window_end = act.plan.tm + (
+            coordinator.spec.merging_length_m + self.vehicle_length
+        ) / max(act.plan.v_m, 0.5)
+        for other_k, other in self.active.items():
+            if other_k == k or other.route_zone.name != rz.name:
+                continue
+            if not coordinator.spec.conflicting(other.route_zone.approach, rz.approach):
+                continue
+            if other.plan is not None and other.mode in ("plan", "merging"):
+                continue  # coordinated: the schedule keeps us apart
+            position = positions_of.get(other_k)
+            if position is None:
+                continue
+            v = max(speed_of.get(other_k, 0.0), 0.5)
+            orz = other.route_zone
+            if position >= orz.merge_start:
+                start, end = now, now + (orz.merge_end - position + self.vehicle_length) / v
+            else:
+                start = now + (orz.merge_start - position) / v
+                end = start + (orz.merge_end - orz.merge_start + self.vehicle_length) / v
+            margin = 1.0  # [s], as a driver's gap acceptance would want
+            if start < window_end + margin and end > window_start - margin:
+                return True
+        return False
+
+    # ------------------------------------------------------------------ boundaries
+
+    def _handle_boundaries(self, now: float, k: int, position: float, speed: float) -> None:
+        route = self.routes[k]
+        points = self._boundaries[route]
+        while self._cursor[k] < len(points) and position >= points[self._cursor[k]][0]:
+            at, zone_i, kind = points[self._cursor[k]]
+            rz = self.route_zones[route][zone_i]
+            if kind == ENTER_CONTROL:
+                self._enter(now, k, rz, position, speed)
+            elif kind == ENTER_MERGING:
+                self._reach_merging(now, k, position, speed, at)
+            else:
+                self._exit(k)
+            self._cursor[k] += 1
+        self.next_boundary[k] = (
+            points[self._cursor[k]][0] if self._cursor[k] < len(points) else math.inf
+        )
+
+    def _enter(self, now: float, k: int, rz: _RouteZone, position: float, speed: float) -> None:
+        coordinator = self.coordinators[rz.name]
+        kind = self.kinds[k]
+        vid = self.vehicle_ids[k]
+        crossing, plan = coordinator.enter(
+            vid, kind, rz.approach, now, position, speed, rz.merge_start, rz.limits,
+            rz.v_terminal_max,
+        )
+        if kind == "cav":
+            case = plan.case if plan is not None else "infeasible"
+        else:
+            case = "estimate"
+        event = {
+            "vehicle_id": vid,
+            "kind": kind,
+            "zone": rz.name,
+            "approach": rz.approach,
+            "t0_s": now,
+            "v0_mps": speed,
+            "p0_m": position,
+            "planned_tm_s": crossing.tm,
+            "realised_tm_s": math.nan,
+            "switched": False,
+            "switch_time_s": math.nan,
+            "switch_reason": "",
+            "plan": case,
+            "planned_cost": plan.cost() if plan is not None else math.nan,
+            "realised_cost": math.nan,
+        }
+        self.events.append(event)
+        mode = "plan" if plan is not None else "free"
+        self.active[k] = _Active(k, rz, event, plan, mode, last_speed=speed)
+
+    def _reach_merging(self, now, k, position, speed, merge_start) -> None:
+        act = self.active.get(k)
+        if act is None:
+            return
+        # interpolate the crossing within the step (positions are end-of-step)
+        act.event["realised_tm_s"] = now - (position - merge_start) / max(speed, 1e-3)
+        if act.mode == "plan":
+            act.event["realised_cost"] = act.effort
+            act.mode = "merging"
+
+    def _exit(self, k: int) -> None:
+        act = self.active.pop(k, None)
+        if act is None:
+            return
+        self.coordinators[act.route_zone.name].leave(self.vehicle_ids[k])
+        if act.mode in ("plan", "merging", "following"):
+            self._releases.append(self.vehicle_ids[k])
+
+    def vehicle_left(self, k: int) -> None:
+        """A vehicle left the network: drop it from any zone it was in."""
+        act = self.active.pop(k, None)
+        if act is not None:
+            self.coordinators[act.route_zone.name].leave(self.vehicle_ids[k])
+
+
+def build_control_layer(scenario, corridor, demand, controller: Controller | None = None):
+    """A control layer for a scenario's corridor and a run's demand table."""
+    v = scenario.vehicles
+    zones = []
+    for zone in scenario.zones():
+        zones.append(ZoneSpec(zone.name, zone.kind, zone.merging_length_m, CONFLICTS[zone.kind]))
+    route_zones: dict[str, list[_RouteZone]] = {}
+    for route, route_zone_list in corridor.route_zones.items():
+        spans = corridor.route_spans[route]
+        items = []
+        for zone in route_zone_list:
+            index = [z.name for z in scenario.zones()].index(zone.name)
+
+            def limits_between(a: float, b: float) -> list[float]:
+                return [s.speed_limit_mps for s in spans if s.end_m > a and s.start_m < b
+                        and s.length_m >= 1.0]
+
+            control = limits_between(zone.control_start_m, zone.merge_start_m)
+            merging = limits_between(zone.merge_start_m, zone.merge_end_m)
+            v_max = max(control)
+            terminal = min(merging) if merging and min(merging) < v_max else None
+            items.append(
+                _RouteZone(
+                    zone_index=index,
+                    name=zone.name,
+                    kind=zone.kind,
+                    approach=approach_of(zone.kind, route),
+                    control_start=zone.control_start_m,
+                    merge_start=zone.merge_start_m,
+                    merge_end=zone.merge_end_m,
+                    limits=Limits(v.u_min_mps2, v.u_max_mps2, v.v_min_mps, v_max),
+                    v_terminal_max=terminal,
+                )
+            )
+        route_zones[route] = items
+    return ControlLayer(
+        zones=zones,
+        route_zones=route_zones,
+        vehicle_ids=demand["vehicle_id"].to_numpy(),
+        routes=demand["route"].to_numpy(),
+        kinds=demand["kind"].to_numpy(),
+        step_s=scenario.simulation.step_s,
+        gamma=v.gamma_m,
+        phi=v.phi_s,
+        vehicle_length=v.length_m,
+        controller=controller or OptimalCoordination(),
+    )
