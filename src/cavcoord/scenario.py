@@ -190,6 +190,19 @@ class Vehicles(_Frozen):
         description="standard deviation of the HDVs' desired-speed factor (mean 1, truncated to "
         "+-2 sd); CAVs always use 1 [-]",
     )
+    cav_cc1_s: float | None = Field(
+        None,
+        ge=0,
+        description="W99 CC1 headway of CAVs between control zones; empty: phi, so that CAVs "
+        "keep delta and enter control zones at a gap their plans can keep [s]",
+    )
+    cav_decel_mps2: float = Field(
+        2.4,
+        gt=0,
+        description="deceleration with which CAVs between zones anticipate a lower speed limit "
+        "ahead; below |u_min| so they enter the SRZ control zone in a feasible state "
+        "(feasibility enforcement) [m/s^2]",
+    )
     hdv_model: Literal["W99"] = Field("W99", description="car-following model of HDVs")
     w99: Wiedemann99 = Field(default_factory=Wiedemann99, description="W99 parameters")
 

@@ -16,7 +16,7 @@ L, S, GAMMA, PHI, V_MIN, V_MAX = 150.0, 30.0, 1.5, 1.2, 2.0, 25.0
 
 
 def tm(t0, v0, predecessor=None, conflicting=False):
-    return merging_time(t0, v0, L, V_MIN, V_MAX, predecessor, "a", conflicting, S, GAMMA, PHI)
+    return merging_time(t0, v0, L, V_MIN, V_MAX, predecessor, conflicting, S, GAMMA, PHI)
 
 
 def test_first_vehicle_keeps_its_speed():

@@ -23,6 +23,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+import numpy as np
+
 from cavcoord.control.schedule import Crossing, hdv_estimate, merging_time
 from cavcoord.control.trajectory import InfeasibleError, Limits, Trajectory, plan
 
@@ -35,6 +37,8 @@ class ZoneSpec:
     kind: str  # 'merge', 'speed_reduction' or 'roundabout'
     merging_length_m: float  # S_z
     conflicts: frozenset[frozenset[str]] = frozenset()  # pairs of approaches that conflict
+    joins_lane: bool = False  # conflicting approaches continue on one lane after the zone
+    vehicle_length_m: float = 0.0  # l, for bumper-to-bumper gaps [m]
 
     def conflicting(self, a: str, b: str) -> bool:
         """Whether vehicles from approaches a and b conflict laterally in the merging zone."""
@@ -124,17 +128,43 @@ def fifo_recursion(entry: ZoneEntry) -> float:
         v_min=entry.limits.v_min,
         v_max=entry.limits.v_max,
         predecessor=predecessor,
-        approach=entry.approach,
         conflicting=conflicting,
         merging_length=entry.zone.merging_length_m,
         gamma=entry.gamma,
         phi=entry.phi,
+        vehicle_length=entry.zone.vehicle_length_m,
+        joins_lane=entry.zone.joins_lane,
     )
 
 
+def rear_end_safe(entry: ZoneEntry, candidate: Trajectory, step_s: float = 0.1) -> bool:
+    """Whether a candidate keeps the bumper gap to the planned CAV ahead at delta or more.
+
+    The gap is compared in distance-to-merging-zone coordinates, so vehicles from different
+    routes on one lane compare correctly. If the entry gap is already below delta, the plan
+    must not let it shrink further.
+    """
+    ahead = next(
+        (c for c in reversed(entry.same_lane) if c.trajectory is not None), None
+    )
+    if ahead is None:
+        return True
+    t = np.arange(candidate.t0, candidate.tm + step_s / 2, step_s)
+    p_ahead, _, _ = ahead.trajectory.state(t)
+    p_own, v_own, _ = candidate.state(t)
+    gap = (p_ahead - ahead.pz) - (p_own - entry.pz) - entry.zone.vehicle_length_m
+    required = entry.gamma + entry.phi * v_own
+    required = np.minimum(required, gap[0]) if gap[0] < required[0] else required
+    return bool(np.all(gap >= required - 1e-6))
+
+
 def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
-    """The energy-optimal trajectory to tm, or the earliest feasible later merging time."""
-    return plan(entry.t0, entry.p0, entry.v0, tm, entry.pz, entry.limits, entry.v_terminal_max)
+    """The energy-optimal trajectory to tm, or the earliest feasible later merging time that
+    also keeps the rear-end constraint to the planned CAV ahead."""
+    return plan(
+        entry.t0, entry.p0, entry.v0, tm, entry.pz, entry.limits, entry.v_terminal_max,
+        accept=lambda candidate: rear_end_safe(entry, candidate),
+    )
 
 
 @dataclass
@@ -201,7 +231,9 @@ class ZoneCoordinator:
             )
             plan_ = self.controller.plan(entry)
         if plan_ is not None:
-            crossing = Crossing(vehicle_id, "cav", approach, plan_.tm, plan_.v_m)
+            crossing = Crossing(
+                vehicle_id, "cav", approach, plan_.tm, plan_.v_m, plan_.trajectory, pz
+            )
         else:
             # HDVs, and CAVs left to car following, are estimated from their entry state.
             crossing = hdv_estimate(vehicle_id, approach, t0, v0, pz - p0, limits.v_min)

@@ -44,7 +44,7 @@ MODE_PLAN = 0  # no checks of ours to interfere with the plan; foes already insi
 MODE_FOLLOW = 1 + 8 + 16  # switched CAVs: safe speed and right of way, no accel caps
 MODE_RELEASE = -1  # hand back to the car-following model with SUMO's default checks
 
-SWITCH_MARGIN_M = 0.5  # switch to car following this much before the gap reaches delta [m]
+SWITCH_MARGIN_M = 0.0  # switch once the gap reaches delta (study.md 4.5) [m]
 LOOKAHEAD_M = 300.0  # leader search distance [m]
 
 
@@ -56,6 +56,8 @@ def approach_of(zone_kind: str, route: str) -> str:
         return "circulating" if route == "roundabout" else "entry"
     return "main"
 
+
+JOINS_LANE = False  # the study's h = S / v for conflicting lanes (see schedule.py)
 
 CONFLICTS = {
     "merge": frozenset({frozenset(("main", "ramp"))}),
@@ -105,6 +107,7 @@ class ControlLayer:
     gamma: float
     phi: float
     vehicle_length: float
+    u_min: float
     controller: Controller = field(default_factory=OptimalCoordination)
     coordinators: dict[str, ZoneCoordinator] = field(init=False)
     next_boundary: np.ndarray = field(init=False)
@@ -129,6 +132,7 @@ class ControlLayer:
                 ]
             self._boundaries[route] = sorted(points)
         count = len(self.vehicle_ids)
+        self._index_of = {vid: k for k, vid in enumerate(self.vehicle_ids)}
         self._cursor = np.zeros(count, dtype=np.int64)
         first = {r: (b[0][0] if b else math.inf) for r, b in self._boundaries.items()}
         self.next_boundary = np.array([first[r] for r in self.routes], dtype=float)
@@ -176,13 +180,18 @@ class ControlLayer:
             act.last_speed = v
             found = leader(vid)
             gap = found[1] if found else math.inf
-            if act.mode in ("plan", "merging") and gap <= delta(v, self.gamma, self.phi) + (
-                SWITCH_MARGIN_M
-            ):
-                act.mode = "following"
-                act.event["switched"] = True
-                act.event["switch_time_s"] = now
-                act.event["switch_reason"] = "rear_end"
+            v_leader = speed_of.get(self._index_of.get(found[0], -1), 0.0) if found else 0.0
+            v_safe = self._safe_speed(gap, v_leader)
+            if act.mode in ("plan", "merging"):
+                planned = (
+                    self.controller.speed_command(act.plan, t_next)
+                    if act.mode == "plan" else act.plan.v_m
+                )
+                if gap <= delta(v, self.gamma, self.phi) + SWITCH_MARGIN_M or planned > v_safe:
+                    act.mode = "following"
+                    act.event["switched"] = True
+                    act.event["switch_time_s"] = now
+                    act.event["switch_reason"] = "rear_end"
             if act.mode == "plan" and self._must_yield(now, k, act, positions_of, speed_of):
                 act.mode = "yield"
                 act.event["switched"] = True
@@ -190,26 +199,35 @@ class ControlLayer:
                 act.event["switch_reason"] = "yield"
                 commands.append((vid, -1.0, MODE_RELEASE))
                 continue
-            if act.mode == "plan":
-                command, mode = self.controller.speed_command(act.plan, t_next), MODE_PLAN
-            elif act.mode == "merging":
-                command, mode = act.plan.v_m, MODE_PLAN
-            else:  # following: constant time gap delta, within the acceleration limits
-                command, mode = self._follow(v, gap, found, act), MODE_FOLLOW
+            if act.mode in ("plan", "merging"):
+                command, mode = planned, MODE_PLAN
+            else:  # following: constant time gap delta, never faster than the safe speed
+                command, mode = self._follow(v, gap, v_safe, act), MODE_FOLLOW
             commands.append((vid, max(0.0, command), mode))
         return commands
 
-    def _follow(self, v, gap, found, act) -> float:
+    def _safe_speed(self, gap: float, v_leader: float) -> float:
+        """Largest speed from which the CAV can still stop behind a leader braking at u_min.
+
+        Krauss's safe speed with reaction time one step and both vehicles braking at |u_min|,
+        keeping the standstill distance gamma [m/s].
+        """
+        if not math.isfinite(gap):
+            return math.inf
+        b = -self.u_min
+        tau = self.step_s
+        room = v_leader * v_leader + 2.0 * b * (gap - self.gamma)
+        return max(0.0, -b * tau + math.sqrt(max(0.0, (b * tau) ** 2 + room)))
+
+    def _follow(self, v: float, gap: float, v_safe: float, act: _Active) -> float:
+        """Constant-time-gap following: the speed whose delta fits the gap, within u limits."""
         limits = act.route_zone.limits
-        v_free = limits.v_max
-        if found is None or not math.isfinite(gap):
-            target = v_free
-        else:
-            # the speed whose delta fits the gap, approached within one step's braking
-            target = min(v_free, max(0.0, (gap - SWITCH_MARGIN_M - self.gamma) / self.phi))
-        u = (target - v) / self.step_s
-        u = min(max(u, limits.u_min), limits.u_max)
-        return v + u * self.step_s
+        target = limits.v_max
+        if math.isfinite(gap):
+            target = min(target, max(0.0, (gap - SWITCH_MARGIN_M - self.gamma) / self.phi))
+        u = min(max((target - v) / self.step_s, limits.u_min), limits.u_max)
+        # the safe speed wins over comfort: below it, brake harder than u_min if needed
+        return min(v + u * self.step_s, v_safe)
 
     def _must_yield(self, now, k, act, positions_of, speed_of) -> bool:
         """Whether an uncoordinated conflicting vehicle may be in the merging zone with us."""
@@ -323,7 +341,12 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
     v = scenario.vehicles
     zones = []
     for zone in scenario.zones():
-        zones.append(ZoneSpec(zone.name, zone.kind, zone.merging_length_m, CONFLICTS[zone.kind]))
+        zones.append(
+            ZoneSpec(
+                zone.name, zone.kind, zone.merging_length_m, CONFLICTS[zone.kind],
+                joins_lane=JOINS_LANE, vehicle_length_m=v.length_m,
+            )
+        )
     route_zones: dict[str, list[_RouteZone]] = {}
     for route, route_zone_list in corridor.route_zones.items():
         spans = corridor.route_spans[route]
@@ -363,5 +386,6 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
         gamma=v.gamma_m,
         phi=v.phi_s,
         vehicle_length=v.length_m,
+        u_min=v.u_min_mps2,
         controller=controller or OptimalCoordination(),
     )

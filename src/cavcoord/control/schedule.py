@@ -7,6 +7,11 @@ if it is on a conflicting lane; delta(v) = gamma + phi * v. An HDV predecessor's
 estimated from the coordinator's measurement at its entry: t^m = t^0 + L / v^0, at speed v^0.
 
 Choices where the study is silent (documented in the README):
+- the gap s_i of study.md section 2 is bumper to bumper, so a same-lane headway of delta alone
+  would leave a gap of delta minus a vehicle length; we use h = (delta(v_i) + l) / v_{i-1};
+- where two approaches continue on one lane after the merging zone (the merge, a roundabout
+  entry) the follower ends up behind its conflicting predecessor, so there
+  h = max(S, delta(v_i) + l) / v_{i-1}: it enters after i-1 has crossed and at a safe gap;
 - delta(v_i) is evaluated at the CAV's entry speed v_i^0, the speed known when t_i^m is fixed;
 - L is the distance the vehicle actually has left to the merging zone when it is first seen in
   the control zone (at most one step's travel less than L_z);
@@ -28,6 +33,8 @@ class Crossing:
     approach: str  # which lane it comes from, within this zone
     tm: float  # merging time [s]
     v_m: float  # speed entering the merging zone [m/s]
+    trajectory: object | None = None  # a CAV's planned Trajectory, in its route coordinates
+    pz: float = float("nan")  # its merging-zone entry position in those coordinates [m]
 
 
 def delta(v: float, gamma: float, phi: float) -> float:
@@ -45,19 +52,25 @@ def hdv_estimate(
 
 def headway(
     predecessor: Crossing,
-    approach: str,
     conflicting: bool,
     v0: float,
     merging_length: float,
     gamma: float,
     phi: float,
     v_min: float,
+    vehicle_length: float = 0.0,
+    joins_lane: bool = False,
 ) -> float:
-    """h: delta(v_i) / v_{i-1} on the same lane, S / v_{i-1} on a conflicting lane [s]."""
+    """h: (delta(v_i) + l) / v_{i-1} on the same lane, S / v_{i-1} on a conflicting one [s].
+
+    With ``joins_lane`` a conflicting predecessor is also followed afterwards, so the larger
+    of S and delta + l applies.
+    """
     speed = max(predecessor.v_m, v_min)
+    rear_end = delta(v0, gamma, phi) + vehicle_length
     if conflicting:
-        return merging_length / speed
-    return delta(v0, gamma, phi) / speed
+        return (max(merging_length, rear_end) if joins_lane else merging_length) / speed
+    return rear_end / speed
 
 
 def merging_time(
@@ -67,17 +80,21 @@ def merging_time(
     v_min: float,
     v_max: float,
     predecessor: Crossing | None,
-    approach: str,
     conflicting: bool,
     merging_length: float,
     gamma: float,
     phi: float,
+    vehicle_length: float = 0.0,
+    joins_lane: bool = False,
 ) -> float:
     """t_i^m of the recursion for a CAV entering at t0 with speed v0, ``distance`` from pz [s]."""
     own = t0 + distance / max(v0, v_min)
     fastest = t0 + distance / v_max
     if predecessor is None:
         return max(own, fastest)
-    h = headway(predecessor, approach, conflicting, v0, merging_length, gamma, phi, v_min)
+    h = headway(
+        predecessor, conflicting, v0, merging_length, gamma, phi, v_min, vehicle_length,
+        joins_lane,
+    )
     cap = t0 + distance / v_min
     return max(min(predecessor.tm + h, cap), own, fastest)

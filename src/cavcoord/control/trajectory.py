@@ -19,6 +19,7 @@ problem with no feasible candidate raises `InfeasibleError`.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -351,36 +352,49 @@ def earliest_feasible(
     pz: float,
     limits: Limits,
     v_terminal_max: float | None = None,
-    horizon_s: float = 600.0,
+    accept: Callable[[Trajectory], bool] | None = None,
     resolution_s: float = 1e-3,
 ) -> Trajectory | None:
     """The feasible trajectory with the earliest merging time at or after ``tm_request``.
 
-    The feasible merging times form an interval for these solution families; the search steps
-    forward to find it, then bisects its lower end to ``resolution_s``.
+    ``accept`` adds a condition (e.g. rear-end safety against the vehicle ahead). Feasible
+    merging times form an interval: probes at growing multiples of the requested time find a
+    feasible one, then bisection finds the interval's lower end to ``resolution_s``.
     """
-    direct = solve(t0, p0, v0, tm_request, pz, limits, v_terminal_max)
+    D = pz - p0
+
+    def attempt(tm: float) -> Trajectory | None:
+        found = solve(t0, p0, v0, tm, pz, limits, v_terminal_max)
+        if found is None or (accept is not None and not accept(found)):
+            return None
+        return found
+
+    direct = attempt(tm_request)
     if direct is not None:
         return direct
-    step = max(0.05, 0.01 * max(tm_request - t0, 1.0))
-    low = tm_request
-    high = None
-    t = tm_request
-    while t < tm_request + horizon_s:
-        t += step
-        if solve(t0, p0, v0, t, pz, limits, v_terminal_max) is not None:
-            high = t
+    if v_terminal_max is not None and v0 > v_terminal_max:
+        # braking to the cap within D needs (v0^2 - cap^2) / (2 D), whatever the merging time
+        if (v0**2 - v_terminal_max**2) / (2.0 * D) > -limits.u_min + TOL:
+            return None
+    T_request = tm_request - t0
+    T_last = D / limits.v_min if limits.v_min > 0 else math.inf
+    probes = [T_request * f for f in (1.02, 1.1, 1.25, 1.5, 2.0, 3.0, 5.0)]
+    probes = [T for T in probes if T < T_last] + ([0.999 * T_last] if T_last < math.inf else [])
+    low, high = T_request, None
+    for T in probes:
+        if attempt(t0 + T) is not None:
+            high = T
             break
-        low = t
+        low = T
     if high is None:
         return None
     while high - low > resolution_s:
         mid = 0.5 * (low + high)
-        if solve(t0, p0, v0, mid, pz, limits, v_terminal_max) is not None:
+        if attempt(t0 + mid) is not None:
             high = mid
         else:
             low = mid
-    found = solve(t0, p0, v0, high, pz, limits, v_terminal_max)
+    found = attempt(t0 + high)
     return Trajectory(found.arcs, f"delayed:{found.case}")
 
 
@@ -392,13 +406,14 @@ def plan(
     pz: float,
     limits: Limits,
     v_terminal_max: float | None = None,
+    accept: Callable[[Trajectory], bool] | None = None,
 ) -> Trajectory:
     """The trajectory a CAV drives: optimal for tm_request if feasible, else the earliest later.
 
     Raises `InfeasibleError` when no merging time within 10 minutes admits a feasible
     trajectory (for instance a zone too short to brake to the SRZ limit at u_min).
     """
-    found = earliest_feasible(t0, p0, v0, tm_request, pz, limits, v_terminal_max)
+    found = earliest_feasible(t0, p0, v0, tm_request, pz, limits, v_terminal_max, accept)
     if found is None:
         raise InfeasibleError(
             f"no feasible trajectory from v0={v0:.2f} m/s over {pz - p0:.1f} m "
