@@ -73,6 +73,7 @@ EVENT_COLUMNS = {
     "plan": pa.string(),
     "planned_cost": pa.float64(),
     "realised_cost": pa.float64(),
+    "replanned": pa.int64(),
 }
 
 
@@ -454,6 +455,7 @@ def _trajectory_table(
 def _event_table(rows: list[dict]) -> pa.Table:
     for row in rows:
         row["tm_error_s"] = row["realised_tm_s"] - row["planned_tm_s"]
+        row.pop("cost_spent", None)
     if not rows:
         return pa.table({k: pa.array([], type=t) for k, t in EVENT_COLUMNS.items()})
     return pa.Table.from_pylist(rows, schema=pa.schema(EVENT_COLUMNS))

@@ -64,14 +64,14 @@ def _coordinator():
 def test_coordinator_queue_plans_and_sets():
     coordinator = _coordinator()
     limits = Limits(-3.0, 1.5, V_MIN, V_MAX)
-    h, _ = coordinator.enter("h1", "hdv", "main", 0.0, 250.0, 20.0, 400.0, limits)
+    h, _, _ = coordinator.enter("h1", "hdv", "main", 0.0, 250.0, 20.0, 400.0, limits)
     assert h.tm == pytest.approx(7.5)
-    c1, plan1 = coordinator.enter("c1", "cav", "ramp", 1.0, 83.0, 20.0, 233.0, limits)
+    c1, plan1, _ = coordinator.enter("c1", "cav", "ramp", 1.0, 83.0, 20.0, 233.0, limits)
     # conflicting HDV ahead: c1 enters after h1 has crossed S at its entry speed
     assert plan1 is not None and c1.tm == pytest.approx(7.5 + S / 20.0)
     assert plan1.tm == pytest.approx(c1.tm)
     assert plan1.trajectory.terminal_state()[0] == pytest.approx(233.0)
-    c2, plan2 = coordinator.enter("c2", "cav", "main", 1.5, 250.0, 22.0, 400.0, limits)
+    c2, plan2, _ = coordinator.enter("c2", "cav", "main", 1.5, 250.0, 22.0, 400.0, limits)
     assert c2.tm == pytest.approx(c1.tm + S / c1.v_m)
     assert [c.vehicle_id for c in coordinator.queue] == ["h1", "c1", "c2"]
     coordinator.leave("h1")
@@ -100,6 +100,6 @@ def test_infeasible_cav_is_left_uncontrolled_and_estimated():
     coordinator = _coordinator()
     limits = Limits(-3.0, 1.5, V_MIN, 40.0)
     # 40 -> 5 m/s over 20 m is impossible at u_min = -3
-    crossing, plan = coordinator.enter("c", "cav", "main", 0.0, 380.0, 40.0, 400.0, limits, 5.0)
+    crossing, plan, _ = coordinator.enter("c", "cav", "main", 0.0, 380.0, 40.0, 400.0, limits, 5.0)
     assert plan is None and crossing.kind == "cav"
     assert crossing.tm == pytest.approx(0.5)

@@ -88,10 +88,15 @@ def test_closed_form_matches_numerical_optimum(case):
     assume(result.success)
     p, v, _ = trajectory.state(np.array([T]))
     assert p[0] == pytest.approx(D, abs=1e-6)
-    # the continuous optimum lies below the discretised one, by a discretisation error only
+    # the continuous optimum lies below the discretised one, by a discretisation error only;
+    # short constrained arcs need a finer grid to show it
     ours, theirs = trajectory.cost(), result.fun
     assert ours <= theirs * (1 + 1e-3) + 1e-6
-    assert ours >= theirs * (1 - 2e-2) - 1e-4
+    if ours < theirs * (1 - 2e-2) - 1e-4:
+        finer = numerical_optimum(T, D, v0, LIMITS, steps=300)
+        assert finer.success
+        assert ours <= finer.fun * (1 + 1e-3) + 1e-6
+        assert ours >= finer.fun * (1 - 2e-2) - 1e-4
 
 
 def _violates(result, T, D, v0) -> bool:

@@ -111,6 +111,8 @@ class Controller(Protocol):
         """The speed the CAV must reach by ``t_next`` [m/s]."""
 
 
+COMMIT_S = 1.0  # a CAV this close to its merging time keeps its place in the order [s]
+
 Scheduler = Callable[[ZoneEntry], float]
 Planner = Callable[[ZoneEntry, float], Trajectory]
 
@@ -198,6 +200,7 @@ class ZoneCoordinator:
     phi: float
     queue: list[Crossing] = field(default_factory=list)
     last: Crossing | None = None  # the most recent vehicle to enter (i - 1 for the next one)
+    _records: dict[str, tuple] = field(default_factory=dict)  # planned CAVs that may re-plan
 
     def enter(
         self,
@@ -210,39 +213,105 @@ class ZoneCoordinator:
         pz: float,
         limits: Limits,
         v_terminal_max: float | None = None,
-    ) -> tuple[Crossing, Plan | None]:
-        """Register a vehicle entering the control zone; a CAV gets its plan (once)."""
+    ) -> tuple[Crossing, Plan | None, dict[str, Plan]]:
+        """Register a vehicle entering the control zone; a CAV gets its plan (once).
+
+        Returns the vehicle's crossing, its plan (None for HDVs and for CAVs without a
+        feasible plan) and the plans of CAVs that were re-planned because of it.
+
+        If a CAV cannot wait as long as the FIFO order asks (its requested merging time is
+        later than any it can reach without breaking a limit, as for a 40 m/s main-road
+        vehicle behind a slower ramp vehicle that entered first), it is placed before the
+        queued CAVs it cannot wait for, provided they have not yet reached their merging
+        zone; those are re-planned from their current planned state, in order. This is the
+        only event that changes a plan after entry.
+        """
+        replans: dict[str, Plan] = {}
         plan_ = None
         if kind == "cav":
             ahead = tuple(self.queue) if self.queue else ((self.last,) if self.last else ())
-            entry = ZoneEntry(
-                vehicle_id,
-                self.spec,
-                approach,
-                t0,
-                p0,
-                v0,
-                pz,
-                limits,
-                v_terminal_max,
-                self.gamma,
-                self.phi,
-                ahead,
+            plan_ = self.controller.plan(
+                self._entry(vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead)
             )
-            plan_ = self.controller.plan(entry)
+            if plan_ is None:
+                plan_, replans = self._insert_earlier(
+                    vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max
+                )
         if plan_ is not None:
             crossing = Crossing(
                 vehicle_id, "cav", approach, plan_.tm, plan_.v_m, plan_.trajectory, pz
             )
+            self._records[vehicle_id] = (plan_, pz, limits, v_terminal_max)
         else:
             # HDVs, and CAVs left to car following, are estimated from their entry state.
             crossing = hdv_estimate(vehicle_id, approach, t0, v0, pz - p0, limits.v_min)
             if kind == "cav":
                 crossing = Crossing(vehicle_id, "cav", approach, crossing.tm, crossing.v_m)
-        self.queue.append(crossing)
-        self.last = crossing
-        return crossing, plan_
+        if not replans:
+            self.queue.append(crossing)
+            self.last = crossing
+        else:
+            position = next(
+                i for i, c in enumerate(self.queue) if c.vehicle_id in replans
+            )
+            displaced = [
+                Crossing(c.vehicle_id, "cav", c.approach, replans[c.vehicle_id].tm,
+                         replans[c.vehicle_id].v_m, replans[c.vehicle_id].trajectory, c.pz)
+                for c in self.queue[position:]
+            ]
+            self.queue = self.queue[:position] + [crossing] + displaced
+            self.last = self.queue[-1]
+            for vid, new in replans.items():
+                record = self._records[vid]
+                self._records[vid] = (new, *record[1:])
+        return crossing, plan_, replans
+
+    def _entry(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead):
+        return ZoneEntry(
+            vehicle_id, self.spec, approach, t0, p0, v0, pz, limits, v_terminal_max,
+            self.gamma, self.phi, tuple(ahead),
+        )
+
+    def _insert_earlier(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max):
+        for k in range(len(self.queue) - 1, -1, -1):
+            displaced = self.queue[k:]
+            if any(
+                c.vehicle_id not in self._records or c.tm <= t0 + COMMIT_S for c in displaced
+            ):
+                break  # HDVs and committed CAVs keep their place
+            ahead = self.queue[:k]
+            own = self.controller.plan(
+                self._entry(vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead)
+            )
+            if own is None:
+                continue
+            order = list(ahead) + [
+                Crossing(vehicle_id, "cav", approach, own.tm, own.v_m, own.trajectory, pz)
+            ]
+            replans: dict[str, Plan] = {}
+            for c in displaced:
+                old, c_pz, c_limits, c_cap = self._records[c.vehicle_id]
+                p, v, _ = old.trajectory.state(t0)
+                new = self.controller.plan(
+                    self._entry(c.vehicle_id, c.approach, t0, float(p), float(v), c_pz,
+                                c_limits, c_cap, order)
+                )
+                if new is None:
+                    break
+                replans[c.vehicle_id] = new
+                order.append(
+                    Crossing(c.vehicle_id, "cav", c.approach, new.tm, new.v_m, new.trajectory,
+                             c_pz)
+                )
+            else:
+                return own, replans
+        return None, {}
+
+    def release(self, vehicle_id: str) -> None:
+        """A CAV stopped following its plan (it switched): it can no longer be re-planned."""
+        self._records.pop(vehicle_id, None)
 
     def leave(self, vehicle_id: str) -> None:
         """Remove a vehicle that has left the merging zone (or the network)."""
         self.queue = [c for c in self.queue if c.vehicle_id != vehicle_id]
+        self._records.pop(vehicle_id, None)

@@ -188,11 +188,13 @@ class ControlLayer:
                     if act.mode == "plan" else act.plan.v_m
                 )
                 if gap <= delta(v, self.gamma, self.phi) + SWITCH_MARGIN_M or planned > v_safe:
+                    self.coordinators[act.route_zone.name].release(vid)
                     act.mode = "following"
                     act.event["switched"] = True
                     act.event["switch_time_s"] = now
                     act.event["switch_reason"] = "rear_end"
             if act.mode == "plan" and self._must_yield(now, k, act, positions_of, speed_of):
+                self.coordinators[act.route_zone.name].release(vid)
                 act.mode = "yield"
                 act.event["switched"] = True
                 act.event["switch_time_s"] = now
@@ -282,10 +284,21 @@ class ControlLayer:
         coordinator = self.coordinators[rz.name]
         kind = self.kinds[k]
         vid = self.vehicle_ids[k]
-        crossing, plan = coordinator.enter(
+        crossing, plan, replans = coordinator.enter(
             vid, kind, rz.approach, now, position, speed, rz.merge_start, rz.limits,
             rz.v_terminal_max,
         )
+        for other_id, new in replans.items():
+            other = self.active.get(self._index_of[other_id])
+            if other is None or other.plan is None:
+                continue
+            spent = other.plan.trajectory.cost_until(now)
+            other.event["planned_cost"] = other.event.get("cost_spent", 0.0) + spent + new.cost()
+            other.event["cost_spent"] = other.event.get("cost_spent", 0.0) + spent
+            other.event["planned_tm_s"] = new.tm
+            other.event["replanned"] += 1
+            other.event["plan"] = new.case
+            other.plan = new
         if kind == "cav":
             case = plan.case if plan is not None else "infeasible"
         else:
@@ -306,6 +319,7 @@ class ControlLayer:
             "plan": case,
             "planned_cost": plan.cost() if plan is not None else math.nan,
             "realised_cost": math.nan,
+            "replanned": 0,
         }
         self.events.append(event)
         mode = "plan" if plan is not None else "free"

@@ -108,6 +108,16 @@ class Trajectory:
         """1/2 * integral of u^2 from t0 to tm [m^2/s^3]."""
         return sum(arc.cost() for arc in self.arcs)
 
+    def cost_until(self, t: float) -> float:
+        """1/2 * integral of u^2 from t0 to t (at most tm) [m^2/s^3]."""
+        total = 0.0
+        for arc in self.arcs:
+            if t <= arc.t_start:
+                break
+            end = min(t, arc.t_end)
+            total += Arc(arc.t_start, end, arc.p0, arc.v0, arc.u0, arc.jerk).cost()
+        return total
+
     def state(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position [m], speed [m/s] and control [m/s^2] at times t (vectorised).
 
