@@ -27,6 +27,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from cavcoord import __version__, sumo_version
+from cavcoord.control.coordinator import Controller
+from cavcoord.control.layer import LOOKAHEAD_M, MODE_RELEASE, build_control_layer
 from cavcoord.demand import generate_demand, write_routes
 from cavcoord.network import (
     ROUTE_MAIN,
@@ -36,8 +38,6 @@ from cavcoord.network import (
     load_corridor,
     sumo_binary,
 )
-from cavcoord.control.coordinator import Controller
-from cavcoord.control.layer import LOOKAHEAD_M, MODE_RELEASE, build_control_layer
 from cavcoord.recorder import TrajectoryBuffer
 from cavcoord.scenario import Scenario
 

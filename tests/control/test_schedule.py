@@ -27,8 +27,9 @@ def test_same_lane_predecessor_adds_the_rear_end_headway():
     ahead = Crossing("a", "cav", "a", 20.0, 15.0)
     # slow follower: its own time dominates (t0 + L/v0 = 22 > 20 + (1.5 + 18) / 15 = 21.3)
     assert tm(12.0, 15.0, ahead) == pytest.approx(22.0)
-    # fast follower: held back to 20 + delta(20) / 15 = 20 + 25.5 / 15
-    assert tm(12.0, 20.0, ahead) == pytest.approx(20.0 + 25.5 / 15.0)
+    # fast follower: held back to 20 + delta / 15, delta at the speed it can cross with
+    # (min(v0, v_{i-1}) = 15): 20 + (1.5 + 1.2 * 15) / 15
+    assert tm(12.0, 20.0, ahead) == pytest.approx(20.0 + 19.5 / 15.0)
     assert delta(20.0, GAMMA, PHI) == pytest.approx(25.5)
 
 
@@ -40,7 +41,7 @@ def test_conflict_lane_predecessor_adds_the_zone_crossing_time():
 def test_hdv_predecessor_is_estimated_from_its_entry_state():
     hdv = hdv_estimate("h", "a", t0=8.0, v0=12.5, distance=L, v_min=V_MIN)
     assert hdv.tm == pytest.approx(20.0) and hdv.v_m == 12.5 and hdv.kind == "hdv"
-    assert tm(11.0, 20.0, hdv) == pytest.approx(20.0 + 25.5 / 12.5)
+    assert tm(11.0, 20.0, hdv) == pytest.approx(20.0 + (1.5 + 1.2 * 12.5) / 12.5)
     # a stopped HDV is floored at v_min instead of giving an infinite time
     stopped = hdv_estimate("h", "a", t0=8.0, v0=0.0, distance=L, v_min=V_MIN)
     assert stopped.tm == pytest.approx(8.0 + L / V_MIN)
@@ -59,6 +60,18 @@ def test_never_earlier_than_the_own_or_the_fastest_time():
 def _coordinator():
     spec = ZoneSpec("merge", "merge", S, frozenset({frozenset(("main", "ramp"))}))
     return ZoneCoordinator(spec, OptimalCoordination(), GAMMA, PHI)
+
+
+def test_joined_lanes_and_vehicle_length_in_the_headway():
+    ahead = Crossing("a", "cav", "b", 20.0, 15.0)
+    joined = merging_time(12.0, 20.0, L, V_MIN, V_MAX, ahead, True, S, GAMMA, PHI, 5.0, True)
+    # after a merge i follows i-1 on one lane: max(S, delta + l) = max(30, 19.5 + 5)
+    assert joined == pytest.approx(20.0 + 30.0 / 15.0)
+    short = merging_time(12.0, 20.0, L, V_MIN, V_MAX, ahead, True, 10.0, GAMMA, PHI, 5.0, True)
+    assert short == pytest.approx(20.0 + 24.5 / 15.0)
+    same = Crossing("a", "cav", "a", 20.0, 15.0)
+    with_length = merging_time(12.0, 20.0, L, V_MIN, V_MAX, same, False, S, GAMMA, PHI, 5.0)
+    assert with_length == pytest.approx(20.0 + 24.5 / 15.0)
 
 
 def test_coordinator_queue_plans_and_sets():

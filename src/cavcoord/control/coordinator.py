@@ -146,9 +146,7 @@ def rear_end_safe(entry: ZoneEntry, candidate: Trajectory, step_s: float = 0.1) 
     routes on one lane compare correctly. If the entry gap is already below delta, the plan
     must not let it shrink further.
     """
-    ahead = next(
-        (c for c in reversed(entry.same_lane) if c.trajectory is not None), None
-    )
+    ahead = next((c for c in reversed(entry.same_lane) if c.trajectory is not None), None)
     if ahead is None:
         return True
     t = np.arange(candidate.t0, candidate.tm + step_s / 2, step_s)
@@ -164,7 +162,13 @@ def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
     """The energy-optimal trajectory to tm, or the earliest feasible later merging time that
     also keeps the rear-end constraint to the planned CAV ahead."""
     return plan(
-        entry.t0, entry.p0, entry.v0, tm, entry.pz, entry.limits, entry.v_terminal_max,
+        entry.t0,
+        entry.p0,
+        entry.v0,
+        tm,
+        entry.pz,
+        entry.limits,
+        entry.v_terminal_max,
         accept=lambda candidate: rear_end_safe(entry, candidate),
     )
 
@@ -251,12 +255,17 @@ class ZoneCoordinator:
             self.queue.append(crossing)
             self.last = crossing
         else:
-            position = next(
-                i for i, c in enumerate(self.queue) if c.vehicle_id in replans
-            )
+            position = next(i for i, c in enumerate(self.queue) if c.vehicle_id in replans)
             displaced = [
-                Crossing(c.vehicle_id, "cav", c.approach, replans[c.vehicle_id].tm,
-                         replans[c.vehicle_id].v_m, replans[c.vehicle_id].trajectory, c.pz)
+                Crossing(
+                    c.vehicle_id,
+                    "cav",
+                    c.approach,
+                    replans[c.vehicle_id].tm,
+                    replans[c.vehicle_id].v_m,
+                    replans[c.vehicle_id].trajectory,
+                    c.pz,
+                )
                 for c in self.queue[position:]
             ]
             self.queue = self.queue[:position] + [crossing] + displaced
@@ -268,16 +277,24 @@ class ZoneCoordinator:
 
     def _entry(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead):
         return ZoneEntry(
-            vehicle_id, self.spec, approach, t0, p0, v0, pz, limits, v_terminal_max,
-            self.gamma, self.phi, tuple(ahead),
+            vehicle_id,
+            self.spec,
+            approach,
+            t0,
+            p0,
+            v0,
+            pz,
+            limits,
+            v_terminal_max,
+            self.gamma,
+            self.phi,
+            tuple(ahead),
         )
 
     def _insert_earlier(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max):
         for k in range(len(self.queue) - 1, -1, -1):
             displaced = self.queue[k:]
-            if any(
-                c.vehicle_id not in self._records or c.tm <= t0 + COMMIT_S for c in displaced
-            ):
+            if any(c.vehicle_id not in self._records or c.tm <= t0 + COMMIT_S for c in displaced):
                 break  # HDVs and committed CAVs keep their place
             ahead = self.queue[:k]
             own = self.controller.plan(
@@ -293,15 +310,23 @@ class ZoneCoordinator:
                 old, c_pz, c_limits, c_cap = self._records[c.vehicle_id]
                 p, v, _ = old.trajectory.state(t0)
                 new = self.controller.plan(
-                    self._entry(c.vehicle_id, c.approach, t0, float(p), float(v), c_pz,
-                                c_limits, c_cap, order)
+                    self._entry(
+                        c.vehicle_id,
+                        c.approach,
+                        t0,
+                        float(p),
+                        float(v),
+                        c_pz,
+                        c_limits,
+                        c_cap,
+                        order,
+                    )
                 )
                 if new is None:
                     break
                 replans[c.vehicle_id] = new
                 order.append(
-                    Crossing(c.vehicle_id, "cav", c.approach, new.tm, new.v_m, new.trajectory,
-                             c_pz)
+                    Crossing(c.vehicle_id, "cav", c.approach, new.tm, new.v_m, new.trajectory, c_pz)
                 )
             else:
                 return own, replans

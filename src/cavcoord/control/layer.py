@@ -58,6 +58,7 @@ def approach_of(zone_kind: str, route: str) -> str:
 
 
 JOINS_LANE = False  # the study's h = S / v for conflicting lanes (see schedule.py)
+YIELD_MARGIN_S = 1.0  # yield if an uncoordinated foe may be this close to our window [s]
 
 CONFLICTS = {
     "merge": frozenset({frozenset(("main", "ramp"))}),
@@ -185,7 +186,8 @@ class ControlLayer:
             if act.mode in ("plan", "merging"):
                 planned = (
                     self.controller.speed_command(act.plan, t_next)
-                    if act.mode == "plan" else act.plan.v_m
+                    if act.mode == "plan"
+                    else act.plan.v_m
                 )
                 if gap <= delta(v, self.gamma, self.phi) + SWITCH_MARGIN_M or planned > v_safe:
                     self.coordinators[act.route_zone.name].release(vid)
@@ -236,9 +238,9 @@ class ControlLayer:
         rz = act.route_zone
         coordinator = self.coordinators[rz.name]
         window_start = act.plan.tm
-        window_end = act.plan.tm + (
-            coordinator.spec.merging_length_m + self.vehicle_length
-        ) / max(act.plan.v_m, 0.5)
+        window_end = act.plan.tm + (coordinator.spec.merging_length_m + self.vehicle_length) / max(
+            act.plan.v_m, 0.5
+        )
         for other_k, other in self.active.items():
             if other_k == k or other.route_zone.name != rz.name:
                 continue
@@ -256,7 +258,7 @@ class ControlLayer:
             else:
                 start = now + (orz.merge_start - position) / v
                 end = start + (orz.merge_end - orz.merge_start + self.vehicle_length) / v
-            margin = 1.0  # [s], as a driver's gap acceptance would want
+            margin = YIELD_MARGIN_S
             if start < window_end + margin and end > window_start - margin:
                 return True
         return False
@@ -285,7 +287,14 @@ class ControlLayer:
         kind = self.kinds[k]
         vid = self.vehicle_ids[k]
         crossing, plan, replans = coordinator.enter(
-            vid, kind, rz.approach, now, position, speed, rz.merge_start, rz.limits,
+            vid,
+            kind,
+            rz.approach,
+            now,
+            position,
+            speed,
+            rz.merge_start,
+            rz.limits,
             rz.v_terminal_max,
         )
         for other_id, new in replans.items():
@@ -299,10 +308,9 @@ class ControlLayer:
             other.event["replanned"] += 1
             other.event["plan"] = new.case
             other.plan = new
+        case = "estimate"
         if kind == "cav":
             case = plan.case if plan is not None else "infeasible"
-        else:
-            case = "estimate"
         event = {
             "vehicle_id": vid,
             "kind": kind,
@@ -357,8 +365,12 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
     for zone in scenario.zones():
         zones.append(
             ZoneSpec(
-                zone.name, zone.kind, zone.merging_length_m, CONFLICTS[zone.kind],
-                joins_lane=JOINS_LANE, vehicle_length_m=v.length_m,
+                zone.name,
+                zone.kind,
+                zone.merging_length_m,
+                CONFLICTS[zone.kind],
+                joins_lane=JOINS_LANE,
+                vehicle_length_m=v.length_m,
             )
         )
     route_zones: dict[str, list[_RouteZone]] = {}
@@ -368,9 +380,12 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
         for zone in route_zone_list:
             index = [z.name for z in scenario.zones()].index(zone.name)
 
-            def limits_between(a: float, b: float) -> list[float]:
-                return [s.speed_limit_mps for s in spans if s.end_m > a and s.start_m < b
-                        and s.length_m >= 1.0]
+            def limits_between(a: float, b: float, spans=spans) -> list[float]:
+                return [
+                    s.speed_limit_mps
+                    for s in spans
+                    if s.end_m > a and s.start_m < b and s.length_m >= 1.0
+                ]
 
             control = limits_between(zone.control_start_m, zone.merge_start_m)
             merging = limits_between(zone.merge_start_m, zone.merge_end_m)

@@ -12,7 +12,9 @@ Choices where the study is silent (documented in the README):
 - where two approaches continue on one lane after the merging zone (the merge, a roundabout
   entry) the follower ends up behind its conflicting predecessor, so there
   h = max(S, delta(v_i) + l) / v_{i-1}: it enters after i-1 has crossed and at a safe gap;
-- delta(v_i) is evaluated at the CAV's entry speed v_i^0, the speed known when t_i^m is fixed;
+- delta(v_i) is evaluated at min(v_i^0, v_{i-1}(t_{i-1}^m)), the speed the follower can cross
+  with: evaluating it at the entry speed made every delay feed the next (a slow predecessor
+  gave a huge headway, a slower crossing, a huger headway) until traffic crawled at v_min;
 - L is the distance the vehicle actually has left to the merging zone when it is first seen in
   the control zone (at most one step's travel less than L_z);
 - speeds in denominators are floored at v_min, so a vehicle measured at a standstill does not
@@ -67,7 +69,9 @@ def headway(
     of S and delta + l applies.
     """
     speed = max(predecessor.v_m, v_min)
-    rear_end = delta(v0, gamma, phi) + vehicle_length
+    # delta at the speed the follower will cross with: it cannot accelerate in the zone (so at
+    # most v0) and a follower held back by a slower predecessor crosses at about its speed
+    rear_end = delta(min(v0, speed), gamma, phi) + vehicle_length
     if conflicting:
         return (max(merging_length, rear_end) if joins_lane else merging_length) / speed
     return rear_end / speed
@@ -93,7 +97,14 @@ def merging_time(
     if predecessor is None:
         return max(own, fastest)
     h = headway(
-        predecessor, conflicting, v0, merging_length, gamma, phi, v_min, vehicle_length,
+        predecessor,
+        conflicting,
+        v0,
+        merging_length,
+        gamma,
+        phi,
+        v_min,
+        vehicle_length,
         joins_lane,
     )
     cap = t0 + distance / v_min

@@ -382,14 +382,14 @@ def earliest_feasible(
     direct = attempt(tm_request)
     if direct is not None:
         return direct
-    if v_terminal_max is not None and v0 > v_terminal_max:
-        # braking to the cap within D needs (v0^2 - cap^2) / (2 D), whatever the merging time
-        if (v0**2 - v_terminal_max**2) / (2.0 * D) > -limits.u_min + TOL:
-            return None
+    # braking to a terminal cap within D needs (v0^2 - cap^2) / (2 D), whatever the time
+    capped = v_terminal_max is not None and v0 > v_terminal_max
+    if capped and (v0**2 - v_terminal_max**2) / (2.0 * D) > -limits.u_min + TOL:
+        return None
     T_request = tm_request - t0
     T_last = D / limits.v_min if limits.v_min > 0 else math.inf
     probes = [T_request * f for f in (1.02, 1.1, 1.25, 1.5, 2.0, 3.0, 5.0)]
-    probes = [T for T in probes if T < T_last] + ([0.999 * T_last] if T_last < math.inf else [])
+    probes = [T for T in probes if T_last > T] + ([0.999 * T_last] if T_last < math.inf else [])
     low, high = T_request, None
     for T in probes:
         if attempt(t0 + T) is not None:
