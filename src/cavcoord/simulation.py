@@ -10,6 +10,7 @@ contract). libsumo allows one simulation per process; parallel runs need process
 from __future__ import annotations
 
 import json
+import math
 import logging
 import os
 import platform
@@ -70,6 +71,10 @@ EVENT_COLUMNS = {
     "switched": pa.bool_(),
     "switch_time_s": pa.float64(),
     "switch_reason": pa.string(),
+    "switch_gap_m": pa.float64(),
+    "switch_leader": pa.string(),
+    "switch_leader_mode": pa.string(),
+    "switch_phase": pa.string(),
     "plan": pa.string(),
     "planned_cost": pa.float64(),
     "realised_cost": pa.float64(),
@@ -275,6 +280,9 @@ def simulate(
     simulation = libsumo.simulation
     layer = build_control_layer(scenario, corridor, demand, controller)
     controlled: dict[str, int] = {}  # CAVs under our speed commands -> their speed mode
+    perf_counter = time.perf_counter
+    control_s = 0.0  # wall time in the control layer and its commands [s]
+    commanded_vehicle_steps = 0
     min_gap = scenario.vehicles.w99.cc0_m
 
     def leader(vid: str) -> tuple[str, float] | None:
@@ -328,7 +336,9 @@ def simulate(
                 if step % record_every == 0:
                     accel = np.fromiter(map(get_accel, ids), dtype=np.float64, count=count_now)
                     buffer.append(index, now, position, speed, accel)
-                for vid, command, mode in layer.step(now, index, position, speed, leader):
+                control_started = perf_counter()
+                commands = layer.step(now, index, position, speed, leader)
+                for vid, command, mode in commands:
                     if mode == MODE_RELEASE:
                         set_speed(vid, -1.0)
                         set_speed_mode(vid, DEFAULT_SPEED_MODE)
@@ -338,6 +348,8 @@ def simulate(
                         set_speed_mode(vid, mode)
                         controlled[vid] = mode
                     set_speed(vid, command)
+                control_s += perf_counter() - control_started
+                commanded_vehicle_steps += len(commands)
             if simulation.getCollidingVehiclesNumber():
                 for c in simulation.getCollisions():
                     key = (c.collider, c.victim)
@@ -376,6 +388,9 @@ def simulate(
         "vehicles_scheduled": int(count),
         "vehicles_unserved": int(vehicles["unserved"].sum()),
         "collisions": len(collisions),
+        "control_wall_s": control_s,
+        "commanded_vehicle_steps": commanded_vehicle_steps,
+        "controller": getattr(layer.controller, "name", type(layer.controller).__name__),
     }
     return RunResult(
         vehicles=vehicles,
@@ -455,6 +470,13 @@ def _trajectory_table(
 def _event_table(rows: list[dict]) -> pa.Table:
     for row in rows:
         row["tm_error_s"] = row["realised_tm_s"] - row["planned_tm_s"]
+        for key, empty in (
+            ("switch_gap_m", math.nan),
+            ("switch_leader", ""),
+            ("switch_leader_mode", ""),
+            ("switch_phase", ""),
+        ):
+            row.setdefault(key, empty)
         row.pop("cost_spent", None)
     if not rows:
         return pa.table({k: pa.array([], type=t) for k, t in EVENT_COLUMNS.items()})

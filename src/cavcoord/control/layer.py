@@ -44,6 +44,8 @@ MODE_PLAN = 0  # no checks of ours to interfere with the plan; foes already insi
 MODE_FOLLOW = 1 + 8 + 16  # switched CAVs: safe speed and right of way, no accel caps
 MODE_RELEASE = -1  # hand back to the car-following model with SUMO's default checks
 
+ACC_GAP_GAIN = 0.23  # [1/s^2]
+ACC_SPEED_GAIN = 0.07  # [1/s]
 SWITCH_MARGIN_M = 0.0  # switch once the gap reaches delta (study.md 4.5) [m]
 LOOKAHEAD_M = 300.0  # leader search distance [m]
 
@@ -57,8 +59,8 @@ def approach_of(zone_kind: str, route: str) -> str:
     return "main"
 
 
-JOINS_LANE = False  # the study's h = S / v for conflicting lanes (see schedule.py)
-YIELD_MARGIN_S = 1.0  # yield if an uncoordinated foe may be this close to our window [s]
+JOINS_LANE = True  # approaches join one lane after the merge and the roundabout entry
+YIELD_MARGIN_S = 0.3  # yield if an uncoordinated foe may be this close to our window [s]
 
 CONFLICTS = {
     "merge": frozenset({frozenset(("main", "ramp"))}),
@@ -181,7 +183,19 @@ class ControlLayer:
             act.last_speed = v
             found = leader(vid)
             gap = found[1] if found else math.inf
-            v_leader = speed_of.get(self._index_of.get(found[0], -1), 0.0) if found else 0.0
+            leader_k = self._index_of.get(found[0], -1) if found else -1
+            v_leader = speed_of.get(leader_k, 0.0)
+            leader_act = self.active.get(leader_k)
+            # Before the merging zone, a coordinated vehicle of the conflicting approach seen
+            # ahead through the junction is not yet on our lane: the schedule (lateral
+            # constraint) keeps us apart there, not the rear-end constraint.
+            merging_foe = (
+                act.mode == "plan"
+                and leader_act is not None
+                and leader_act.mode in ("plan", "merging")
+                and leader_act.route_zone.name == act.route_zone.name
+                and leader_act.route_zone.approach != act.route_zone.approach
+            )
             v_safe = self._safe_speed(gap, v_leader)
             if act.mode in ("plan", "merging"):
                 planned = (
@@ -189,12 +203,22 @@ class ControlLayer:
                     if act.mode == "plan"
                     else act.plan.v_m
                 )
+            if act.mode in ("plan", "merging") and not merging_foe:
+                # study.md 4.5: the rear-end constraint is active (gap <= delta); and, so that
+                # a switch always comes in time, a gap too short to brake to the leader's
+                # speed at u_min counts as active too
                 if gap <= delta(v, self.gamma, self.phi) + SWITCH_MARGIN_M or planned > v_safe:
                     self.coordinators[act.route_zone.name].release(vid)
                     act.mode = "following"
                     act.event["switched"] = True
                     act.event["switch_time_s"] = now
                     act.event["switch_reason"] = "rear_end"
+                    act.event["switch_gap_m"] = gap
+                    act.event["switch_leader"] = found[0] if found else ""
+                    act.event["switch_leader_mode"] = (
+                        leader_act.mode if leader_act is not None else "outside"
+                    )
+                    act.event["switch_phase"] = "merging" if planned == act.plan.v_m else "plan"
             if act.mode == "plan" and self._must_yield(now, k, act, positions_of, speed_of):
                 self.coordinators[act.route_zone.name].release(vid)
                 act.mode = "yield"
@@ -206,31 +230,43 @@ class ControlLayer:
             if act.mode in ("plan", "merging"):
                 command, mode = planned, MODE_PLAN
             else:  # following: constant time gap delta, never faster than the safe speed
-                command, mode = self._follow(v, gap, v_safe, act), MODE_FOLLOW
+                command, mode = self._follow(v, gap, v_leader, v_safe, act), MODE_FOLLOW
             commands.append((vid, max(0.0, command), mode))
         return commands
 
     def _safe_speed(self, gap: float, v_leader: float) -> float:
-        """Largest speed from which the CAV can still stop behind a leader braking at u_min.
+        """Largest speed from which the CAV can brake at u_min to its leader's speed before
+        the gap shrinks to gamma, after one step's reaction [m/s].
 
-        Krauss's safe speed with reaction time one step and both vehicles braking at |u_min|,
-        keeping the standstill distance gamma [m/s].
+        The leader is assumed to hold its speed (a stopped leader is the worst case of this);
+        assuming it may brake to a standstill at any moment (Krauss) would need about 150 m
+        at 40 m/s, far more than delta, and would switch CAVs that are in no danger.
         """
         if not math.isfinite(gap):
             return math.inf
         b = -self.u_min
-        tau = self.step_s
-        room = v_leader * v_leader + 2.0 * b * (gap - self.gamma)
-        return max(0.0, -b * tau + math.sqrt(max(0.0, (b * tau) ** 2 + room)))
+        room = max(0.0, gap - self.gamma - v_leader * self.step_s)
+        return v_leader + max(
+            0.0, -b * self.step_s + math.sqrt((b * self.step_s) ** 2 + 2 * b * room)
+        )
 
-    def _follow(self, v: float, gap: float, v_safe: float, act: _Active) -> float:
-        """Constant-time-gap following: the speed whose delta fits the gap, within u limits."""
+    def _follow(self, v: float, gap: float, v_leader: float, v_safe: float, act: _Active) -> float:
+        """Constant-time-gap following (ACC): u = k_gap (s - delta(v)) + k_speed (v_L - v).
+
+        The gains are the string-stable ACC gains of Milanes & Shladover (2014), so a
+        disturbance does not grow along a platoon of switched CAVs. u is kept within
+        [u_min, u_max]; the braking-safe speed wins over both if it is lower.
+        """
         limits = act.route_zone.limits
-        target = limits.v_max
         if math.isfinite(gap):
-            target = min(target, max(0.0, (gap - SWITCH_MARGIN_M - self.gamma) / self.phi))
-        u = min(max((target - v) / self.step_s, limits.u_min), limits.u_max)
-        # the safe speed wins over comfort: below it, brake harder than u_min if needed
+            u = ACC_GAP_GAIN * (gap - delta(v, self.gamma, self.phi)) + ACC_SPEED_GAIN * (
+                v_leader - v
+            )
+        else:
+            u = (limits.v_max - v) / self.step_s
+        # no faster than the limit
+        u = min(u, (limits.v_max - v) / self.step_s)
+        u = min(max(u, limits.u_min), limits.u_max)
         return min(v + u * self.step_s, v_safe)
 
     def _must_yield(self, now, k, act, positions_of, speed_of) -> bool:

@@ -1,0 +1,114 @@
+"""Benchmark: the control layer's cost at 0, 50 and 100 % CAVs against bare `sumo -c`.
+
+For each penetration, a 1 h high-volume `cavcoord run` and `sumo -c` on that run's own replay
+files (every vehicle a human driver: the same input) alternate; prints medians over the
+repetitions, the median of per-pair ratios, peak memory, and the control layer's cost in
+microseconds per commanded vehicle-step. Target: at most 2x bare SUMO at 100 %.
+
+    python benchmarks/bench_control.py [--repeats 3] [--duration 3600] [--penetrations 0,50,100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from cavcoord.network import sumo_binary
+
+
+def timed(command: list[str]) -> tuple[float, float]:
+    """Wall time [s] and peak resident memory [MB] of a child process (as bench_run.py)."""
+    with tempfile.TemporaryFile() as errors:  # a file, not a pipe: SUMO's warnings cannot block
+        start = time.perf_counter()
+        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=errors)
+        _, status, usage = os.wait4(process.pid, 0)
+        wall = time.perf_counter() - start
+        if os.waitstatus_to_exitcode(status) != 0:
+            errors.seek(0)
+            raise SystemExit(f"command failed: {' '.join(command)}: {errors.read().decode()}")
+    return wall, usage.ru_maxrss / 1024.0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--duration", type=float, default=3600.0)
+    parser.add_argument("--volume", default="high")
+    parser.add_argument("--record-interval", type=float, default=1.0)
+    parser.add_argument("--penetrations", default="0,50,100", help="comma-separated [%%]")
+    args = parser.parse_args()
+    penetrations = [float(p) for p in args.penetrations.split(",")]
+
+    work = Path(tempfile.mkdtemp(prefix="cavcoord-bench-control-"))
+
+    def cavcoord(penetration: float, out: Path) -> list[str]:
+        return [
+            *(sys.executable, "-m", "cavcoord.cli", "run", "--quiet"),
+            *("--volume", args.volume, "--penetration", f"{penetration:g}"),
+            *("--duration", f"{args.duration:g}", "--record-interval", f"{args.record_interval:g}"),
+            *("--out", str(out)),
+        ]
+
+    try:
+        timed(cavcoord(penetrations[0], work / "warm"))  # warm the network cache
+        runs: dict[float, list[dict]] = {p: [] for p in penetrations}
+        for k in range(args.repeats):
+            for p in penetrations:  # interleaved: a noisy machine hits every case alike
+                out = work / f"p{p:g}-{k}"
+                wall, memory = timed(cavcoord(p, out))
+                meta = json.loads((out / "run.json").read_text())
+                replay = out / "sumo" / "replay.sumocfg"
+                tripinfo = work / f"bare-p{p:g}-{k}.xml"
+                bare, bare_memory = timed(
+                    [sumo_binary(), "-c", str(replay), "--tripinfo-output", str(tripinfo)]
+                )
+                runs[p].append(
+                    {"wall": wall, "mem": memory, "bare": bare, "bare_mem": bare_memory, **meta}
+                )
+                shutil.rmtree(out)
+                tripinfo.unlink(missing_ok=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+    median = statistics.median
+    print(
+        f"{args.volume} volume, {args.duration:g} s simulated, recording every "
+        f"{args.record_interval:g} s, median of {args.repeats} interleaved runs; "
+        f"ratios are medians of per-pair ratios"
+    )
+    print(
+        f"{'CAV %':>5} {'veh':>6} {'whole s':>8} {'sim s':>7} {'sumo s':>7} {'whole/x':>8} "
+        f"{'sim/x':>6} {'peak MB':>8} {'sumo MB':>8} {'us/veh-step':>11} {'ctrl %':>7}"
+    )
+    for p, rows in runs.items():
+        whole = [r["wall"] / r["bare"] for r in rows]
+        inner = [r["wall_s"] / r["bare"] for r in rows]
+        costs = [
+            r["control_wall_s"] / r["commanded_vehicle_steps"] * 1e6
+            for r in rows
+            if r["commanded_vehicle_steps"] > 0
+        ]
+        cost = f"{median(costs):11.2f}" if costs else f"{'n/a':>11}"
+        share = median(r["control_wall_s"] / r["wall_s"] * 100.0 for r in rows)
+        print(
+            f"{p:5g} {rows[0]['vehicles_scheduled']:6d} {median(r['wall'] for r in rows):8.2f} "
+            f"{median(r['wall_s'] for r in rows):7.2f} {median(r['bare'] for r in rows):7.2f} "
+            f"{median(whole):8.2f} {median(inner):6.2f} {max(r['mem'] for r in rows):8.0f} "
+            f"{max(r['bare_mem'] for r in rows):8.0f} {cost} {share:7.1f}"
+        )
+    if 100.0 in runs:
+        ratio = median(r["wall"] / r["bare"] for r in runs[100.0])
+        verdict = "met" if ratio <= 2.0 else "NOT met"
+        print(f"target (whole command at most 2x bare SUMO at 100 %): {ratio:.2f} x, {verdict}")
+
+
+if __name__ == "__main__":
+    main()
