@@ -10,8 +10,8 @@ contract). libsumo allows one simulation per process; parallel runs need process
 from __future__ import annotations
 
 import json
-import math
 import logging
+import math
 import os
 import platform
 import shutil

@@ -140,22 +140,34 @@ def fifo_recursion(entry: ZoneEntry) -> float:
 
 
 def rear_end_safe(entry: ZoneEntry, candidate: Trajectory, step_s: float = 0.1) -> bool:
-    """Whether a candidate keeps the bumper gap to the planned CAV ahead at delta or more.
+    """Whether a candidate keeps the bumper gap to the planned CAVs ahead at delta or more.
 
-    The gap is compared in distance-to-merging-zone coordinates, so vehicles from different
-    routes on one lane compare correctly. If the entry gap is already below delta, the plan
-    must not let it shrink further.
+    Gaps are compared in distance-to-merging-zone coordinates, so vehicles from different
+    routes on one lane compare correctly. Against the same-lane CAV ahead the gap must hold
+    throughout the control zone; where the approaches join one lane, the conflicting CAV
+    that crossed last is the one ahead after the merge, so the gap to it must hold at t^m.
+    If the entry gap is already below delta, the plan must not let it shrink further.
     """
+    length = entry.zone.vehicle_length_m
     ahead = next((c for c in reversed(entry.same_lane) if c.trajectory is not None), None)
-    if ahead is None:
-        return True
-    t = np.arange(candidate.t0, candidate.tm + step_s / 2, step_s)
-    p_ahead, _, _ = ahead.trajectory.state(t)
-    p_own, v_own, _ = candidate.state(t)
-    gap = (p_ahead - ahead.pz) - (p_own - entry.pz) - entry.zone.vehicle_length_m
-    required = entry.gamma + entry.phi * v_own
-    required = np.minimum(required, gap[0]) if gap[0] < required[0] else required
-    return bool(np.all(gap >= required - 1e-6))
+    if ahead is not None:
+        t = np.arange(candidate.t0, candidate.tm + step_s / 2, step_s)
+        p_ahead, _, _ = ahead.trajectory.state(t)
+        p_own, v_own, _ = candidate.state(t)
+        gap = (p_ahead - ahead.pz) - (p_own - entry.pz) - length
+        required = entry.gamma + entry.phi * v_own
+        required = np.minimum(required, gap[0]) if gap[0] < required[0] else required
+        if not np.all(gap >= required - 1e-6):
+            return False
+    if entry.zone.joins_lane:
+        crossed = next((c for c in reversed(entry.conflict_lane) if c.trajectory is not None), None)
+        if crossed is not None:
+            p_other, _, _ = crossed.trajectory.state(candidate.tm)
+            _, v_own, _ = candidate.state(candidate.tm)
+            gap = float(p_other) - crossed.pz - length
+            if gap < entry.gamma + entry.phi * float(v_own) - 1e-6:
+                return False
+    return True
 
 
 def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:

@@ -376,6 +376,10 @@ class ControlLayer:
         # interpolate the crossing within the step (positions are end-of-step)
         act.event["realised_tm_s"] = now - (position - merge_start) / max(speed, 1e-3)
         if act.mode == "plan":
+            # the part of this last step that was still inside the control zone
+            u = (speed - act.last_speed) / self.step_s
+            inside = 1.0 - (position - merge_start) / max(speed * self.step_s, 1e-9)
+            act.effort += 0.5 * u * u * self.step_s * min(max(inside, 0.0), 1.0)
             act.event["realised_cost"] = act.effort
             act.mode = "merging"
 
