@@ -169,26 +169,39 @@ class ControlLayer:
             return commands
         speed_of = dict(zip(index.tolist(), speeds.tolist(), strict=True))
         positions_of = dict(zip(index.tolist(), positions.tolist(), strict=True))
-        t_next = now + self.step_s
         for k, act in list(self.active.items()):
-            if act.mode in ("free", "yield"):
-                continue
-            vid = self.vehicle_ids[k]
             v = speed_of.get(k)
-            if v is None:
+            if act.mode in ("free", "yield") or v is None:
                 continue
-            if act.mode == "plan":
-                u = (v - act.last_speed) / self.step_s
-                act.effort += 0.5 * u * u * self.step_s
-            act.last_speed = v
-            found = leader(vid)
-            gap = found[1] if found else math.inf
-            leader_k = self._index_of.get(found[0], -1) if found else -1
-            v_leader = speed_of.get(leader_k, 0.0)
-            leader_act = self.active.get(leader_k)
-            # Before the merging zone, a coordinated vehicle of the conflicting approach seen
-            # ahead through the junction is not yet on our lane: the schedule (lateral
-            # constraint) keeps us apart there, not the rear-end constraint.
+            command = self._command(now, k, act, v, leader, speed_of, positions_of)
+            if command is not None:
+                commands.append(command)
+        return commands
+
+    def _command(self, now, k, act, v, leader, speed_of, positions_of):
+        """One CAV's command for the next step (and its switches)."""
+        vid = self.vehicle_ids[k]
+        if act.mode == "plan":
+            u = (v - act.last_speed) / self.step_s
+            act.effort += 0.5 * u * u * self.step_s
+        act.last_speed = v
+        found = leader(vid)
+        gap = found[1] if found else math.inf
+        leader_k = self._index_of.get(found[0], -1) if found else -1
+        v_leader = speed_of.get(leader_k, 0.0)
+        leader_act = self.active.get(leader_k)
+        v_safe = self._safe_speed(gap, v_leader)
+        if act.mode in ("plan", "merging"):
+            planned = (
+                self.controller.speed_command(act.plan, now + self.step_s)
+                if act.mode == "plan"
+                else act.plan.v_m
+            )
+            # study.md 4.5: the rear-end constraint is active (gap <= delta); so that a switch
+            # always comes in time, a gap too short to brake to the leader's speed at u_min
+            # counts as active too. Before the merging zone, a coordinated vehicle of the
+            # conflicting approach seen ahead through the junction is not on our lane yet:
+            # the schedule keeps us apart there (the lateral constraint).
             merging_foe = (
                 act.mode == "plan"
                 and leader_act is not None
@@ -196,43 +209,27 @@ class ControlLayer:
                 and leader_act.route_zone.name == act.route_zone.name
                 and leader_act.route_zone.approach != act.route_zone.approach
             )
-            v_safe = self._safe_speed(gap, v_leader)
-            if act.mode in ("plan", "merging"):
-                planned = (
-                    self.controller.speed_command(act.plan, t_next)
-                    if act.mode == "plan"
-                    else act.plan.v_m
-                )
-            if act.mode in ("plan", "merging") and not merging_foe:
-                # study.md 4.5: the rear-end constraint is active (gap <= delta); and, so that
-                # a switch always comes in time, a gap too short to brake to the leader's
-                # speed at u_min counts as active too
-                if gap <= delta(v, self.gamma, self.phi) + SWITCH_MARGIN_M or planned > v_safe:
-                    self.coordinators[act.route_zone.name].release(vid)
-                    act.mode = "following"
-                    act.event["switched"] = True
-                    act.event["switch_time_s"] = now
-                    act.event["switch_reason"] = "rear_end"
-                    act.event["switch_gap_m"] = gap
-                    act.event["switch_leader"] = found[0] if found else ""
-                    act.event["switch_leader_mode"] = (
-                        leader_act.mode if leader_act is not None else "outside"
-                    )
-                    act.event["switch_phase"] = "merging" if planned == act.plan.v_m else "plan"
-            if act.mode == "plan" and self._must_yield(now, k, act, positions_of, speed_of):
-                self.coordinators[act.route_zone.name].release(vid)
-                act.mode = "yield"
-                act.event["switched"] = True
-                act.event["switch_time_s"] = now
-                act.event["switch_reason"] = "yield"
-                commands.append((vid, -1.0, MODE_RELEASE))
-                continue
-            if act.mode in ("plan", "merging"):
-                command, mode = planned, MODE_PLAN
-            else:  # following: constant time gap delta, never faster than the safe speed
-                command, mode = self._follow(v, gap, v_leader, v_safe, act), MODE_FOLLOW
-            commands.append((vid, max(0.0, command), mode))
-        return commands
+            active = gap <= delta(v, self.gamma, self.phi) + SWITCH_MARGIN_M or planned > v_safe
+            if active and not merging_foe:
+                self._switch(now, act, "rear_end")
+                act.event["switch_gap_m"] = gap
+                act.event["switch_leader"] = found[0] if found else ""
+                act.event["switch_leader_mode"] = leader_act.mode if leader_act else "outside"
+                act.event["switch_phase"] = "merging" if planned == act.plan.v_m else "plan"
+        if act.mode == "plan" and self._must_yield(now, k, act, positions_of, speed_of):
+            self._switch(now, act, "yield")
+            return vid, -1.0, MODE_RELEASE
+        if act.mode in ("plan", "merging"):
+            return vid, max(0.0, planned), MODE_PLAN
+        return vid, max(0.0, self._follow(v, gap, v_leader, v_safe, act)), MODE_FOLLOW
+
+    def _switch(self, now: float, act: _Active, reason: str) -> None:
+        """Leave the plan for the rest of the zone: 'rear_end' follows, 'yield' gives way."""
+        self.coordinators[act.route_zone.name].release(self.vehicle_ids[act.k])
+        act.mode = "following" if reason == "rear_end" else "yield"
+        act.event["switched"] = True
+        act.event["switch_time_s"] = now
+        act.event["switch_reason"] = reason
 
     def _safe_speed(self, gap: float, v_leader: float) -> float:
         """Largest speed from which the CAV can brake at u_min to its leader's speed before
