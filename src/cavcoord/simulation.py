@@ -577,7 +577,24 @@ def summary_lines(result: RunResult) -> list[str]:
         )
     else:
         lines.append("test route travel time: no vehicle arrived")
-    lines.append(f"collisions: {result.meta['collisions']}")
+    collisions = result.collisions.to_pandas()
+    by_cav = int((collisions["collider_kind"] == "cav").sum()) if len(collisions) else 0
+    into_cav = (
+        int(((collisions["collider_kind"] != "cav") & (collisions["victim_kind"] == "cav")).sum())
+        if len(collisions)
+        else 0
+    )
+    lines.append(
+        f"collisions: {result.meta['collisions']}"
+        + (f" ({by_cav} caused by a CAV, {into_cav} HDV into CAV)" if len(collisions) else "")
+    )
+    events = result.events.to_pandas()
+    cav_events = events[events["kind"] == "cav"] if len(events) else events
+    if len(cav_events):
+        lines.append(
+            f"CAV zone passages: {len(cav_events)}, switched {int(cav_events['switched'].sum())}"
+            f", without a feasible plan {int((cav_events['plan'] == 'infeasible').sum())}"
+        )
     lines.append(
         f"wall time {result.meta['wall_s']:.1f} s for {result.meta['simulated_s']:g} s simulated"
     )

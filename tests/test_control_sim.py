@@ -1,0 +1,253 @@
+"""CAV coordination in real SUMO runs: safety, plan tracking, switches, the controller interface."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cavcoord.network import build_network, load_corridor
+from cavcoord.scenario import scenario_from_dict
+from cavcoord.simulation import RunConfig, run_to_directory, simulate
+
+pytestmark = pytest.mark.sumo
+
+
+def _run(scenario, penetration, out, duration=3600.0, record=0.1, seed=1):
+    config = RunConfig(scenario, "high", penetration, seed, duration, record_interval_s=record)
+    return run_to_directory(config, out)
+
+
+@pytest.fixture(scope="module")
+def full_cav(scenario, tmp_path_factory):
+    """100 % CAVs at the high volume for a simulated hour."""
+    out = tmp_path_factory.mktemp("cav") / "p100"
+    return out, _run(scenario, 100, out)
+
+
+@pytest.fixture(scope="module")
+def mixed(scenario, tmp_path_factory):
+    runs = {}
+    for p in (20, 50):
+        out = tmp_path_factory.mktemp("cav") / f"p{p}"
+        runs[p] = (out, _run(scenario, p, out, record=1.0))
+    return runs
+
+
+def _events(result) -> pd.DataFrame:
+    return result.events.to_pandas()
+
+
+def _coordinated(events: pd.DataFrame) -> pd.DataFrame:
+    """CAV zone passages that followed a plan up to their merging zone."""
+    cav = events[(events.kind == "cav") & (events.plan != "infeasible")]
+    return cav[~cav.switched & cav.realised_tm_s.notna()]
+
+
+def _trajectories(result) -> pd.DataFrame:
+    t = result.trajectories.to_pandas()
+    for column in ("vehicle_id", "route", "kind", "edge"):
+        t[column] = t[column].astype(str)
+    return t
+
+
+def test_no_collisions_at_full_penetration(full_cav):
+    _, result = full_cav
+    assert result.meta["collisions"] == 0
+    assert len(result.collisions) == 0
+
+
+def test_unswitched_cavs_reach_the_merging_zone_on_time(full_cav):
+    _, result = full_cav
+    ok = _coordinated(_events(result))
+    assert len(ok) > 300
+    assert ok["tm_error_s"].abs().max() < 0.2
+    # every CAV of the run had a zone event in every zone it reached
+    assert set(ok["zone"]) == {"merge", "speed_reduction", "roundabout"}
+
+
+def test_realised_control_effort_matches_the_plan(full_cav):
+    _, result = full_cav
+    ok = _coordinated(_events(result))
+    error = (ok["realised_cost"] - ok["planned_cost"]).abs()
+    assert (error <= 0.05 * ok["planned_cost"] + 0.02).all(), ok.loc[error.idxmax()]
+
+
+def _merging_zone_occupancy(trajectories, corridor, zone):
+    rows = []
+    for route, zones in corridor.route_zones.items():
+        for z in zones:
+            if z.name != zone:
+                continue
+            inside = trajectories[
+                (trajectories.route == route)
+                & (trajectories.position_m >= z.merge_start_m)
+                & (trajectories.position_m < z.merge_end_m)
+            ]
+            approach = (
+                route if zone == "merge" else ("circulating" if route == "roundabout" else "entry")
+            )
+            rows.append(inside.assign(approach=approach)[["time_s", "vehicle_id", "approach"]])
+    return pd.concat(rows)
+
+
+def test_no_two_coordinated_cavs_from_conflicting_approaches_share_a_merging_zone(
+    full_cav, scenario
+):
+    _, result = full_cav
+    corridor = load_corridor(scenario, build_network(scenario))
+    events = _events(result)
+    trajectories = _trajectories(result)
+    for zone in ("merge", "roundabout"):
+        inside = _merging_zone_occupancy(trajectories, corridor, zone)
+        zone_events = events[
+            (events.zone == zone) & (events.kind == "cav") & (events.plan != "infeasible")
+        ].set_index("vehicle_id")
+        inside = inside[inside.vehicle_id.isin(zone_events.index)]
+        switch = zone_events["switch_time_s"].reindex(inside.vehicle_id).to_numpy()
+        coordinated = inside[~(switch <= inside.time_s.to_numpy())]
+        assert len(coordinated) > 200  # not vacuous
+        approaches = coordinated.groupby("time_s")["approach"].nunique()
+        assert (approaches <= 1).all(), approaches[approaches > 1].head()
+
+
+def test_coordinated_cavs_keep_delta_in_control_zones(full_cav, scenario):
+    """Gaps measured on the trajectories, bumper to bumper, along each lane of the corridor."""
+    _, result = full_cav
+    corridor = load_corridor(scenario, build_network(scenario))
+    v = scenario.vehicles
+    t = _trajectories(result)
+    ramp_merge = corridor.route_zones["ramp"][0].merge_start_m
+    shift = ramp_merge - scenario.merge.merge_position_m
+    on_ramp = (t.route == "ramp") & (t.position_m < ramp_merge)
+    t["lane"] = np.where(t.route == "roundabout", "adjacent", np.where(on_ramp, "ramp", "main"))
+    t["lane_m"] = np.where((t.route == "ramp") & ~on_ramp, t.position_m - shift, t.position_m)
+    t = t[t.lane != "adjacent"].sort_values(["time_s", "lane", "lane_m"])
+    t["gap"] = t.groupby(["time_s", "lane"])["lane_m"].shift(-1) - v.length_m - t["lane_m"]
+    t["slack"] = t["gap"] - (v.gamma_m + v.phi_s * t["speed_mps"])
+    events = _coordinated(_events(result))
+    events = events[events.approach != "circulating"]
+    windows = events[["vehicle_id", "zone", "t0_s", "realised_tm_s"]]
+    joined = t.merge(windows, on="vehicle_id")
+    in_zone = joined[(joined.time_s >= joined.t0_s) & (joined.time_s < joined.realised_tm_s)]
+    in_zone = in_zone[in_zone.gap.notna()]
+    assert len(in_zone) > 10_000
+    assert in_zone["slack"].min() >= -0.05, in_zone.nsmallest(3, "slack")
+
+
+def test_mixed_traffic_has_no_collision_caused_by_a_cav_and_logs_switches(mixed):
+    """No CAV runs into anything. (SUMO's W99 lets a human driver that comes within CC0 of a
+    stopped leader creep into it at constant speed; such HDV-into-CAV contacts are reported
+    in collisions.parquet and are not the CAV's doing. See the README.)"""
+    for _p, (_, result) in mixed.items():
+        collisions = result.collisions.to_pandas()
+        assert (collisions.collider_kind != "cav").all(), collisions
+        events = _events(result)
+        switched = events[events.switched]
+        assert len(switched) > 0
+        assert switched["switch_time_s"].notna().all()
+        assert set(switched["switch_reason"]) <= {"rear_end", "yield"}
+        assert (switched["switch_time_s"] >= switched["t0_s"]).all()
+
+
+def test_hdv_estimates_are_recorded_with_their_error(mixed):
+    _, result = mixed[50]
+    events = _events(result)
+    hdv = events[events.kind == "hdv"]
+    assert len(hdv) > 100 and (hdv.plan == "estimate").all()
+    measured = hdv[hdv.realised_tm_s.notna()]
+    np.testing.assert_allclose(measured.tm_error_s, measured.realised_tm_s - measured.planned_tm_s)
+    # at the speed reduction zone an HDV's constant-speed estimate is optimistic: it brakes
+    srz = measured[measured.zone == "speed_reduction"]
+    assert srz.tm_error_s.median() > 0
+
+
+def _deterministic(scenario):
+    data = scenario.model_dump(mode="json")
+    data["vehicles"]["speed_factor_sd"] = 0.0
+    return scenario_from_dict(data, "test")
+
+
+def _lone(kind):
+    return pd.DataFrame(
+        {
+            "vehicle_id": ["main.0"],
+            "route": ["main"],
+            "scheduled_s": [0.0],
+            "cav_draw": [0.5],
+            "kind": [kind],
+        }
+    )
+
+
+def test_lone_cav_drives_at_the_limits_and_is_never_delayed(scenario, tmp_path):
+    scenario = _deterministic(scenario)
+    config = RunConfig(scenario, "low", 100, 1, 200)
+    cav = simulate(config, tmp_path / "cav", demand=_lone("cav"))
+    hdv = simulate(config, tmp_path / "hdv", demand=_lone("hdv"))
+    events = _events(cav).set_index("zone")
+    assert not events.switched.any()
+    for zone in ("merge", "roundabout"):
+        row = events.loc[zone]
+        own = row.t0_s + ({"merge": 400.0, "roundabout": 1000.0}[zone] - row.p0_m) / row.v0_mps
+        assert row.planned_tm_s == pytest.approx(own, abs=1e-6)  # no one to wait for
+        assert row.plan == "unconstrained"
+        assert abs(row.tm_error_s) < 0.2
+    # at the SRZ the reduced limit, not traffic, sets the merging time
+    assert "terminal_speed" in events.loc["speed_reduction"].plan
+    t = _trajectories(cav)
+    inside = t[(t.position_m > 700.2) & (t.position_m < 819.9)]
+    assert inside.speed_mps.max() <= scenario.speed_reduction.speed_limit_mps + 1e-6
+    corridor = load_corridor(scenario, build_network(scenario))
+    limits = np.array([corridor.span_at(p).speed_limit_mps for p in t.position_m])
+    assert (t.speed_mps <= limits + 1e-6).all()
+    # it anticipates the SRZ more gently than the human driver (cav_decel_mps2, then the
+    # energy-optimal braking profile instead of braking at the last moment): a little slower
+    assert cav.vehicles.travel_time_s[0] == pytest.approx(hdv.vehicles.travel_time_s[0], rel=0.05)
+    assert cav.vehicles.travel_time_s[0] >= hdv.vehicles.travel_time_s[0] - 0.1
+
+
+class ConstantSpeed:
+    """A minimal controller written against the interface alone (no inheritance): every CAV
+    keeps its entry speed to the merging zone, ignoring the queue."""
+
+    name = "constant_speed"
+
+    def __init__(self):
+        self.entries = []
+
+    def plan(self, entry):
+        from cavcoord.control.coordinator import Plan
+        from cavcoord.control.trajectory import InfeasibleError, plan
+
+        self.entries.append(entry)
+        tm = entry.t0 + (entry.pz - entry.p0) / max(entry.v0, entry.limits.v_min)
+        try:
+            trajectory = plan(
+                entry.t0, entry.p0, entry.v0, tm, entry.pz, entry.limits, entry.v_terminal_max
+            )
+        except InfeasibleError:
+            return None
+        return Plan(entry.vehicle_id, entry.zone.name, tm, trajectory, "constant_speed")
+
+    def speed_command(self, plan, t_next):
+        return float(plan.trajectory.state(t_next)[1])
+
+
+def test_a_custom_controller_plugs_in_without_touching_the_loop(scenario, tmp_path):
+    controller = ConstantSpeed()
+    result = simulate(RunConfig(scenario, "low", 100, 2, 300), tmp_path, controller=controller)
+    assert result.meta["controller"] == "constant_speed"
+    events = _events(result)
+    cav = events[events.kind == "cav"]
+    assert len(controller.entries) == len(cav) > 10
+    assert set(cav.plan) <= {"constant_speed", "infeasible"}
+    # what the controller received: the zone, the CAV's state and the queue ahead
+    entry = controller.entries[-1]
+    assert entry.zone.name in {"merge", "speed_reduction", "roundabout"}
+    assert entry.pz > entry.p0 and entry.v0 > 0
+    assert all(c.tm <= entry.t0 + 600 for c in entry.queue)
+    kept = cav[(cav.plan == "constant_speed") & (cav.zone != "speed_reduction") & ~cav.switched]
+    kept = kept[kept.realised_tm_s.notna()]
+    assert len(kept) > 10
+    np.testing.assert_allclose(kept.realised_tm_s, kept.planned_tm_s, atol=0.2)
