@@ -65,6 +65,7 @@ EVENT_COLUMNS = {
     "t0_s": pa.float64(),
     "v0_mps": pa.float64(),
     "p0_m": pa.float64(),
+    "requested_tm_s": pa.float64(),
     "planned_tm_s": pa.float64(),
     "realised_tm_s": pa.float64(),
     "tm_error_s": pa.float64(),

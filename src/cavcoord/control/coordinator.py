@@ -217,6 +217,7 @@ class ZoneCoordinator:
     queue: list[Crossing] = field(default_factory=list)
     last: Crossing | None = None  # the most recent vehicle to enter (i - 1 for the next one)
     _records: dict[str, tuple] = field(default_factory=dict)  # planned CAVs that may re-plan
+    last_request: float = float("nan")  # the merging time asked for the last CAV entry [s]
 
     def enter(
         self,
@@ -246,8 +247,13 @@ class ZoneCoordinator:
         plan_ = None
         if kind == "cav":
             ahead = tuple(self.queue) if self.queue else ((self.last,) if self.last else ())
-            plan_ = self.controller.plan(
-                self._entry(vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead)
+            entry = self._entry(vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead)
+            plan_ = self.controller.plan(entry)
+            scheduler = getattr(self.controller, "scheduler", None)
+            self.last_request = (
+                plan_.tm_requested
+                if plan_ is not None
+                else (scheduler(entry) if scheduler is not None else float("nan"))
             )
             if plan_ is None:
                 plan_, replans = self._insert_earlier(
