@@ -251,6 +251,7 @@ def simulate(
     import libsumo
 
     scenario = config.scenario
+    sumo_folder = Path(sumo_folder)
     started = time.perf_counter()
     network = build_network(scenario)
     corridor = load_corridor(scenario, network)

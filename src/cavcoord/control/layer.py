@@ -69,6 +69,25 @@ CONFLICTS = {
 }
 
 
+class _ByVehicle:
+    """Read one of the loop's per-step arrays by vehicle index, without building a dict."""
+
+    __slots__ = ("values", "slot")
+
+    def __init__(self, values: np.ndarray, slot: np.ndarray) -> None:
+        self.values = values
+        self.slot = slot
+
+    def get(self, k: int, default: float | None = None) -> float | None:
+        if k < 0:
+            return default
+        j = self.slot[k]
+        return default if j < 0 else float(self.values[j])
+
+    def __getitem__(self, k: int) -> float:
+        return float(self.values[self.slot[k]])
+
+
 @dataclass
 class _RouteZone:
     """One zone as seen from one route, with the limits that apply there."""
@@ -119,6 +138,8 @@ class ControlLayer:
     active: dict[int, _Active] = field(init=False, default_factory=dict)
     events: list[dict] = field(init=False, default_factory=list)
     _releases: list[str] = field(init=False, default_factory=list)
+    # the active vehicles under our commands (modes plan, merging, following)
+    _controlled: dict[int, _Active] = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         self.coordinators = {
@@ -136,6 +157,9 @@ class ControlLayer:
             self._boundaries[route] = sorted(points)
         count = len(self.vehicle_ids)
         self._index_of = {vid: k for k, vid in enumerate(self.vehicle_ids)}
+        # where each vehicle sits in the loop's current arrays (-1: not in the network)
+        self._slot = np.full(count, -1, dtype=np.int64)
+        self._index_seen = np.empty(0, dtype=np.int64)
         self._cursor = np.zeros(count, dtype=np.int64)
         first = {r: (b[0][0] if b else math.inf) for r, b in self._boundaries.items()}
         self.next_boundary = np.array([first[r] for r in self.routes], dtype=float)
@@ -165,13 +189,17 @@ class ControlLayer:
             (vid, -1.0, MODE_RELEASE) for vid in self._releases
         ]
         self._releases.clear()
-        if not self.active:
+        if not self._controlled:
             return commands
-        speed_of = dict(zip(index.tolist(), speeds.tolist(), strict=True))
-        positions_of = dict(zip(index.tolist(), positions.tolist(), strict=True))
-        for k, act in list(self.active.items()):
+        if index is not self._index_seen:
+            self._slot[self._index_seen] = -1
+            self._slot[index] = np.arange(len(index))
+            self._index_seen = index
+        speed_of = _ByVehicle(speeds, self._slot)
+        positions_of = _ByVehicle(positions, self._slot)
+        for k, act in list(self._controlled.items()):
             v = speed_of.get(k)
-            if act.mode in ("free", "yield") or v is None:
+            if v is None:
                 continue
             command = self._command(now, k, act, v, leader, speed_of, positions_of)
             if command is not None:
@@ -227,6 +255,8 @@ class ControlLayer:
         """Leave the plan for the rest of the zone: 'rear_end' follows, 'yield' gives way."""
         self.coordinators[act.route_zone.name].release(self.vehicle_ids[act.k])
         act.mode = "following" if reason == "rear_end" else "yield"
+        if act.mode == "yield":
+            self._controlled.pop(act.k, None)
         act.event["switched"] = True
         act.event["switch_time_s"] = now
         act.event["switch_reason"] = reason
@@ -281,7 +311,7 @@ class ControlLayer:
                 continue
             if other.plan is not None and other.mode in ("plan", "merging"):
                 continue  # coordinated: the schedule keeps us apart
-            position = positions_of.get(other_k)
+            position = positions_of.get(other_k, None)
             if position is None:
                 continue
             v = max(speed_of.get(other_k, 0.0), 0.5)
@@ -365,6 +395,8 @@ class ControlLayer:
         self.events.append(event)
         mode = "plan" if plan is not None else "free"
         self.active[k] = _Active(k, rz, event, plan, mode, last_speed=speed)
+        if plan is not None:
+            self._controlled[k] = self.active[k]
 
     def _reach_merging(self, now, k, position, speed, merge_start) -> None:
         act = self.active.get(k)
@@ -381,6 +413,7 @@ class ControlLayer:
             act.mode = "merging"
 
     def _exit(self, k: int) -> None:
+        self._controlled.pop(k, None)
         act = self.active.pop(k, None)
         if act is None:
             return
@@ -390,6 +423,7 @@ class ControlLayer:
 
     def vehicle_left(self, k: int) -> None:
         """A vehicle left the network: drop it from any zone it was in."""
+        self._controlled.pop(k, None)
         act = self.active.pop(k, None)
         if act is not None:
             self.coordinators[act.route_zone.name].leave(self.vehicle_ids[k])
