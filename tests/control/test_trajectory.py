@@ -219,3 +219,12 @@ def test_delayed_when_the_requested_time_is_too_early():
     trajectory = plan(0.0, 0.0, 25.0, 6.0, 150.0, limits, v_terminal_max=18.6)
     assert trajectory.tm > 6.0 and trajectory.case.startswith("delayed")
     assert not trajectory.violations(limits, 18.6)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(1.0, 30.0), st.floats(10.0, 300.0), st.floats(0.2, 6.0), st.floats(-0.5, 1.5))
+def test_scalar_speed_agrees_with_the_vectorised_state(v0, D, stretch, where):
+    trajectory = solve(0.0, 0.0, v0, stretch * D / v0, D, LIMITS)
+    assume(trajectory is not None)
+    t = where * trajectory.tm
+    assert trajectory.speed_at(t) == float(trajectory.state(t)[1])

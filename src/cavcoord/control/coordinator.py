@@ -202,8 +202,7 @@ class OptimalCoordination:
         return Plan(entry.vehicle_id, entry.zone.name, tm, trajectory, trajectory.case)
 
     def speed_command(self, plan: Plan, t_next: float) -> float:
-        _, v, _ = plan.trajectory.state(t_next)
-        return float(v)
+        return plan.trajectory.speed_at(t_next)
 
 
 @dataclass

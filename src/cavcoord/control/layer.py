@@ -140,6 +140,7 @@ class ControlLayer:
     _releases: list[str] = field(init=False, default_factory=list)
     # the active vehicles under our commands (modes plan, merging, following)
     _controlled: dict[int, _Active] = field(init=False, default_factory=dict)
+    _uncoordinated: dict[str, list] = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         self.coordinators = {
@@ -197,6 +198,10 @@ class ControlLayer:
             self._index_seen = index
         speed_of = _ByVehicle(speeds, self._slot)
         positions_of = _ByVehicle(positions, self._slot)
+        self._uncoordinated = {}
+        for other_k, other in self.active.items():
+            if other.plan is None or other.mode not in ("plan", "merging"):
+                self._uncoordinated.setdefault(other.route_zone.name, []).append((other_k, other))
         for k, act in list(self._controlled.items()):
             v = speed_of.get(k)
             if v is None:
@@ -255,6 +260,7 @@ class ControlLayer:
         """Leave the plan for the rest of the zone: 'rear_end' follows, 'yield' gives way."""
         self.coordinators[act.route_zone.name].release(self.vehicle_ids[act.k])
         act.mode = "following" if reason == "rear_end" else "yield"
+        self._uncoordinated.setdefault(act.route_zone.name, []).append((act.k, act))
         if act.mode == "yield":
             self._controlled.pop(act.k, None)
         act.event["switched"] = True
@@ -304,13 +310,10 @@ class ControlLayer:
         window_end = act.plan.tm + (coordinator.spec.merging_length_m + self.vehicle_length) / max(
             act.plan.v_m, 0.5
         )
-        for other_k, other in self.active.items():
-            if other_k == k or other.route_zone.name != rz.name:
-                continue
+        # coordinated vehicles are kept apart by the schedule; only the others are checked
+        for other_k, other in self._uncoordinated.get(rz.name, ()):
             if not coordinator.spec.conflicting(other.route_zone.approach, rz.approach):
                 continue
-            if other.plan is not None and other.mode in ("plan", "merging"):
-                continue  # coordinated: the schedule keeps us apart
             position = positions_of.get(other_k, None)
             if position is None:
                 continue

@@ -118,6 +118,21 @@ class Trajectory:
             total += Arc(arc.t_start, end, arc.p0, arc.v0, arc.u0, arc.jerk).cost()
         return total
 
+    def speed_at(self, t: float) -> float:
+        """Speed at one time [m/s]: the scalar fast path of `state` (the same arithmetic, so
+        the same bits), for the per-step loop."""
+        arcs = self.arcs
+        arc = arcs[0]
+        for candidate in reversed(arcs):
+            if candidate.t_start <= t:
+                arc = candidate
+                break
+        if t > self.tm:
+            _, v, _ = self.terminal_state()
+            return v
+        tau = min(max(t - arc.t_start, 0.0), arc.t_end - arc.t_start)
+        return arc.v0 + arc.u0 * tau + 0.5 * arc.jerk * tau**2
+
     def state(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position [m], speed [m/s] and control [m/s^2] at times t (vectorised).
 
