@@ -130,7 +130,7 @@ def test_trajectory_positions_agree_with_sumo_lane_positions(scenario, high_run,
             "--fcd-output",
             str(fcd),
             "--fcd-output.attributes",
-            "lane,pos,speed",
+            "lane,pos,speed,acceleration",
         ],
         check=True,
         capture_output=True,
@@ -141,9 +141,18 @@ def test_trajectory_positions_agree_with_sumo_lane_positions(scenario, high_run,
         for veh in step.vehicle or []:
             if veh.id.startswith("main."):
                 rows.append(
-                    (veh.id, round(float(step.time), 1), veh.lane, float(veh.pos), float(veh.speed))
+                    (
+                        veh.id,
+                        round(float(step.time), 1),
+                        veh.lane,
+                        float(veh.pos),
+                        float(veh.speed),
+                        float(veh.acceleration),
+                    )
                 )
-    fcd_table = pd.DataFrame(rows, columns=["vehicle_id", "time_s", "lane", "pos", "speed"])
+    fcd_table = pd.DataFrame(
+        rows, columns=["vehicle_id", "time_s", "lane", "pos", "speed", "acceleration"]
+    )
     assert len(fcd_table) > 500
     fcd_table["corridor_m"] = [
         corridor.position(lane, pos)
@@ -156,6 +165,8 @@ def test_trajectory_positions_agree_with_sumo_lane_positions(scenario, high_run,
     assert len(joined) == len(fcd_table)
     np.testing.assert_allclose(joined["position_m"], joined["corridor_m"], atol=0.01)
     np.testing.assert_allclose(joined["speed_mps"], joined["speed"], atol=0.01)
+    # accelerations are derived from the speeds in the loop: they must be SUMO's
+    np.testing.assert_allclose(joined["accel_mps2"], joined["acceleration"], atol=0.01)
 
 
 def test_same_configuration_and_seed_give_identical_tables(scenario, tmp_path):

@@ -270,6 +270,7 @@ def simulate(
     arrival = np.full(count, np.nan)
     offset = np.zeros(count)  # lane position of the front bumper at insertion [m]
     distance = np.full(count, np.nan)  # odometer at the last step the vehicle was seen [m]
+    last_speed = np.zeros(count)  # speed at the previous step [m/s]
     buffer = TrajectoryBuffer()
     collisions: dict[tuple[str, str], dict] = {}
 
@@ -308,6 +309,8 @@ def simulate(
     try:
         ids: tuple[str, ...] = ()
         index = np.empty(0, dtype=np.int32)
+        departed: tuple[str, ...] = ()
+        slot_of = {}.__getitem__
         report_every = max(1, int(round(10.0 / step_s)))
         for step in range(1, steps + 1):
             # SUMO labels a step with the time at its start (tripinfo, FCD): insertions,
@@ -325,6 +328,8 @@ def simulate(
             if departed or arrived:
                 ids = vehicle.getIDList()
                 index = np.fromiter((index_of[v] for v in ids), dtype=np.int32, count=len(ids))
+                slots = {vid: j for j, vid in enumerate(ids)} if departed else {}
+                slot_of = slots.__getitem__
                 for vid in departed:
                     k = index_of[vid]
                     depart[k] = now
@@ -336,8 +341,14 @@ def simulate(
                 distance[index] = odometer
                 position = odometer + offset[index]
                 if step % record_every == 0:
-                    accel = np.fromiter(map(get_accel, ids), dtype=np.float64, count=count_now)
+                    # SUMO's acceleration is the last step's speed change over the step, so it
+                    # is derived from the speeds read anyway; a vehicle inserted in this step
+                    # has no previous speed and is asked.
+                    accel = (speed - last_speed[index]) / step_s
+                    for vid in departed:
+                        accel[slot_of(vid)] = get_accel(vid)
                     buffer.append(index, now, position, speed, accel)
+                last_speed[index] = speed
                 control_started = perf_counter()
                 commands = layer.step(now, index, position, speed, leader)
                 for vid, command, mode in commands:
