@@ -10,27 +10,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 from cavcoord.network import sumo_binary
 
-
-def timed(command: list[str]) -> tuple[float, float]:
-    """Wall time [s] and peak resident memory [MB] of a child process."""
-    start = time.perf_counter()
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(process.pid, 0)
-    wall = time.perf_counter() - start
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise SystemExit(f"command failed: {' '.join(command)}: {process.stderr.read().decode()}")
-    return wall, usage.ru_maxrss / 1024.0
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import timed  # noqa: E402
 
 
 def main() -> None:

@@ -435,8 +435,9 @@ def plan(
 ) -> Trajectory:
     """The trajectory a CAV drives: optimal for tm_request if feasible, else the earliest later.
 
-    Raises `InfeasibleError` when no merging time within 10 minutes admits a feasible
-    trajectory (for instance a zone too short to brake to the SRZ limit at u_min).
+    Raises `InfeasibleError` when no later merging time admits a feasible trajectory either
+    (for instance a zone too short to brake to the SRZ limit at u_min, or a request so late
+    that even v_min arrives too early).
     """
     found = earliest_feasible(t0, p0, v0, tm_request, pz, limits, v_terminal_max, accept)
     if found is None:

@@ -1,0 +1,25 @@
+"""Helpers shared by the benchmark scripts."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import tempfile
+import time
+
+
+def timed(command: list[str]) -> tuple[float, float]:
+    """Wall time [s] and peak resident memory [MB] of a child process.
+
+    The child's stderr goes to a file, not a pipe, so that a run printing many SUMO warnings
+    cannot block on a full pipe while we wait for it.
+    """
+    with tempfile.TemporaryFile() as errors:
+        start = time.perf_counter()
+        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=errors)
+        _, status, usage = os.wait4(process.pid, 0)
+        wall = time.perf_counter() - start
+        if os.waitstatus_to_exitcode(status) != 0:
+            errors.seek(0)
+            raise SystemExit(f"command failed: {' '.join(command)}: {errors.read().decode()}")
+    return wall, usage.ru_maxrss / 1024.0
