@@ -116,24 +116,24 @@ def test_travel_times_agree_with_sumo_tripinfo(high_run):
     np.testing.assert_allclose(joined["distance_m"], joined["length"], atol=0.01)
 
 
+def replay(run_dir, *options: str) -> None:
+    """Run bare `sumo -c` on a run directory's replay configuration."""
+    config = str(run_dir / "sumo" / "replay.sumocfg")
+    subprocess.run([sumo_binary(), "-c", config, *options], check=True, capture_output=True)
+
+
 def test_trajectory_positions_agree_with_sumo_lane_positions(scenario, high_run, tmp_path):
     """Our corridor positions against SUMO's own FCD (lane, position) of the replayed run."""
     out, result = high_run
     fcd = tmp_path / "fcd.xml"
-    subprocess.run(
-        [
-            sumo_binary(),
-            "-c",
-            str(out / "sumo" / "replay.sumocfg"),
-            "--end",
-            "200",
-            "--fcd-output",
-            str(fcd),
-            "--fcd-output.attributes",
-            "lane,pos,speed,acceleration",
-        ],
-        check=True,
-        capture_output=True,
+    replay(
+        out,
+        "--end",
+        "200",
+        "--fcd-output",
+        str(fcd),
+        "--fcd-output.attributes",
+        "lane,pos,speed,acceleration",
     )
     corridor = load_corridor(scenario, build_network(scenario))
     rows = []
@@ -271,23 +271,13 @@ def test_run_directory_follows_the_output_contract(high_run, scenario):
 def test_replay_configuration_reproduces_the_baseline_traffic(high_run, tmp_path):
     out, result = high_run
     tripinfo = tmp_path / "replay-tripinfo.xml"
-    subprocess.run(
-        [
-            sumo_binary(),
-            "-c",
-            str(out / "sumo" / "replay.sumocfg"),
-            "--tripinfo-output",
-            str(tripinfo),
-        ],
-        check=True,
-        capture_output=True,
-    )
-    replay = _tripinfo(tripinfo)
+    replay(out, "--tripinfo-output", str(tripinfo))
+    replayed = _tripinfo(tripinfo)
     ours = result.vehicles.set_index("vehicle_id")
     ours = ours[ours["status"] == "arrived"]
     # at 0 % penetration the replay is the same traffic: the same trips to the step
-    assert len(replay) == len(ours)
-    np.testing.assert_allclose(replay.loc[ours.index, "duration"], ours["travel_time_s"])
+    assert len(replayed) == len(ours)
+    np.testing.assert_allclose(replayed.loc[ours.index, "duration"], ours["travel_time_s"])
 
 
 def test_record_interval_thins_trajectories(low_run, scenario):
