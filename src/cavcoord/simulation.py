@@ -67,6 +67,7 @@ EVENT_COLUMNS = {
     "p0_m": pa.float64(),
     "requested_tm_s": pa.float64(),
     "planned_tm_s": pa.float64(),
+    "planned_vm_mps": pa.float64(),
     "realised_tm_s": pa.float64(),
     "tm_error_s": pa.float64(),
     "switched": pa.bool_(),

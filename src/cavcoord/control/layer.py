@@ -371,6 +371,7 @@ class ControlLayer:
             other.event["planned_cost"] = other.event.get("cost_spent", 0.0) + spent + new.cost()
             other.event["cost_spent"] = other.event.get("cost_spent", 0.0) + spent
             other.event["planned_tm_s"] = new.tm
+            other.event["planned_vm_mps"] = new.v_m
             other.event["replanned"] += 1
             other.event["plan"] = new.case
             other.plan = new
@@ -391,6 +392,7 @@ class ControlLayer:
             "switch_time_s": math.nan,
             "switch_reason": "",
             "plan": case,
+            "planned_vm_mps": plan.v_m if plan is not None else crossing.v_m,
             "planned_cost": plan.cost() if plan is not None else math.nan,
             "realised_cost": math.nan,
             "replanned": 0,
