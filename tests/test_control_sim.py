@@ -59,7 +59,15 @@ def test_no_collisions_at_full_penetration(full_cav):
 
 def test_unswitched_cavs_reach_the_merging_zone_on_time(full_cav):
     _, result = full_cav
-    ok = _coordinated(_events(result))
+    events = _events(result)
+    cav = events[events.kind == "cav"]
+    # the scheduler's request is recorded, and a plan never merges before it
+    assert cav.requested_tm_s.notna().all()
+    planned = cav[
+        (cav.plan != "infeasible") & (cav.replanned == 0) & ~cav.plan.str.startswith("resequenced")
+    ]
+    assert (planned.planned_tm_s >= planned.requested_tm_s - 1e-6).all()
+    ok = _coordinated(events)
     assert len(ok) > 300
     assert ok["tm_error_s"].abs().max() < 0.2
     # every CAV of the run had a zone event in every zone it reached

@@ -258,6 +258,14 @@ class ZoneCoordinator:
                 plan_, replans = self._insert_earlier(
                     vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max
                 )
+                if plan_ is not None:
+                    plan_ = Plan(
+                        plan_.vehicle_id,
+                        plan_.zone,
+                        plan_.tm_requested,
+                        plan_.trajectory,
+                        f"resequenced:{plan_.case}",
+                    )
         if plan_ is not None:
             crossing = Crossing(
                 vehicle_id, "cav", approach, plan_.tm, plan_.v_m, plan_.trajectory, pz

@@ -386,6 +386,7 @@ class ControlLayer:
             "t0_s": now,
             "v0_mps": speed,
             "p0_m": position,
+            "requested_tm_s": coordinator.last_request if kind == "cav" else math.nan,
             "planned_tm_s": crossing.tm,
             "realised_tm_s": math.nan,
             "switched": False,
