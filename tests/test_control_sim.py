@@ -259,3 +259,16 @@ def test_a_custom_controller_plugs_in_without_touching_the_loop(scenario, tmp_pa
     kept = kept[kept.realised_tm_s.notna()]
     assert len(kept) > 10
     np.testing.assert_allclose(kept.realised_tm_s, kept.planned_tm_s, atol=0.2)
+
+
+def test_cavs_enter_the_speed_reduction_zone_at_most_at_its_limit(full_cav, scenario):
+    _, result = full_cav
+    limit = scenario.speed_reduction.speed_limit_mps
+    events = _events(result)
+    srz = events[(events.zone == "speed_reduction") & (events.kind == "cav")]
+    planned = srz[srz.plan != "infeasible"]
+    assert len(planned) > 300
+    assert (planned.planned_vm_mps <= limit + 1e-6).all()
+    t = _trajectories(result)
+    inside = t[(t.route == "main") & (t.position_m > 700.2) & (t.position_m < 819.9)]
+    assert inside.speed_mps.max() <= limit + 1e-6
