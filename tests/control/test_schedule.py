@@ -116,3 +116,35 @@ def test_infeasible_cav_is_left_uncontrolled_and_estimated():
     crossing, plan, _ = coordinator.enter("c", "cav", "main", 0.0, 380.0, 40.0, 400.0, limits, 5.0)
     assert plan is None and crossing.kind == "cav"
     assert crossing.tm == pytest.approx(0.5)
+
+
+def test_resequencing_never_moves_a_same_lane_vehicle_back():
+    """A fast CAV that cannot wait goes before conflicting CAVs only, never before the CAV
+    physically ahead of it on its own lane."""
+    coordinator = _coordinator()
+    main = Limits(-3.0, 1.5, V_MIN, 40.0)
+    ramp = Limits(-3.0, 1.5, V_MIN, 40.0)
+    _, slow, _ = coordinator.enter("r1", "cav", "ramp", 0.0, 83.0, 15.0, 233.0, ramp)
+    _, ahead, _ = coordinator.enter("m1", "cav", "main", 0.5, 250.0, 40.0, 400.0, main)
+    assert slow is not None and ahead is not None
+    # m2 right behind m1 at 40 m/s: it can be held back far less than FIFO behind r1 asks
+    _, plan, replans = coordinator.enter("m2", "cav", "main", 1.0, 250.0, 40.0, 400.0, main)
+    order = [c.vehicle_id for c in coordinator.queue]
+    assert plan is not None and plan.case.startswith("resequenced")
+    assert order == ["m1", "m2", "r1"]  # before the ramp CAV, behind the CAV on its lane
+    assert list(replans) == ["r1"]
+    times = [c.tm for c in coordinator.queue]
+    assert times == sorted(times)
+
+
+def test_a_released_cav_is_scheduled_from_its_measured_state():
+    coordinator = _coordinator()
+    limits = Limits(-3.0, 1.5, V_MIN, V_MAX)
+    crossing, plan, _ = coordinator.enter("c1", "cav", "main", 0.0, 250.0, 20.0, 400.0, limits)
+    assert plan is not None and coordinator.queue[0].trajectory is not None
+    # it switched at t = 3 s, 100 m before its merging zone, slowed to 5 m/s
+    coordinator.release("c1", 3.0, 300.0, 5.0, V_MIN)
+    replaced = coordinator.queue[0]
+    assert replaced.trajectory is None
+    assert replaced.tm == pytest.approx(3.0 + 100.0 / 5.0)
+    assert coordinator.last.tm == pytest.approx(replaced.tm)

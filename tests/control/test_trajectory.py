@@ -11,6 +11,7 @@ from scipy.optimize import minimize
 from cavcoord.control.trajectory import (
     InfeasibleError,
     Limits,
+    earliest_feasible,
     free_cost,
     free_feasible,
     plan,
@@ -228,3 +229,20 @@ def test_scalar_speed_agrees_with_the_vectorised_state(v0, D, stretch, where):
     assume(trajectory is not None)
     t = where * trajectory.tm
     assert trajectory.speed_at(t) == float(trajectory.state(t)[1])
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(1.0, 30.0), st.floats(10.0, 300.0), st.floats(0.2, 1.2))
+def test_earliest_feasible_is_never_earlier_than_requested(v0, D, fraction):
+    limits = Limits(-3.0, 1.5, 2.0, 40.0)
+    tm = fraction * D / limits.v_min  # up to past the slowest feasible arrival
+    found = earliest_feasible(0.0, 0.0, v0, tm, D, limits)
+    assert found is None or found.tm >= tm - 1e-9
+
+
+def test_reported_edge_cases():
+    limits = Limits(-3.0, 1.5, 2.0, 40.0)
+    # a request right at D / v_min: nothing later exists, and nothing earlier may be returned
+    assert earliest_feasible(0, 0, 2.1, 75.0, 150.0, limits) is None
+    # the u-bound arc holding exactly to the end (ramp of length 0) must not divide by zero
+    assert solve(0, 0, 10, 4, 16, limits) is None

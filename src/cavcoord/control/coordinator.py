@@ -319,8 +319,15 @@ class ZoneCoordinator:
     def _insert_earlier(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max):
         for k in range(len(self.queue) - 1, -1, -1):
             displaced = self.queue[k:]
-            if any(c.vehicle_id not in self._records or c.tm <= t0 + COMMIT_S for c in displaced):
-                break  # HDVs and committed CAVs keep their place
+            if any(
+                c.vehicle_id not in self._records
+                or c.tm <= t0 + COMMIT_S
+                or not self.spec.conflicting(c.approach, approach)
+                for c in displaced
+            ):
+                # HDVs, switched and committed CAVs keep their place, and so does any vehicle
+                # on our own lane: it is physically ahead of us.
+                break
             ahead = self.queue[:k]
             own = self.controller.plan(
                 self._entry(vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead)
@@ -357,9 +364,25 @@ class ZoneCoordinator:
                 return own, replans
         return None, {}
 
-    def release(self, vehicle_id: str) -> None:
-        """A CAV stopped following its plan (it switched): it can no longer be re-planned."""
-        self._records.pop(vehicle_id, None)
+    def release(self, vehicle_id: str, t: float, p: float, v: float, v_min: float) -> None:
+        """A CAV stopped following its plan (it switched or yields).
+
+        It can no longer be re-planned, and its abandoned plan must not schedule the vehicles
+        behind it: its place in the queue now holds an estimate from its measured state, as
+        for an HDV (t + remaining distance / speed), without a trajectory.
+        """
+        record = self._records.pop(vehicle_id, None)
+        for i, c in enumerate(self.queue):
+            if c.vehicle_id == vehicle_id:
+                pz = record[1] if record is not None else c.pz
+                if pz == pz:  # a known merging-zone position (not NaN)
+                    estimate = hdv_estimate(vehicle_id, c.approach, t, v, max(pz - p, 0.0), v_min)
+                    self.queue[i] = Crossing(
+                        vehicle_id, "cav", c.approach, estimate.tm, estimate.v_m, None, pz
+                    )
+                    if self.last is not None and self.last.vehicle_id == vehicle_id:
+                        self.last = self.queue[i]
+                break
 
     def leave(self, vehicle_id: str) -> None:
         """Remove a vehicle that has left the merging zone (or the network)."""

@@ -244,21 +244,23 @@ class ControlLayer:
             )
             active = gap <= delta(v, self.gamma, self.phi) + SWITCH_MARGIN_M or planned > v_safe
             if active and not merging_foe:
-                self._switch(now, act, "rear_end")
+                self._switch(now, act, "rear_end", positions_of[k], v)
                 act.event["switch_gap_m"] = gap
                 act.event["switch_leader"] = found[0] if found else ""
                 act.event["switch_leader_mode"] = leader_act.mode if leader_act else "outside"
                 act.event["switch_phase"] = "merging" if planned == act.plan.v_m else "plan"
         if act.mode == "plan" and self._must_yield(now, k, act, positions_of, speed_of):
-            self._switch(now, act, "yield")
+            self._switch(now, act, "yield", positions_of[k], v)
             return vid, -1.0, MODE_RELEASE
         if act.mode in ("plan", "merging"):
             return vid, max(0.0, planned), MODE_PLAN
         return vid, max(0.0, self._follow(v, gap, v_leader, v_safe, act)), MODE_FOLLOW
 
-    def _switch(self, now: float, act: _Active, reason: str) -> None:
+    def _switch(self, now: float, act: _Active, reason: str, position: float, v: float) -> None:
         """Leave the plan for the rest of the zone: 'rear_end' follows, 'yield' gives way."""
-        self.coordinators[act.route_zone.name].release(self.vehicle_ids[act.k])
+        self.coordinators[act.route_zone.name].release(
+            self.vehicle_ids[act.k], now, position, v, act.route_zone.limits.v_min
+        )
         act.mode = "following" if reason == "rear_end" else "yield"
         self._uncoordinated.setdefault(act.route_zone.name, []).append((act.k, act))
         if act.mode == "yield":

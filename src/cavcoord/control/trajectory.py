@@ -255,6 +255,8 @@ def _bound_then_ramp(t0, p0, v0, T, D, bound) -> Trajectory | None:
     if r > T + 1e-12:
         return None
     r = min(r, T)
+    if r <= 0.0:  # the bound holds to the end: u(tm) = bound, not 0; not this family
+        return None
     return Trajectory(_chain(t0, p0, v0, [(T - r, bound, 0.0), (r, bound, -bound / r)]), "")
 
 
@@ -404,7 +406,9 @@ def earliest_feasible(
     T_request = tm_request - t0
     T_last = D / limits.v_min if limits.v_min > 0 else math.inf
     probes = [T_request * f for f in (1.02, 1.1, 1.25, 1.5, 2.0, 3.0, 5.0)]
-    probes = [T for T in probes if T_last > T] + ([0.999 * T_last] if T_last < math.inf else [])
+    probes = [T for T in probes if T_last > T]
+    if T_last < math.inf and 0.999 * T_last > T_request:
+        probes.append(0.999 * T_last)
     low, high = T_request, None
     for T in probes:
         if attempt(t0 + T) is not None:
