@@ -42,10 +42,13 @@ ENTER_CONTROL, ENTER_MERGING, EXIT_MERGING = 0, 1, 2
 MODE_PLAN = 0  # no checks of ours to interfere with the plan; foes already inside a junction
 #               are still regarded (bit 32 unset), a last net under the coordination
 MODE_FOLLOW = 1 + 8 + 16  # switched CAVs: safe speed and right of way, no accel caps
+MODE_GUARD = 1 + 2 + 4  # the creep guard: safe speed, within accel/decel, at a standstill
 MODE_RELEASE = -1  # hand back to the car-following model with SUMO's default checks
 
 ACC_GAP_GAIN = 0.23  # [1/s^2]
 ACC_SPEED_GAIN = 0.07  # [1/s]
+CREEP_SPEED_MPS = 1.0  # a CAV slower than this within CREEP_GAP_M of its leader is stopped
+CREEP_GAP_M = 1.0  # [m] beyond gamma
 SWITCH_MARGIN_M = 0.0  # switch once the gap reaches delta (study.md 4.5) [m]
 LOOKAHEAD_M = 300.0  # leader search distance [m]
 
@@ -141,6 +144,7 @@ class ControlLayer:
     # the active vehicles under our commands (modes plan, merging, following)
     _controlled: dict[int, _Active] = field(init=False, default_factory=dict)
     _uncoordinated: dict[str, list] = field(init=False, default_factory=dict)
+    _guarded: dict[int, str] = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         self.coordinators = {
@@ -161,6 +165,7 @@ class ControlLayer:
         # where each vehicle sits in the loop's current arrays (-1: not in the network)
         self._slot = np.full(count, -1, dtype=np.int64)
         self._index_seen = np.empty(0, dtype=np.int64)
+        self._is_cav = np.asarray(self.kinds) == "cav"
         self._cursor = np.zeros(count, dtype=np.int64)
         first = {r: (b[0][0] if b else math.inf) for r, b in self._boundaries.items()}
         self.next_boundary = np.array([first[r] for r in self.routes], dtype=float)
@@ -190,6 +195,7 @@ class ControlLayer:
             (vid, -1.0, MODE_RELEASE) for vid in self._releases
         ]
         self._releases.clear()
+        commands += self._creep_guard(index, speeds, leader)
         if not self._controlled:
             return commands
         if index is not self._index_seen:
@@ -209,6 +215,35 @@ class ControlLayer:
             command = self._command(now, k, act, v, leader, speed_of, positions_of)
             if command is not None:
                 commands.append(command)
+        return commands
+
+    def _creep_guard(self, index, speeds, leader) -> list[tuple[str, float, int]]:
+        """Stop a CAV that W99 lets creep into a stopped leader.
+
+        SUMO's W99 sets a = 0 when the leader is stopped and the gap is below CC0 (its
+        regime A), so a follower still rolling there creeps into the leader at constant
+        speed. CAVs driving W99 between zones get this guard: when rolling slowly within
+        gamma + 1 m of a slower leader, they are held at a standstill until the gap opens.
+        Vehicles under a plan or following are not concerned (their own laws keep the gap).
+        """
+        commands = []
+        rolling = index[(speeds > 0.0) & (speeds < CREEP_SPEED_MPS) & self._is_cav[index]]
+        for k in rolling.tolist():
+            if k in self._controlled or k in self._guarded:
+                continue
+            vid = self.vehicle_ids[k]
+            found = leader(vid)
+            if found is not None and found[1] < self.gamma + CREEP_GAP_M:
+                self._guarded[k] = vid
+                commands.append((vid, 0.0, MODE_GUARD))
+        for k, vid in list(self._guarded.items()):
+            found = leader(vid)
+            if found is None or found[1] >= self.gamma + CREEP_GAP_M + 0.5:
+                del self._guarded[k]
+                if k not in self._controlled:
+                    commands.append((vid, -1.0, MODE_RELEASE))
+            elif k not in self._controlled:
+                commands.append((vid, 0.0, MODE_GUARD))
         return commands
 
     def _command(self, now, k, act, v, leader, speed_of, positions_of):
@@ -432,6 +467,7 @@ class ControlLayer:
     def vehicle_left(self, k: int) -> None:
         """A vehicle left the network: drop it from any zone it was in."""
         self._controlled.pop(k, None)
+        self._guarded.pop(k, None)
         act = self.active.pop(k, None)
         if act is not None:
             self.coordinators[act.route_zone.name].leave(self.vehicle_ids[k])
