@@ -178,7 +178,7 @@ class Vehicles(_Frozen):
     emergency_decel_mps2: float = Field(
         9.0, gt=0, description="emergency deceleration SUMO may use to avoid a collision [m/s^2]"
     )
-    v_min_mps: float = Field(2.0, gt=0, description="minimum speed v_min in control zones [m/s]")
+    v_min_mps: float = Field(5.0, gt=0, description="minimum speed v_min in control zones [m/s]")
     gamma_m: float = Field(1.5, ge=0, description="standstill distance gamma of delta [m]")
     phi_s: float = Field(
         1.2, gt=0, description="safe time headway phi of delta = gamma + phi v [s]"
