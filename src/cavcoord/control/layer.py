@@ -166,6 +166,7 @@ class ControlLayer:
         self._slot = np.full(count, -1, dtype=np.int64)
         self._index_seen = np.empty(0, dtype=np.int64)
         self._is_cav = np.asarray(self.kinds) == "cav"
+        self._any_cav = bool(self._is_cav.any())
         self._cursor = np.zeros(count, dtype=np.int64)
         first = {r: (b[0][0] if b else math.inf) for r, b in self._boundaries.items()}
         self.next_boundary = np.array([first[r] for r in self.routes], dtype=float)
@@ -227,6 +228,8 @@ class ControlLayer:
         Vehicles under a plan or following are not concerned (their own laws keep the gap).
         """
         commands = []
+        if not self._any_cav:
+            return commands
         rolling = index[(speeds > 0.0) & (speeds < CREEP_SPEED_MPS) & self._is_cav[index]]
         for k in rolling.tolist():
             if k in self._controlled or k in self._guarded:
