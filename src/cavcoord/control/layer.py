@@ -14,8 +14,15 @@ and a way to ask for a vehicle's leader; it returns the commands for the CAVs. W
 - makes a CAV yield (hand it to SUMO's right-of-way rules) when a vehicle on a conflicting
   approach that is not following a coordinated plan (an HDV, or a switched CAV) is predicted in
   the merging zone during its own crossing;
-- records one event row per vehicle and zone: entry state, planned and realised merging times,
-  switches, the plan's case, and the planned and realised control effort.
+- holds a CAV between zones at a standstill when SUMO's W99 would let it creep into a stopped
+  leader (the creep guard);
+- records one event row per vehicle and zone: entry state, requested, planned and realised
+  merging times, the planned crossing speed, switches, the plan's case, and the planned and
+  realised control effort.
+
+Speed modes: planned CAVs run with mode 0 (our commands only; foes already inside a junction
+are still regarded), switched ones with 25 (safe speed, right of way), released ones go back
+to SUMO's default 31.
 """
 
 from __future__ import annotations
