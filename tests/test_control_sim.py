@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+from helpers import deterministic_drivers, lone_vehicle  # noqa: E402
 
+from cavcoord.control.layer import approach_of
 from cavcoord.network import build_network, load_corridor
-from cavcoord.scenario import scenario_from_dict
 from cavcoord.simulation import RunConfig, run_to_directory, simulate
 
 pytestmark = pytest.mark.sumo
@@ -30,7 +31,7 @@ def mixed(scenario, tmp_path_factory):
     runs = {}
     for p in (20, 50):
         out = tmp_path_factory.mktemp("cav") / f"p{p}"
-        runs[p] = (out, _run(scenario, p, out, record=1.0))
+        runs[p] = (out, _run(scenario, p, out, record=0.1))
     return runs
 
 
@@ -92,9 +93,7 @@ def _merging_zone_occupancy(trajectories, corridor, zone):
                 & (trajectories.position_m >= z.merge_start_m)
                 & (trajectories.position_m < z.merge_end_m)
             ]
-            approach = (
-                route if zone == "merge" else ("circulating" if route == "roundabout" else "entry")
-            )
+            approach = approach_of(zone, route)
             rows.append(inside.assign(approach=approach)[["time_s", "vehicle_id", "approach"]])
     return pd.concat(rows)
 
@@ -170,29 +169,11 @@ def test_hdv_estimates_are_recorded_with_their_error(mixed):
     assert srz.tm_error_s.median() > 0
 
 
-def _deterministic(scenario):
-    data = scenario.model_dump(mode="json")
-    data["vehicles"]["speed_factor_sd"] = 0.0
-    return scenario_from_dict(data, "test")
-
-
-def _lone(kind):
-    return pd.DataFrame(
-        {
-            "vehicle_id": ["main.0"],
-            "route": ["main"],
-            "scheduled_s": [0.0],
-            "cav_draw": [0.5],
-            "kind": [kind],
-        }
-    )
-
-
 def test_lone_cav_drives_at_the_limits_and_is_never_delayed(scenario, tmp_path):
-    scenario = _deterministic(scenario)
+    scenario = deterministic_drivers(scenario)
     config = RunConfig(scenario, "low", 100, 1, 200)
-    cav = simulate(config, tmp_path / "cav", demand=_lone("cav"))
-    hdv = simulate(config, tmp_path / "hdv", demand=_lone("hdv"))
+    cav = simulate(config, tmp_path / "cav", demand=lone_vehicle("cav"))
+    hdv = simulate(config, tmp_path / "hdv", demand=lone_vehicle("hdv"))
     events = _events(cav).set_index("zone")
     assert not events.switched.any()
     for zone in ("merge", "roundabout"):
@@ -254,11 +235,39 @@ def test_a_custom_controller_plugs_in_without_touching_the_loop(scenario, tmp_pa
     entry = controller.entries[-1]
     assert entry.zone.name in {"merge", "speed_reduction", "roundabout"}
     assert entry.pz > entry.p0 and entry.v0 > 0
-    assert all(c.tm <= entry.t0 + 600 for c in entry.queue)
+    # the queue ahead holds other vehicles of the same zone that entered earlier
+    with_queue = [e for e in controller.entries if e.queue]
+    assert with_queue
+    entered = {}
+    for e in controller.entries:
+        entered.setdefault((e.zone.name, e.vehicle_id), e.t0)
+    for e in with_queue:
+        ids = [c.vehicle_id for c in e.queue]
+        assert e.vehicle_id not in ids and len(set(ids)) == len(ids)
+        for c in e.queue:
+            t_in = entered.get((e.zone.name, c.vehicle_id))
+            assert t_in is None or t_in <= e.t0  # CAVs among them entered no later
     kept = cav[(cav.plan == "constant_speed") & (cav.zone != "speed_reduction") & ~cav.switched]
     kept = kept[kept.realised_tm_s.notna()]
     assert len(kept) > 10
     np.testing.assert_allclose(kept.realised_tm_s, kept.planned_tm_s, atol=0.2)
+
+
+def _cav_speeds_inside_the_srz(result, scenario):
+    corridor = load_corridor(scenario, build_network(scenario))
+    t = _trajectories(result)
+    t = t[t.kind == "cav"]
+    parts = []
+    for route, zones in corridor.route_zones.items():
+        for zone in zones:
+            if zone.kind == "speed_reduction":
+                on = t[
+                    (t.route == route)
+                    & (t.position_m > zone.merge_start_m + 0.2)
+                    & (t.position_m < zone.merge_end_m - 0.1)
+                ]
+                parts.append(on.speed_mps)
+    return pd.concat(parts)
 
 
 def test_cavs_enter_the_speed_reduction_zone_at_most_at_its_limit(full_cav, scenario):
@@ -269,6 +278,16 @@ def test_cavs_enter_the_speed_reduction_zone_at_most_at_its_limit(full_cav, scen
     planned = srz[srz.plan != "infeasible"]
     assert len(planned) > 300
     assert (planned.planned_vm_mps <= limit + 1e-6).all()
-    t = _trajectories(result)
-    inside = t[(t.route == "main") & (t.position_m > 700.2) & (t.position_m < 819.9)]
-    assert inside.speed_mps.max() <= limit + 1e-6
+    speeds = _cav_speeds_inside_the_srz(result, scenario)
+    assert len(speeds) > 1000 and speeds.max() <= limit + 1e-6
+
+
+def test_switched_cavs_keep_the_speed_reduction_limit_too(mixed, scenario):
+    """In mixed traffic many CAVs follow an HDV into the SRZ; they must not enter it fast."""
+    limit = scenario.speed_reduction.speed_limit_mps
+    for _p, (_, result) in mixed.items():
+        events = _events(result)
+        switched = events[(events.zone == "speed_reduction") & events.switched]
+        assert len(switched) > 10
+        speeds = _cav_speeds_inside_the_srz(result, scenario)
+        assert len(speeds) > 100 and speeds.max() <= limit + 1e-6

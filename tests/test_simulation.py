@@ -11,30 +11,13 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 import sumolib
+from helpers import deterministic_drivers, lone_vehicle  # noqa: E402
 
 from cavcoord.network import ROUTE_MAIN, build_network, load_corridor, sumo_binary
 from cavcoord.scenario import scenario_from_dict
 from cavcoord.simulation import RunConfig, RunError, check_output_dir, simulate
 
 pytestmark = pytest.mark.sumo
-
-
-def _deterministic_drivers(scenario):
-    data = scenario.model_dump(mode="json")
-    data["vehicles"]["speed_factor_sd"] = 0.0
-    return scenario_from_dict(data, "test")
-
-
-def _lone_vehicle(route: str = ROUTE_MAIN) -> pd.DataFrame:
-    return pd.DataFrame(
-        {
-            "vehicle_id": [f"{route}.0"],
-            "route": [route],
-            "scheduled_s": [0.0],
-            "cav_draw": [0.5],
-            "kind": ["hdv"],
-        }
-    )
 
 
 def envelope_travel_time(spans, start_m, v0, accel, decel, dx=0.05):
@@ -50,7 +33,7 @@ def envelope_travel_time(spans, start_m, v0, accel, decel, dx=0.05):
     for k in np.flatnonzero(short):
         inside = (x >= spans[k].start_m) & (x < spans[k].end_m)
         limit[inside] = min(limits[k - 1], limits[k + 1])
-    v = np.minimum(limit, np.inf)
+    v = limit.copy()
     v[0] = min(v0, limit[0])
     for i in range(1, len(x)):  # forward: accelerate at most at `accel`
         v[i] = min(v[i], np.sqrt(v[i - 1] ** 2 + 2 * accel * dx))
@@ -60,9 +43,9 @@ def envelope_travel_time(spans, start_m, v0, accel, decel, dx=0.05):
 
 
 def test_lone_vehicle_takes_the_time_limits_imply(scenario, tmp_path):
-    scenario = _deterministic_drivers(scenario)
+    scenario = deterministic_drivers(scenario)
     corridor = load_corridor(scenario, build_network(scenario))
-    result = simulate(RunConfig(scenario, "high", 0, 1, 200), tmp_path, demand=_lone_vehicle())
+    result = simulate(RunConfig(scenario, "high", 0, 1, 200), tmp_path, demand=lone_vehicle())
     row = result.vehicles.iloc[0]
     assert row["status"] == "arrived"
     trajectory = result.trajectories.to_pandas()
@@ -82,9 +65,9 @@ def test_lone_vehicle_takes_the_time_limits_imply(scenario, tmp_path):
 
 
 def test_lone_vehicle_free_flow_on_the_exit_matches_length_over_speed(scenario, tmp_path):
-    scenario = _deterministic_drivers(scenario)
+    scenario = deterministic_drivers(scenario)
     corridor = load_corridor(scenario, build_network(scenario))
-    result = simulate(RunConfig(scenario, "low", 0, 1, 200), tmp_path, demand=_lone_vehicle())
+    result = simulate(RunConfig(scenario, "low", 0, 1, 200), tmp_path, demand=lone_vehicle())
     t = result.trajectories.to_pandas()
     exit_span = [s for s in corridor.spans if s.edge_id == "exit"][0]
     on_exit = t[(t.position_m >= exit_span.start_m) & (t.position_m <= exit_span.end_m)]
@@ -335,6 +318,8 @@ def test_cli_run_end_to_end_and_bad_input(tmp_path):
         (["--volume", "rush"], "unknown volume 'rush'"),
         (["--scenario", str(tmp_path / "missing.toml")], "does not exist"),
         (["--volume", "high"], "already holds a different run"),
+        (["--record-interval", "0.25"], "whole multiple of the simulation step 0.1 s"),
+        (["--record-interval", "0.05"], "whole multiple of the simulation step 0.1 s"),
     ):
         bad = cli("run", "--duration", "120", "--out", str(out), "--quiet", *args)
         assert bad.returncode == 2, bad.stderr

@@ -128,7 +128,7 @@ def vehicle_types(scenario: Scenario) -> VehicleTypes:
     }
     # A plain speedFactor="1" would still get the vClass default deviation (0.1): always give
     # the full distribution.
-    hdv_speed = f"normc(1,{sd:g},{max(0.2, 1 - 2 * sd):g},{1 + 2 * sd:g})" if sd > 0 else "1"
+    hdv_speed = f"normc(1,{sd:g},{1 - 2 * sd:g},{1 + 2 * sd:g})" if sd > 0 else "1"
     hdv = {"id": KIND_HDV, **common, "speedFactor": hdv_speed, "color": "200,200,200"}
     cav = {"id": KIND_CAV, **common, "speedFactor": "1", "color": "30,120,220"}
     if sd == 0:

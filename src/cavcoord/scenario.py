@@ -186,9 +186,9 @@ class Vehicles(_Frozen):
     speed_factor_sd: float = Field(
         0.1,
         ge=0,
-        lt=0.5,
+        le=0.4,
         description="standard deviation of the HDVs' desired-speed factor (mean 1, truncated to "
-        "+-2 sd); CAVs always use 1 [-]",
+        "+-2 sd, so at least 0.2); CAVs always use 1 [-]",
     )
     cav_cc1_s: float | None = Field(
         None,

@@ -1,16 +1,16 @@
 """One run: SUMO in-process through libsumo, all vehicles read in bulk each step.
 
-The loop reads every vehicle's speed, acceleration and odometer each step into arrays, samples
-them into the trajectory buffer every ``record_interval_s``, and keeps the per-vehicle book
-(depart, arrival, distance). Vehicles that SUMO could not insert before the end are reported as
-unserved. The result is written as a run directory (see `write_run` and the README's output
-contract). libsumo allows one simulation per process; parallel runs need processes.
+The loop reads every vehicle's speed and odometer each step into arrays (accelerations are
+derived from the speeds), hands them to the control layer, samples them into the trajectory
+buffer every ``record_interval_s``, and keeps the per-vehicle book (depart, arrival). Vehicles
+that SUMO could not insert before the end are reported as unserved. The result is written as a
+run directory (`run_to_directory`, and the README's output contract). libsumo allows one
+simulation per process; parallel runs need processes.
 """
 
 from __future__ import annotations
 
 import json
-import logging
 import math
 import os
 import platform
@@ -41,8 +41,6 @@ from cavcoord.network import (
 )
 from cavcoord.recorder import TrajectoryBuffer
 from cavcoord.scenario import Scenario
-
-log = logging.getLogger(__name__)
 
 OUTPUT_FORMAT_VERSION = "1"
 DEFAULT_SPEED_MODE = 31  # SUMO's default: all safety checks on
@@ -113,18 +111,20 @@ class RunConfig:
         if not self.duration_s > 0:
             raise RunError(f"duration {self.duration_s:g} s must be positive.")
         step = self.scenario.simulation.step_s
-        if self.record_interval_s is not None and self.record_interval_s < step - 1e-9:
-            raise RunError(
-                f"record interval {self.record_interval_s:g} s is shorter than the "
-                f"simulation step {step:g} s."
-            )
+        if self.record_interval_s is not None:
+            steps = self.record_interval_s / step
+            if steps < 1 - 1e-9 or abs(steps - round(steps)) > 1e-6:
+                raise RunError(
+                    f"record interval {self.record_interval_s:g} s must be a whole multiple "
+                    f"of the simulation step {step:g} s."
+                )
 
     @property
     def record_every_steps(self) -> int:
-        """Record every this many steps (at least 1)."""
+        """Record every this many steps."""
         if self.record_interval_s is None:
             return 1
-        return max(1, round(self.record_interval_s / self.scenario.simulation.step_s))
+        return round(self.record_interval_s / self.scenario.simulation.step_s)
 
     def identity(self) -> dict:
         """The JSON-able description that two equal runs share."""
@@ -270,7 +270,7 @@ def simulate(
     depart = np.full(count, np.nan)
     arrival = np.full(count, np.nan)
     offset = np.zeros(count)  # lane position of the front bumper at insertion [m]
-    distance = np.full(count, np.nan)  # odometer at the last step the vehicle was seen [m]
+    distance = np.full(count, np.nan)  # odometer at the end, for vehicles still running [m]
     last_speed = np.zeros(count)  # speed at the previous step [m/s]
     buffer = TrajectoryBuffer()
     collisions: dict[tuple[str, str], dict] = {}
@@ -339,7 +339,6 @@ def simulate(
                 count_now = len(ids)
                 odometer = np.fromiter(map(get_distance, ids), dtype=np.float64, count=count_now)
                 speed = np.fromiter(map(get_speed, ids), dtype=np.float64, count=count_now)
-                distance[index] = odometer
                 position = odometer + offset[index]
                 if step % record_every == 0:
                     # SUMO's acceleration is the last step's speed change over the step, so it
@@ -382,6 +381,8 @@ def simulate(
                 progress(step * step_s, config.duration_s)
         if progress is not None:
             progress(config.duration_s, config.duration_s)
+        if ids:
+            distance[index] = odometer  # the last step's reading
     finally:
         libsumo.close()
     wall_s = time.perf_counter() - started
@@ -410,7 +411,7 @@ def simulate(
         vehicles=vehicles,
         trajectories=trajectories,
         events=_event_table(layer.events),
-        collisions=_collision_table(list(collisions.values()), index_of, demand),
+        collisions=_collision_table(list(collisions.values())),
         meta=meta,
     )
 
@@ -497,7 +498,7 @@ def _event_table(rows: list[dict]) -> pa.Table:
     return pa.Table.from_pylist(rows, schema=pa.schema(EVENT_COLUMNS))
 
 
-def _collision_table(rows: list[dict], index_of: dict, demand: pd.DataFrame) -> pa.Table:
+def _collision_table(rows: list[dict]) -> pa.Table:
     if not rows:
         return pa.table({k: pa.array([], type=t) for k, t in COLLISION_COLUMNS.items()})
     return pa.Table.from_pylist(rows, schema=pa.schema(COLLISION_COLUMNS))

@@ -20,7 +20,7 @@ planner without touching the simulation loop:
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -215,7 +215,8 @@ class ZoneCoordinator:
     phi: float
     queue: list[Crossing] = field(default_factory=list)
     last: Crossing | None = None  # the most recent vehicle to enter (i - 1 for the next one)
-    _records: dict[str, tuple] = field(default_factory=dict)  # planned CAVs that may re-plan
+    # planned CAVs that may still be re-planned: their plan and the entry it was made from
+    _records: dict[str, tuple[Plan, ZoneEntry]] = field(default_factory=dict)
     last_request: float = float("nan")  # the merging time asked for the last CAV entry [s]
 
     def enter(
@@ -270,12 +271,15 @@ class ZoneCoordinator:
             crossing = Crossing(
                 vehicle_id, "cav", approach, plan_.tm, plan_.v_m, plan_.trajectory, pz
             )
-            self._records[vehicle_id] = (plan_, pz, limits, v_terminal_max)
+            self._records[vehicle_id] = (
+                plan_,
+                self._entry(vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ()),
+            )
         else:
             # HDVs, and CAVs left to car following, are estimated from their entry state.
-            crossing = hdv_estimate(vehicle_id, approach, t0, v0, pz - p0, limits.v_min)
-            if kind == "cav":
-                crossing = Crossing(vehicle_id, "cav", approach, crossing.tm, crossing.v_m)
+            crossing = hdv_estimate(
+                vehicle_id, approach, t0, v0, pz - p0, limits.v_min, kind=kind, pz=pz
+            )
         if not replans:
             self.queue.append(crossing)
             self.last = crossing
@@ -296,8 +300,7 @@ class ZoneCoordinator:
             self.queue = self.queue[:position] + [crossing] + displaced
             self.last = self.queue[-1]
             for vid, new in replans.items():
-                record = self._records[vid]
-                self._records[vid] = (new, *record[1:])
+                self._records[vid] = (new, self._records[vid][1])
         return crossing, plan_, replans
 
     def _entry(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead):
@@ -339,26 +342,16 @@ class ZoneCoordinator:
             ]
             replans: dict[str, Plan] = {}
             for c in displaced:
-                old, c_pz, c_limits, c_cap = self._records[c.vehicle_id]
+                old, template = self._records[c.vehicle_id]
                 p, v, _ = old.trajectory.state(t0)
                 new = self.controller.plan(
-                    self._entry(
-                        c.vehicle_id,
-                        c.approach,
-                        t0,
-                        float(p),
-                        float(v),
-                        c_pz,
-                        c_limits,
-                        c_cap,
-                        order,
-                    )
+                    replace(template, t0=t0, p0=float(p), v0=float(v), queue=tuple(order))
                 )
                 if new is None:
                     break
                 replans[c.vehicle_id] = new
                 order.append(
-                    Crossing(c.vehicle_id, "cav", c.approach, new.tm, new.v_m, new.trajectory, c_pz)
+                    Crossing(c.vehicle_id, "cav", c.approach, new.tm, new.v_m, new.trajectory, c.pz)
                 )
             else:
                 return own, replans
@@ -371,17 +364,14 @@ class ZoneCoordinator:
         behind it: its place in the queue now holds an estimate from its measured state, as
         for an HDV (t + remaining distance / speed), without a trajectory.
         """
-        record = self._records.pop(vehicle_id, None)
+        self._records.pop(vehicle_id, None)
         for i, c in enumerate(self.queue):
             if c.vehicle_id == vehicle_id:
-                pz = record[1] if record is not None else c.pz
-                if pz == pz:  # a known merging-zone position (not NaN)
-                    estimate = hdv_estimate(vehicle_id, c.approach, t, v, max(pz - p, 0.0), v_min)
-                    self.queue[i] = Crossing(
-                        vehicle_id, "cav", c.approach, estimate.tm, estimate.v_m, None, pz
-                    )
-                    if self.last is not None and self.last.vehicle_id == vehicle_id:
-                        self.last = self.queue[i]
+                self.queue[i] = hdv_estimate(
+                    vehicle_id, c.approach, t, v, max(c.pz - p, 0.0), v_min, kind="cav", pz=c.pz
+                )
+                if self.last is not None and self.last.vehicle_id == vehicle_id:
+                    self.last = self.queue[i]
                 break
 
     def leave(self, vehicle_id: str) -> None:

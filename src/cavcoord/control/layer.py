@@ -42,6 +42,7 @@ from cavcoord.control.coordinator import (
 )
 from cavcoord.control.schedule import delta
 from cavcoord.control.trajectory import Limits
+from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT
 
 ENTER_CONTROL, ENTER_MERGING, EXIT_MERGING = 0, 1, 2
 
@@ -56,24 +57,22 @@ ACC_GAP_GAIN = 0.23  # [1/s^2]
 ACC_SPEED_GAIN = 0.07  # [1/s]
 CREEP_SPEED_MPS = 1.0  # a CAV slower than this within CREEP_GAP_M of its leader is stopped
 CREEP_GAP_M = 1.0  # [m] beyond gamma
-SWITCH_MARGIN_M = 0.0  # switch once the gap reaches delta (study.md 4.5) [m]
 LOOKAHEAD_M = 300.0  # leader search distance [m]
 
 
 def approach_of(zone_kind: str, route: str) -> str:
     """The approach (lane) a route arrives on at a zone."""
     if zone_kind == "merge":
-        return route
+        return route  # the main road or the ramp
     if zone_kind == "roundabout":
-        return "circulating" if route == "roundabout" else "entry"
-    return "main"
+        return "circulating" if route == ROUTE_ROUNDABOUT else "entry"
+    return ROUTE_MAIN
 
 
-JOINS_LANE = True  # approaches join one lane after the merge and the roundabout entry
 YIELD_MARGIN_S = 0.3  # yield if an uncoordinated foe may be this close to our window [s]
 
 CONFLICTS = {
-    "merge": frozenset({frozenset(("main", "ramp"))}),
+    "merge": frozenset({frozenset((ROUTE_MAIN, ROUTE_RAMP))}),
     "roundabout": frozenset({frozenset(("entry", "circulating"))}),
     "speed_reduction": frozenset(),
 }
@@ -102,7 +101,6 @@ class _ByVehicle:
 class _RouteZone:
     """One zone as seen from one route, with the limits that apply there."""
 
-    zone_index: int
     name: str
     kind: str
     approach: str
@@ -150,7 +148,8 @@ class ControlLayer:
     _releases: list[str] = field(init=False, default_factory=list)
     # the active vehicles under our commands (modes plan, merging, following)
     _controlled: dict[int, _Active] = field(init=False, default_factory=dict)
-    _uncoordinated: dict[str, list] = field(init=False, default_factory=dict)
+    # per zone, the active vehicles that follow no plan (HDVs, CAVs without a plan or switched)
+    _uncoordinated: dict[str, dict[int, _Active]] = field(init=False, default_factory=dict)
     _guarded: dict[int, str] = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -212,10 +211,6 @@ class ControlLayer:
             self._index_seen = index
         speed_of = _ByVehicle(speeds, self._slot)
         positions_of = _ByVehicle(positions, self._slot)
-        self._uncoordinated = {}
-        for other_k, other in self.active.items():
-            if other.plan is None or other.mode not in ("plan", "merging"):
-                self._uncoordinated.setdefault(other.route_zone.name, []).append((other_k, other))
         for k, act in list(self._controlled.items()):
             v = speed_of.get(k)
             if v is None:
@@ -287,19 +282,31 @@ class ControlLayer:
                 and leader_act.route_zone.name == act.route_zone.name
                 and leader_act.route_zone.approach != act.route_zone.approach
             )
-            active = gap <= delta(v, self.gamma, self.phi) + SWITCH_MARGIN_M or planned > v_safe
+            active = gap <= delta(v, self.gamma, self.phi) or planned > v_safe
             if active and not merging_foe:
+                act.event["switch_phase"] = act.mode
                 self._switch(now, act, "rear_end", positions_of[k], v)
                 act.event["switch_gap_m"] = gap
                 act.event["switch_leader"] = found[0] if found else ""
                 act.event["switch_leader_mode"] = leader_act.mode if leader_act else "outside"
-                act.event["switch_phase"] = "merging" if planned == act.plan.v_m else "plan"
         if act.mode == "plan" and self._must_yield(now, k, act, positions_of, speed_of):
             self._switch(now, act, "yield", positions_of[k], v)
             return vid, -1.0, MODE_RELEASE
         if act.mode in ("plan", "merging"):
             return vid, max(0.0, planned), MODE_PLAN
-        return vid, max(0.0, self._follow(v, gap, v_leader, v_safe, act)), MODE_FOLLOW
+        # A switched CAV keeps the SRZ cap its plan kept: no faster than it can still brake
+        # at u_min to the cap by the merging zone, and the cap inside it.
+        rz = act.route_zone
+        v_limit = rz.limits.v_max
+        if rz.v_terminal_max is not None:
+            room = max(0.0, rz.merge_start - positions_of[k] - v * self.step_s)
+            cap = rz.v_terminal_max
+            v_limit = min(v_limit, math.sqrt(cap * cap + 2.0 * -self.u_min * room))
+        return (
+            vid,
+            max(0.0, self._follow(v, gap, v_leader, v_safe, v_limit, rz.limits)),
+            (MODE_FOLLOW),
+        )
 
     def _switch(self, now: float, act: _Active, reason: str, position: float, v: float) -> None:
         """Leave the plan for the rest of the zone: 'rear_end' follows, 'yield' gives way."""
@@ -307,7 +314,7 @@ class ControlLayer:
             self.vehicle_ids[act.k], now, position, v, act.route_zone.limits.v_min
         )
         act.mode = "following" if reason == "rear_end" else "yield"
-        self._uncoordinated.setdefault(act.route_zone.name, []).append((act.k, act))
+        self._uncoordinated.setdefault(act.route_zone.name, {})[act.k] = act
         if act.mode == "yield":
             self._controlled.pop(act.k, None)
         act.event["switched"] = True
@@ -330,22 +337,23 @@ class ControlLayer:
             0.0, -b * self.step_s + math.sqrt((b * self.step_s) ** 2 + 2 * b * room)
         )
 
-    def _follow(self, v: float, gap: float, v_leader: float, v_safe: float, act: _Active) -> float:
+    def _follow(
+        self, v: float, gap: float, v_leader: float, v_safe: float, v_limit: float, limits: Limits
+    ) -> float:
         """Constant-time-gap following (ACC): u = k_gap (s - delta(v)) + k_speed (v_L - v).
 
         The gains are the string-stable ACC gains of Milanes & Shladover (2014), so a
         disturbance does not grow along a platoon of switched CAVs. u is kept within
-        [u_min, u_max]; the braking-safe speed wins over both if it is lower.
+        [u_min, u_max] and the speed at most ``v_limit``; the braking-safe speed wins over
+        all of these if it is lower.
         """
-        limits = act.route_zone.limits
+        to_limit = (v_limit - v) / self.step_s
+        u = to_limit
         if math.isfinite(gap):
             u = ACC_GAP_GAIN * (gap - delta(v, self.gamma, self.phi)) + ACC_SPEED_GAIN * (
                 v_leader - v
             )
-        else:
-            u = (limits.v_max - v) / self.step_s
-        # no faster than the limit
-        u = min(u, (limits.v_max - v) / self.step_s)
+        u = min(u, to_limit)
         u = min(max(u, limits.u_min), limits.u_max)
         return min(v + u * self.step_s, v_safe)
 
@@ -358,7 +366,7 @@ class ControlLayer:
             act.plan.v_m, 0.5
         )
         # coordinated vehicles are kept apart by the schedule; only the others are checked
-        for other_k, other in self._uncoordinated.get(rz.name, ()):
+        for other_k, other in self._uncoordinated.get(rz.name, {}).items():
             if not coordinator.spec.conflicting(other.route_zone.approach, rz.approach):
                 continue
             position = positions_of.get(other_k, None)
@@ -447,9 +455,12 @@ class ControlLayer:
         }
         self.events.append(event)
         mode = "plan" if plan is not None else "free"
-        self.active[k] = _Active(k, rz, event, plan, mode, last_speed=speed)
+        act = _Active(k, rz, event, plan, mode, last_speed=speed)
+        self.active[k] = act
         if plan is not None:
-            self._controlled[k] = self.active[k]
+            self._controlled[k] = act
+        else:
+            self._uncoordinated.setdefault(rz.name, {})[k] = act
 
     def _reach_merging(self, now, k, position, speed, merge_start) -> None:
         act = self.active.get(k)
@@ -470,7 +481,7 @@ class ControlLayer:
         act = self.active.pop(k, None)
         if act is None:
             return
-        self.coordinators[act.route_zone.name].leave(self.vehicle_ids[k])
+        self._forget(act)
         if act.mode in ("plan", "merging", "following"):
             self._releases.append(self.vehicle_ids[k])
 
@@ -480,7 +491,22 @@ class ControlLayer:
         self._guarded.pop(k, None)
         act = self.active.pop(k, None)
         if act is not None:
-            self.coordinators[act.route_zone.name].leave(self.vehicle_ids[k])
+            self._forget(act)
+
+    def _forget(self, act: _Active) -> None:
+        """A vehicle left its zone: out of the coordinator's queue and of the foe lists."""
+        self.coordinators[act.route_zone.name].leave(self.vehicle_ids[act.k])
+        self._uncoordinated.get(act.route_zone.name, {}).pop(act.k, None)
+
+
+def _limits_between(spans, start_m: float, end_m: float) -> list[float]:
+    """Speed limits of a route's lanes overlapping [start, end); lanes under 1 m (the
+    straight-through junctions between two limits) are left out [m/s]."""
+    return [
+        s.speed_limit_mps
+        for s in spans
+        if s.end_m > start_m and s.start_m < end_m and s.length_m >= 1.0
+    ]
 
 
 def build_control_layer(scenario, corridor, demand, controller: Controller | None = None):
@@ -494,7 +520,8 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
                 zone.kind,
                 zone.merging_length_m,
                 CONFLICTS[zone.kind],
-                joins_lane=JOINS_LANE,
+                # after the merge and the roundabout entry both approaches share one lane
+                joins_lane=True,
                 vehicle_length_m=v.length_m,
             )
         )
@@ -503,22 +530,12 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
         spans = corridor.route_spans[route]
         items = []
         for zone in route_zone_list:
-            index = [z.name for z in scenario.zones()].index(zone.name)
-
-            def limits_between(a: float, b: float, spans=spans) -> list[float]:
-                return [
-                    s.speed_limit_mps
-                    for s in spans
-                    if s.end_m > a and s.start_m < b and s.length_m >= 1.0
-                ]
-
-            control = limits_between(zone.control_start_m, zone.merge_start_m)
-            merging = limits_between(zone.merge_start_m, zone.merge_end_m)
+            control = _limits_between(spans, zone.control_start_m, zone.merge_start_m)
+            merging = _limits_between(spans, zone.merge_start_m, zone.merge_end_m)
             v_max = max(control)
             terminal = min(merging) if merging and min(merging) < v_max else None
             items.append(
                 _RouteZone(
-                    zone_index=index,
                     name=zone.name,
                     kind=zone.kind,
                     approach=approach_of(zone.kind, route),

@@ -45,11 +45,19 @@ def delta(v: float, gamma: float, phi: float) -> float:
 
 
 def hdv_estimate(
-    vehicle_id: str, approach: str, t0: float, v0: float, distance: float, v_min: float
+    vehicle_id: str,
+    approach: str,
+    t0: float,
+    v0: float,
+    distance: float,
+    v_min: float,
+    kind: str = "hdv",
+    pz: float = float("nan"),
 ) -> Crossing:
-    """The coordinator's estimate for an HDV: constant entry speed to the merging zone."""
+    """The coordinator's estimate for a vehicle that follows no plan: constant measured speed
+    to the merging zone (for HDVs measured at entry; also used for CAVs without a plan)."""
     speed = max(v0, v_min)
-    return Crossing(vehicle_id, "hdv", approach, t0 + distance / speed, speed)
+    return Crossing(vehicle_id, kind, approach, t0 + distance / speed, speed, None, pz)
 
 
 def headway(
