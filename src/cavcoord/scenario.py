@@ -249,6 +249,28 @@ class Simulation(_Frozen):
     step_s: float = Field(0.1, gt=0, le=1, description="simulation step [s]")
 
 
+class Fuel(_Frozen):
+    """The Kamal et al. (2013) fuel-rate polynomial (models.md 3), integrated every step.
+
+    f = b0 + b1 v + b2 v^2 + b3 v^3 + u (c0 + c1 v + c2 v^2) [mL/s]; with ``gate_braking``
+    the acceleration term counts only while accelerating (u > 0).
+    """
+
+    model: Literal["kamal2013"] = Field("kamal2013", description="fuel-rate model")
+    gate_braking: bool = Field(
+        True,
+        description="count the acceleration term only for u > 0 (false: for every u, so "
+        "hard braking can give a negative rate)",
+    )
+    b0_ml_per_s: float = Field(0.1569, description="b0, idle rate [mL/s]")
+    b1_ml_per_m: float = Field(2.450e-2, description="b1 [mL/m]")
+    b2_ml_s_per_m2: float = Field(-7.415e-4, description="b2 [mL s/m^2]")
+    b3_ml_s2_per_m3: float = Field(5.975e-5, description="b3 [mL s^2/m^3]")
+    c0_ml_s_per_m: float = Field(0.07224, description="c0 [mL s/m]")
+    c1_ml_s2_per_m2: float = Field(9.681e-2, description="c1 [mL s^2/m^2]")
+    c2_ml_s3_per_m3: float = Field(1.075e-3, description="c2 [mL s^3/m^3]")
+
+
 class Scenario(_Frozen):
     """One corridor with its vehicles and demand."""
 
@@ -262,6 +284,7 @@ class Scenario(_Frozen):
     vehicles: Vehicles = Field(default_factory=Vehicles, description="vehicle limits and models")
     demand: Demand = Field(default_factory=Demand, description="traffic demand")
     simulation: Simulation = Field(default_factory=Simulation, description="time stepping")
+    fuel: Fuel = Field(default_factory=Fuel, description="fuel consumption model")
 
     @model_validator(mode="after")
     def _ordered_layout(self) -> Scenario:

@@ -31,6 +31,7 @@ from cavcoord import __version__, sumo_version
 from cavcoord.control.coordinator import Controller
 from cavcoord.control.layer import LOOKAHEAD_M, MODE_RELEASE, build_control_layer
 from cavcoord.demand import generate_demand, write_routes
+from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l
 from cavcoord.network import (
     ROUTE_MAIN,
     Corridor,
@@ -273,6 +274,7 @@ def simulate(
     distance = np.full(count, np.nan)  # odometer at the end, for vehicles still running [m]
     last_speed = np.zeros(count)  # speed at the previous step [m/s]
     buffer = TrajectoryBuffer()
+    fuel = FuelMeter(count, scenario.simulation.step_s, scenario.fuel)
     collisions: dict[tuple[str, str], dict] = {}
 
     vehicle = libsumo.vehicle
@@ -340,11 +342,19 @@ def simulate(
                 odometer = np.fromiter(map(get_distance, ids), dtype=np.float64, count=count_now)
                 speed = np.fromiter(map(get_speed, ids), dtype=np.float64, count=count_now)
                 position = odometer + offset[index]
+                start_speed = last_speed[index]
+                # A vehicle inserted in this step has not moved yet: its step counts as one at
+                # its insertion speed, so fuel covers exactly its travel time (the step in
+                # which it leaves the network is the one not seen).
+                for vid in departed:
+                    slot = slot_of(vid)
+                    start_speed[slot] = speed[slot]
+                fuel.add(index, start_speed, speed)
                 if step % record_every == 0:
                     # SUMO's acceleration is the last step's speed change over the step, so it
                     # is derived from the speeds read anyway; a vehicle inserted in this step
                     # has no previous speed and is asked.
-                    accel = (speed - last_speed[index]) / step_s
+                    accel = (speed - start_speed) / step_s
                     for vid in departed:
                         accel[slot_of(vid)] = get_accel(vid)
                     buffer.append(index, now, position, speed, accel)
@@ -387,7 +397,7 @@ def simulate(
         libsumo.close()
     wall_s = time.perf_counter() - started
 
-    vehicles = _vehicle_table(demand, depart, arrival, offset, distance, corridor)
+    vehicles = _vehicle_table(demand, depart, arrival, offset, distance, fuel.flush(), corridor)
     trajectories = _trajectory_table(buffer, demand, corridor)
     meta = {
         "format_version": OUTPUT_FORMAT_VERSION,
@@ -422,6 +432,7 @@ def _vehicle_table(
     arrival: np.ndarray,
     offset: np.ndarray,
     distance: np.ndarray,
+    fuel_ml: np.ndarray,
     corridor: Corridor,
 ) -> pd.DataFrame:
     route_length = demand["route"].map(corridor.route_lengths_m).to_numpy()
@@ -431,6 +442,8 @@ def _vehicle_table(
     driven = np.where(arrived, route_length - offset, distance)
     unserved = np.isnan(depart)
     status = np.where(unserved, "unserved", np.where(arrived, "arrived", "running"))
+    fuel_ml = np.where(unserved, np.nan, fuel_ml)
+    driven = np.where(unserved, 0.0, driven)
     return pd.DataFrame(
         {
             "vehicle_id": demand["vehicle_id"].to_numpy(),
@@ -443,7 +456,9 @@ def _vehicle_table(
             "status": status,
             "insertion_delay_s": depart - demand["scheduled_s"].to_numpy(),
             "travel_time_s": arrival - depart,
-            "distance_m": np.where(unserved, 0.0, driven),
+            "distance_m": driven,
+            "fuel_ml": fuel_ml,
+            "fuel_economy_km_per_l": fuel_economy_km_per_l(driven, fuel_ml),
             "cav_draw": demand["cav_draw"].to_numpy(),
         }
     )

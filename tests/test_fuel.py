@@ -1,0 +1,127 @@
+"""The Kamal fuel model against hand-computed values, its gate, and its integration in a run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from helpers import deterministic_drivers, lone_vehicle
+
+from cavcoord.fuel import (
+    FuelMeter,
+    fuel_economy_km_per_l,
+    fuel_rate,
+    km_per_l_to_mpg,
+    step_fuel_ml,
+)
+from cavcoord.scenario import Fuel
+
+GATED = Fuel()
+UNGATED = Fuel(gate_braking=False)
+
+
+def test_rates_match_the_sanity_values_of_models_md():
+    # models.md 3: at v = 15 m/s f_cruise = 0.559 mL/s and, for u = 1, f_accel = 1.766 mL/s.
+    assert fuel_rate(15.0, 0.0, GATED) == pytest.approx(0.55921875, abs=1e-12)
+    assert fuel_rate(15.0, 1.0, GATED) - fuel_rate(15.0, 0.0, GATED) == pytest.approx(
+        0.07224 + 0.09681 * 15 + 1.075e-3 * 225, abs=1e-12
+    )
+    assert fuel_rate(0.0, 0.0, GATED) == pytest.approx(0.1569)
+
+
+def test_constant_speed_fuel_is_rate_times_time():
+    # 25 m/s for 40 s: b0 + b1 v + b2 v^2 + b3 v^3 by hand.
+    rate = 0.1569 + 2.450e-2 * 25 - 7.415e-4 * 625 + 5.975e-5 * 15625
+    assert rate == pytest.approx(1.23955625, abs=1e-12)
+    speeds = np.full(401, 25.0)
+    meter = FuelMeter(1, 0.1, GATED)
+    for k in range(400):
+        meter.add(np.array([0]), speeds[k : k + 1], speeds[k + 1 : k + 2])
+    assert meter.flush()[0] == pytest.approx(rate * 40.0, rel=1e-12)
+
+
+def test_constant_acceleration_is_integrated_exactly():
+    # 10 -> 20 m/s at u = 1 m/s^2: the integral of f over t equals, with dv = u dt,
+    # [B(v)] / u + [C(v)] where B and C are the antiderivatives of the two polynomials in v.
+    def cruise_antiderivative(v):
+        return 0.1569 * v + 2.450e-2 * v**2 / 2 - 7.415e-4 * v**3 / 3 + 5.975e-5 * v**4 / 4
+
+    def accel_antiderivative(v):
+        return 0.07224 * v + 9.681e-2 * v**2 / 2 + 1.075e-3 * v**3 / 3
+
+    expected = (cruise_antiderivative(20) - cruise_antiderivative(10)) / 1.0 + (
+        accel_antiderivative(20) - accel_antiderivative(10)
+    )
+    speeds = np.linspace(10.0, 20.0, 101)  # 100 steps of 0.1 s
+    total = step_fuel_ml(speeds[:-1], speeds[1:], 0.1, GATED).sum()
+    assert total == pytest.approx(expected, rel=1e-12)
+    # A single 10 s step is exact too: Simpson's rule integrates cubics exactly.
+    assert step_fuel_ml(10.0, 20.0, 10.0, GATED) == pytest.approx(expected, rel=1e-12)
+
+
+def test_the_gate_drops_the_acceleration_term_only_while_braking():
+    braking = fuel_rate(15.0, -3.0, GATED)
+    assert braking == pytest.approx(fuel_rate(15.0, 0.0, GATED))
+    ungated = fuel_rate(15.0, -3.0, UNGATED)
+    assert ungated < 0  # models.md 3: without the gate hard braking gives a negative rate
+    assert ungated == pytest.approx(0.55921875 - 3 * 1.766265, abs=1e-9)
+    # Accelerating is the same with and without the gate.
+    assert fuel_rate(15.0, 1.0, UNGATED) == pytest.approx(fuel_rate(15.0, 1.0, GATED))
+
+
+def test_meter_batches_sum_like_single_steps():
+    rng = np.random.default_rng(3)
+    meter = FuelMeter(5, 0.1, GATED, batch_rows=7)  # forces flushes and a growth
+    expected = np.zeros(5)
+    for _ in range(50):
+        index = rng.choice(5, size=rng.integers(1, 5), replace=False)
+        v0 = rng.uniform(0, 30, len(index))
+        v1 = np.clip(v0 + rng.uniform(-0.3, 0.15, len(index)), 0, None)
+        meter.add(index, v0, v1)
+        expected[index] += step_fuel_ml(v0, v1, 0.1, GATED)
+    many = np.arange(5).repeat(3)[:12]  # more rows than a batch holds
+    meter.add(many, np.ones(12), np.ones(12))
+    for k in many:
+        expected[k] += step_fuel_ml(1.0, 1.0, 0.1, GATED)
+    np.testing.assert_allclose(meter.flush(), expected, rtol=1e-12)
+
+
+def test_fuel_economy_units():
+    assert fuel_economy_km_per_l(10_000.0, 1_000.0) == pytest.approx(10.0)  # 10 km on 1 L
+    assert np.isnan(fuel_economy_km_per_l(100.0, 0.0))
+    assert km_per_l_to_mpg(10.0) == pytest.approx(23.5215, abs=1e-4)
+
+
+@pytest.mark.sumo
+def test_run_fuel_is_the_integral_of_every_step(scenario, tmp_path):
+    """A lone vehicle: vehicles.parquet fuel equals the step integral of its trajectory."""
+    from cavcoord.simulation import RunConfig, simulate
+
+    calm = deterministic_drivers(scenario)
+    config = RunConfig(calm, "low", 0.0, 1, 120.0)
+    result = simulate(config, tmp_path / "sumo", demand=lone_vehicle("hdv"))
+    row = result.vehicles.iloc[0]
+    trace = result.trajectories.to_pandas().sort_values("time_s")
+    speeds = trace["speed_mps"].to_numpy()
+    # The insertion step counts at the insertion speed; then one step per sample.
+    expected = (
+        step_fuel_ml(speeds[0], speeds[0], 0.1, calm.fuel)
+        + step_fuel_ml(speeds[:-1], speeds[1:], 0.1, calm.fuel).sum()
+    )
+    assert row["fuel_ml"] == pytest.approx(expected, rel=1e-9)
+    assert len(speeds) == pytest.approx(row["travel_time_s"] / 0.1)
+    assert row["fuel_economy_km_per_l"] == pytest.approx(row["distance_m"] / row["fuel_ml"])
+    # Sanity: between the idle-free bounds of driving the distance at 5 and at 40 m/s.
+    assert 5.0 < row["fuel_economy_km_per_l"] < 30.0
+
+
+@pytest.mark.sumo
+def test_high_volume_fuel_columns(high_run):
+    _, result = high_run
+    v: pd.DataFrame = result.vehicles
+    served = v[~v["unserved"]]
+    assert (served["fuel_ml"] > 0).all()
+    assert v.loc[v["unserved"], "fuel_ml"].isna().all()
+    main = served[(served["route"] == "main") & (served["status"] == "arrived")]
+    economy = main["distance_m"].sum() / main["fuel_ml"].sum()
+    assert 5.0 < economy < 20.0
