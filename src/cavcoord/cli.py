@@ -14,8 +14,8 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from cavcoord.network import NetworkError
-from cavcoord.scenario import ScenarioError, load_scenario, scenario_to_toml
+from cavcoord.errors import UserError
+from cavcoord.scenario import load_scenario, scenario_to_toml
 
 app = typer.Typer(
     add_completion=False,
@@ -28,7 +28,7 @@ app.add_typer(scenario_app, name="scenario")
 
 err = Console(stderr=True)
 
-USER_ERRORS: tuple[type[Exception], ...] = (ScenarioError, NetworkError)
+USER_ERRORS: tuple[type[Exception], ...] = (UserError,)
 
 
 def _fail(message: str) -> None:
@@ -90,7 +90,7 @@ def run(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
 ) -> None:
     """Simulate the corridor once and write a run directory (see the README's output contract)."""
-    from cavcoord.simulation import RunConfig, RunError, run_to_directory, summary_lines
+    from cavcoord.simulation import RunConfig, run_to_directory, summary_lines
 
     try:
         resolved = load_scenario(scenario)
@@ -119,7 +119,7 @@ def run(
                     bar.update(task, completed=now)
 
                 result = run_to_directory(config, out, progress=progress)
-    except (*USER_ERRORS, RunError) as exc:
+    except USER_ERRORS as exc:
         _fail(str(exc))
     except KeyboardInterrupt:
         err.print("interrupted: nothing was written.")
@@ -127,6 +127,155 @@ def run(
     for line in summary_lines(result):
         typer.echo(line)
     typer.echo(f"wrote {out}")
+
+
+def _split(option: str, text: str | None, convert=str) -> list | None:
+    if text is None:
+        return None
+    items = [part.strip() for part in text.split(",") if part.strip()]
+    try:
+        return [convert(part) for part in items]
+    except ValueError:
+        _fail(f"{option} '{text}' must be a comma-separated list of numbers.")
+
+
+@app.command("study")
+def study(
+    out: Annotated[Path, typer.Option("--out", "-o", help="study directory to write")],
+    study_spec: Annotated[
+        str | None,
+        typer.Option("--study", help="built-in study name or TOML file [default: paper]"),
+    ] = None,
+    volumes: Annotated[
+        str | None, typer.Option(help="comma-separated volume levels, e.g. high,low")
+    ] = None,
+    penetrations: Annotated[
+        str | None, typer.Option(help="comma-separated penetration rates [%], e.g. 0,50,100")
+    ] = None,
+    seeds: Annotated[int | None, typer.Option(help="number of seeds per grid point")] = None,
+    first_seed: Annotated[int | None, typer.Option(help="the first seed")] = None,
+    duration: Annotated[float | None, typer.Option(help="simulated time per run [s]")] = None,
+    warmup: Annotated[
+        float | None, typer.Option(help="warm-up left out of the metrics [s]")
+    ] = None,
+    record_interval: Annotated[
+        float | None, typer.Option(help="trajectory sampling interval kept on disk [s]")
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option(min=1, help="local worker processes [default: CPU count]")
+    ] = None,
+    dask: Annotated[
+        str | None, typer.Option("--dask", help="address of a Dask scheduler to run on")
+    ] = None,
+    resume: Annotated[bool, typer.Option(help="finish a stopped study in --out")] = False,
+    report: Annotated[bool, typer.Option(help="write the report at the end")] = True,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
+) -> None:
+    """Run a penetration study (every volume, rate and seed) and write its report."""
+    import os
+
+    from cavcoord.study import execute_study, load_study, open_study, resolve_study
+
+    overrides = {
+        "volumes": _split("--volumes", volumes),
+        "penetrations_pct": _split("--penetrations", penetrations, float),
+        "seeds": seeds,
+        "first_seed": first_seed,
+        "duration_s": duration,
+        "warmup_s": warmup,
+        "record_interval_s": record_interval,
+    }
+    changed = study_spec is not None or any(v is not None for v in overrides.values())
+    try:
+        resolved = None
+        if changed or not resume:
+            resolved = resolve_study(load_study(study_spec, overrides))
+        store, resolved = open_study(out, resolved, resume)
+        from cavcoord.simulation import RunConfig
+
+        s = resolved.study
+        RunConfig(
+            resolved.scenario, s.volumes[0], 0.0, s.first_seed, s.duration_s, s.record_interval_s
+        )  # the run settings are valid before any run starts
+    except USER_ERRORS as exc:
+        _fail(str(exc))
+    total = len(resolved.grid())
+    if not workers:
+        workers = max(1, min(os.cpu_count() or 1, total))
+    where = f"the Dask scheduler at {dask}" if dask else f"{workers} local worker(s)"
+    err.print(f"study '{resolved.study.name}': {total} runs on {where}; writing {out}")
+    failures: list[str] = []
+    with Progress(
+        TextColumn("[bold]runs"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeRemainingColumn(),
+        console=err,
+        disable=quiet,
+    ) as bar:
+        task = bar.add_task("runs", total=total)
+
+        def started(done: int, total: int) -> None:
+            bar.update(task, completed=done)
+            if done:
+                err.print(f"{done} of {total} runs already finished; running the rest")
+
+        def finished(row: dict, done: int, total: int) -> None:
+            bar.update(task, completed=done)
+            if row["status"] != "ok":
+                line = (
+                    f"run {row['volume']} {row['penetration']:g} % seed {row['seed']} "
+                    f"failed: {row['error']}"
+                )
+                failures.append(line)
+                bar.console.print(line, highlight=False, markup=False)
+
+        try:
+            manifest = execute_study(
+                store,
+                resolved,
+                workers=workers,
+                dask_address=dask,
+                on_result=finished,
+                on_start=started,
+            )
+        except USER_ERRORS as exc:
+            _fail(str(exc))
+        except KeyboardInterrupt:
+            done = int((store.read_manifest()["status"] == "ok").sum())
+            err.print(
+                f"interrupted: {done} of {total} runs are finished and kept; "
+                f"'cavcoord study --out {out} --resume' runs the rest."
+            )
+            raise typer.Exit(code=130) from None
+    ok = int((manifest["status"] == "ok").sum())
+    typer.echo(
+        f"{ok} of {total} runs finished, {total - ok} failed; manifest {store.manifest_path}"
+    )
+    if report and ok:
+        from cavcoord.report import write_report
+
+        try:
+            path = write_report(out)
+        except USER_ERRORS as exc:
+            _fail(str(exc))
+        typer.echo(f"report {path}")
+    if ok < total:
+        raise typer.Exit(code=1)
+
+
+@app.command("report")
+def report_command(
+    folder: Annotated[Path, typer.Argument(help="study directory")],
+) -> None:
+    """Write the tables, figures and report.html of a study directory."""
+    from cavcoord.report import write_report
+
+    try:
+        path = write_report(folder)
+    except USER_ERRORS as exc:
+        _fail(str(exc))
+    typer.echo(f"report {path}")
 
 
 def main() -> None:

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import sumolib
 
+from cavcoord.errors import UserError
 from cavcoord.scenario import ARMS, Scenario, Zone
 
 ROUTE_MAIN = "main"
@@ -44,7 +45,7 @@ ADJ_OUT_EDGE = "adj_out"
 NETWORK_FORMAT_VERSION = "1"
 
 
-class NetworkError(RuntimeError):
+class NetworkError(UserError):
     """netconvert failed on a scenario; the message says why in one sentence."""
 
 

@@ -17,13 +17,17 @@ import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Literal, TypeVar
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from cavcoord.errors import UserError
 
-class ScenarioError(ValueError):
+ModelT = TypeVar("ModelT", bound=BaseModel)
+
+
+class ScenarioError(UserError, ValueError):
     """A scenario file or name that cannot be used; the message is one sentence for the user."""
 
 
@@ -432,15 +436,22 @@ def _describe_error(error: dict) -> str:
     return f"'{key}' is {error.get('input')!r}: {error['msg'].lower()}"
 
 
-def scenario_from_dict(data: dict, source: str) -> Scenario:
-    """Validate a parsed scenario mapping; errors name the source and the key."""
+def validate_model(
+    model: type[ModelT], data: dict, source: str, error: type[Exception] = ScenarioError
+) -> ModelT:
+    """Validate a parsed mapping into ``model``; the error is one sentence naming source and key."""
     try:
-        return Scenario.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
         more = len(exc.errors()) - 1
         suffix = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
-        raise ScenarioError(f"{source}: {_describe_error(first)}{suffix}.") from None
+        raise error(f"{source}: {_describe_error(first)}{suffix}.") from None
+
+
+def scenario_from_dict(data: dict, source: str) -> Scenario:
+    """Validate a parsed scenario mapping; errors name the source and the key."""
+    return validate_model(Scenario, data, source)
 
 
 def load_scenario(spec: str | Path | None = None) -> Scenario:

@@ -31,6 +31,7 @@ from cavcoord import __version__, sumo_version
 from cavcoord.control.coordinator import Controller
 from cavcoord.control.layer import LOOKAHEAD_M, MODE_RELEASE, build_control_layer
 from cavcoord.demand import generate_demand, write_routes
+from cavcoord.errors import UserError
 from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l
 from cavcoord.network import (
     ROUTE_MAIN,
@@ -83,7 +84,7 @@ EVENT_COLUMNS = {
 }
 
 
-class RunError(RuntimeError):
+class RunError(UserError):
     """A run that cannot be started or written; the message is one sentence for the user."""
 
 

@@ -1,0 +1,195 @@
+"""Study metrics: pure functions on a run's tables, and their comparison with the baseline.
+
+Which vehicles count: those of one route (the test route by default) scheduled at or after the
+warm-up time. Travel time, fuel economy and average speed are taken over the vehicles that
+completed the route (``status == "arrived"``); vehicles still running at the end and vehicles
+SUMO could not insert are counted, not averaged.
+
+- fuel economy = total distance / total fuel [km/L] (a fleet figure, so that a long trip
+  weighs more than a short one, as distance per fuel of the whole flow);
+- average speed = total distance / total travel time [m/s] (space-mean speed of the flow);
+- travel time statistics over the vehicles' own travel times [s];
+- the speed profile: each vehicle's speed interpolated at the centre of every position bin,
+  averaged over vehicles (a profile over space, so a queued vehicle counts once per bin, not
+  once per second spent in it).
+
+Changes against the baseline pair every run with the 0 % run of the same volume and seed, and
+are summarised over seeds as mean, standard deviation and a 95 % t-interval.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from cavcoord.fuel import km_per_l_to_mpg
+from cavcoord.network import ROUTE_MAIN
+
+KINDS = ("all", "hdv", "cav")
+CHANGE_COLUMNS = {
+    "fuel_economy_change_pct": "fuel_economy_km_per_l",
+    "travel_time_change_pct": "travel_time_mean_s",
+    "average_speed_change_pct": "average_speed_mps",
+}
+
+
+def selected_vehicles(
+    vehicles: pd.DataFrame, warmup_s: float = 0.0, route: str = ROUTE_MAIN
+) -> pd.DataFrame:
+    """The vehicles of ``route`` scheduled at or after the warm-up [s]."""
+    return vehicles[(vehicles["route"] == route) & (vehicles["scheduled_s"] >= warmup_s)]
+
+
+def _of_kind(table: pd.DataFrame, kind: str) -> pd.DataFrame:
+    return table if kind == "all" else table[table["kind"] == kind]
+
+
+def run_metrics(
+    vehicles: pd.DataFrame,
+    events: pd.DataFrame | None = None,
+    warmup_s: float = 0.0,
+    route: str = ROUTE_MAIN,
+) -> pd.DataFrame:
+    """One row per vehicle kind ("all", "hdv", "cav") with the run's figures."""
+    chosen = selected_vehicles(vehicles, warmup_s, route)
+    switched_ids: set[str] = set()
+    if events is not None and len(events):
+        switched_ids = set(events.loc[events["switched"].astype(bool), "vehicle_id"])
+    rows = []
+    for kind in KINDS:
+        group = _of_kind(chosen, kind)
+        done = group[group["status"] == "arrived"]
+        distance = float(done["distance_m"].sum())
+        fuel = float(done["fuel_ml"].sum())
+        time_total = float(done["travel_time_s"].sum())
+        times = done["travel_time_s"].to_numpy(dtype=float)
+        economy = distance / fuel if fuel > 0 else np.nan
+
+        def pct(q: float, times=times) -> float:
+            return float(np.percentile(times, q)) if len(times) else np.nan
+
+        rows.append(
+            {
+                "kind": kind,
+                "scheduled": len(group),
+                "arrived": len(done),
+                "running": int((group["status"] == "running").sum()),
+                "unserved": int(group["unserved"].sum()),
+                "unserved_share": float(group["unserved"].mean()) if len(group) else np.nan,
+                "switched": int(group["vehicle_id"].isin(switched_ids).sum()),
+                "distance_m": distance,
+                "fuel_ml": fuel,
+                "fuel_economy_km_per_l": economy,
+                "fuel_economy_mpg": float(km_per_l_to_mpg(economy)),
+                "travel_time_mean_s": float(times.mean()) if len(times) else np.nan,
+                "travel_time_std_s": float(times.std(ddof=1)) if len(times) > 1 else np.nan,
+                "travel_time_median_s": pct(50),
+                "travel_time_p10_s": pct(10),
+                "travel_time_p90_s": pct(90),
+                "travel_time_p95_s": pct(95),
+                "average_speed_mps": distance / time_total if time_total > 0 else np.nan,
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def speed_profile(
+    trajectories: pd.DataFrame,
+    vehicles: pd.DataFrame,
+    warmup_s: float = 0.0,
+    bin_m: float = 10.0,
+    route: str = ROUTE_MAIN,
+) -> pd.DataFrame:
+    """Mean speed against corridor position, per kind: position_m (bin centre), kind, speed."""
+    chosen = selected_vehicles(vehicles, warmup_s, route)
+    chosen = chosen[chosen["status"] == "arrived"]
+    kind_of = dict(zip(chosen["vehicle_id"], chosen["kind"], strict=True))
+    trace = trajectories[trajectories["vehicle_id"].isin(kind_of.keys())]
+    if trace.empty:
+        return pd.DataFrame(columns=["position_m", "kind", "speed_mps", "vehicles"])
+    trace = trace.sort_values(["vehicle_id", "time_s"], kind="stable")
+    top = float(trace["position_m"].max())
+    centres = np.arange(bin_m / 2, top, bin_m)
+    sums = {kind: np.zeros(len(centres)) for kind in KINDS}
+    counts = {kind: np.zeros(len(centres)) for kind in KINDS}
+    ids = trace["vehicle_id"].astype(str).to_numpy()
+    positions = trace["position_m"].to_numpy()
+    speeds = trace["speed_mps"].to_numpy()
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+    ends = np.r_[starts[1:], len(ids)]
+    for start, end in zip(starts, ends, strict=True):
+        p = np.maximum.accumulate(positions[start:end])  # guard against float jitter
+        covered = (centres >= p[0]) & (centres <= p[-1])
+        if not covered.any():
+            continue
+        values = np.interp(centres[covered], p, speeds[start:end])
+        kind = kind_of[ids[start]]
+        for key in ("all", kind):
+            sums[key][covered] += values
+            counts[key][covered] += 1
+    frames = []
+    for kind in KINDS:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.where(counts[kind] > 0, sums[kind] / counts[kind], np.nan)
+        frames.append(
+            pd.DataFrame(
+                {"position_m": centres, "kind": kind, "speed_mps": mean, "vehicles": counts[kind]}
+            )
+        )
+    return pd.concat(frames, ignore_index=True)
+
+
+def changes_against_baseline(per_run: pd.DataFrame) -> pd.DataFrame:
+    """Per run and kind, the % change of fuel economy, travel time and speed (paired by seed).
+
+    ``per_run`` has columns volume, penetration, seed, kind and those of `run_metrics`. The
+    reference is the baseline run (penetration 0) of the same volume and seed, all vehicles
+    (at 0 % every vehicle is an HDV). Runs without a baseline get NaN.
+    """
+    base = per_run[(per_run["penetration"] == 0) & (per_run["kind"] == "all")]
+    base = base.set_index(["volume", "seed"])
+    out = per_run[["volume", "penetration", "seed", "kind"]].copy()
+    keys = pd.MultiIndex.from_frame(per_run[["volume", "seed"]])
+    for change, column in CHANGE_COLUMNS.items():
+        reference = base[column].reindex(keys).to_numpy(dtype=float)
+        values = per_run[column].to_numpy(dtype=float)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[change] = 100.0 * (values - reference) / reference
+    return out.reset_index(drop=True)
+
+
+def t_interval(values) -> tuple[float, float, float, float, int]:
+    """Mean, sample standard deviation and 95 % t-interval of the finite values."""
+    from scipy import stats
+
+    x = np.asarray(values, dtype=float)
+    x = x[np.isfinite(x)]
+    n = len(x)
+    if n == 0:
+        return np.nan, np.nan, np.nan, np.nan, 0
+    mean = float(x.mean())
+    if n == 1:
+        return mean, np.nan, np.nan, np.nan, 1
+    sd = float(x.std(ddof=1))
+    half = float(stats.t.ppf(0.975, n - 1)) * sd / np.sqrt(n)
+    return mean, sd, mean - half, mean + half, n
+
+
+def summarise(
+    table: pd.DataFrame, column: str, by: tuple[str, ...] = ("volume", "penetration", "kind")
+) -> pd.DataFrame:
+    """Mean, sd, 95 % interval and number of seeds of ``column`` per group."""
+    rows = []
+    for key, group in table.groupby(list(by), sort=True):
+        mean, sd, low, high, n = t_interval(group[column])
+        rows.append(
+            {
+                **dict(zip(by, key, strict=True)),
+                "mean": mean,
+                "sd": sd,
+                "ci_low": low,
+                "ci_high": high,
+                "seeds": n,
+            }
+        )
+    return pd.DataFrame(rows, columns=[*by, "mean", "sd", "ci_low", "ci_high", "seeds"])

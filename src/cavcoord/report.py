@@ -1,0 +1,580 @@
+"""The study report: tables T1, T2 and the full change tables, figures F1-F6, report.html.
+
+Everything is computed from the study directory (manifest and run directories) with the pure
+functions of `cavcoord.metrics`; the report can be rebuilt at any time with
+``cavcoord report DIR``. Choices where study.md is silent:
+
+- Changes are paired by seed against the baseline (0 %) of the same volume, all vehicles.
+  Means are over seeds, with a 95 % t-interval (none with a single seed).
+- T1 gives, for 60, 70 and 80 %, the fuel-economy improvement of all test-route vehicles per
+  volume (mean and sd over seeds) and, as the original's single-run table did, the mean and sd
+  over the three volumes of the per-volume means.
+- F4-F6 use the high volume (or the study's first volume when it has no "high").
+- The "critical" penetration of F5 is the lowest rate from which the mean fuel-economy
+  improvement at that volume stays positive at every higher rate; if there is none, the rate
+  with the lowest mean improvement. The report says which rule chose it.
+- F5 draws the first seed's test-route vehicles.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+import pyarrow.parquet as pq  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+
+from cavcoord.metrics import (  # noqa: E402
+    CHANGE_COLUMNS,
+    changes_against_baseline,
+    run_metrics,
+    selected_vehicles,
+    speed_profile,
+    summarise,
+)
+from cavcoord.study import ResolvedStudy, StudyError, StudyStore  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+PROFILE_BIN_M = 10.0
+CHANGE_LABELS = {
+    "fuel_economy_change_pct": "fuel economy change [%]",
+    "travel_time_change_pct": "travel time change [%]",
+    "average_speed_change_pct": "average speed change [%]",
+}
+
+
+@dataclass
+class StudyResults:
+    """A study's per-run figures, gathered from its run directories."""
+
+    resolved: ResolvedStudy
+    manifest: pd.DataFrame
+    per_run: pd.DataFrame  # volume, penetration, seed, kind + run_metrics columns
+    changes: pd.DataFrame  # volume, penetration, seed, kind + CHANGE_COLUMNS
+    profiles: pd.DataFrame  # volume, penetration, seed, kind, position_m, speed_mps
+    travel_times: pd.DataFrame  # volume, penetration, seed, kind, travel_time_s
+
+
+def gather(folder: Path) -> StudyResults:
+    """Read the manifest and every finished run of a study directory."""
+    store = StudyStore(folder)
+    if not store.exists():
+        raise StudyError(f"{folder} holds no study (no study.json): give a study directory.")
+    resolved = store.load_definition()
+    manifest = store.read_manifest()
+    warmup = resolved.study.warmup_s
+    runs, profiles, times = [], [], []
+    for row in manifest[manifest["status"] == "ok"].itertuples(index=False):
+        run_dir = Path(row.run_dir)
+        if not run_dir.is_absolute():
+            run_dir = store.folder / run_dir
+        key = {"volume": row.volume, "penetration": row.penetration, "seed": row.seed}
+        vehicles = pq.read_table(run_dir / "vehicles.parquet").to_pandas()
+        events = pq.read_table(run_dir / "events.parquet").to_pandas()
+        metrics = run_metrics(vehicles, events, warmup)
+        runs.append(metrics.assign(**key))
+        trajectories = pq.read_table(
+            run_dir / "trajectories.parquet",
+            columns=["vehicle_id", "time_s", "position_m", "speed_mps"],
+        ).to_pandas()
+        trajectories["vehicle_id"] = trajectories["vehicle_id"].astype(str)
+        profiles.append(speed_profile(trajectories, vehicles, warmup, PROFILE_BIN_M).assign(**key))
+        done = selected_vehicles(vehicles, warmup)
+        done = done[done["status"] == "arrived"]
+        times.append(done[["kind", "travel_time_s"]].assign(**key))
+    if not runs:
+        raise StudyError(f"{folder} has no finished run to report on.")
+    per_run = pd.concat(runs, ignore_index=True)
+    return StudyResults(
+        resolved=resolved,
+        manifest=manifest,
+        per_run=per_run,
+        changes=changes_against_baseline(per_run),
+        profiles=pd.concat(profiles, ignore_index=True),
+        travel_times=pd.concat(times, ignore_index=True),
+    )
+
+
+# --------------------------------------------------------------------------------- tables
+
+
+def _fmt(value: float, digits: int = 2) -> str:
+    return "" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
+
+
+def _interval(mean: float, low: float, high: float) -> str:
+    if not np.isfinite(mean):
+        return "n/a"
+    if not (np.isfinite(low) and np.isfinite(high)):
+        return f"{mean:+.2f}"
+    return f"{mean:+.2f} [{low:+.2f}, {high:+.2f}]"
+
+
+def markdown_table(frame: pd.DataFrame) -> str:
+    """A GitHub-flavoured Markdown table of a small frame (values as shown)."""
+    header = "| " + " | ".join(str(c) for c in frame.columns) + " |"
+    rule = "|" + "|".join("---" for _ in frame.columns) + "|"
+    body = ["| " + " | ".join(str(v) for v in row) + " |" for row in frame.itertuples(index=False)]
+    return "\n".join([header, rule, *body]) + "\n"
+
+
+def _volumes(results: StudyResults) -> list[str]:
+    present = set(results.per_run["volume"])
+    return [v for v in results.resolved.study.volumes if v in present]
+
+
+def change_table(results: StudyResults, column: str, kind: str = "all") -> pd.DataFrame:
+    """Volume x penetration: mean [95 % interval] of a change column, plus a long CSV form."""
+    summary = summarise(results.changes[results.changes["kind"] == kind], column)
+    summary = summary[summary["penetration"] > 0]
+    return summary.drop(columns="kind").reset_index(drop=True)
+
+
+def _wide(summary: pd.DataFrame, volumes: list[str]) -> pd.DataFrame:
+    rows = []
+    for penetration in sorted(summary["penetration"].unique()):
+        row = {"penetration [%]": f"{penetration:g}"}
+        for volume in volumes:
+            hit = summary[(summary["penetration"] == penetration) & (summary["volume"] == volume)]
+            row[volume] = (
+                _interval(*hit[["mean", "ci_low", "ci_high"]].iloc[0]) if len(hit) else "n/a"
+            )
+        rows.append(row)
+    return pd.DataFrame(rows, columns=["penetration [%]", *volumes])
+
+
+def table_t1(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """T1: fuel-economy improvement at 60, 70, 80 %: per volume and across volumes."""
+    volumes = _volumes(results)
+    long = change_table(results, "fuel_economy_change_pct")
+    long = long[long["penetration"].isin([60.0, 70.0, 80.0])]
+    rows = []
+    for penetration in sorted(long["penetration"].unique()):
+        row = {"penetration [%]": f"{penetration:g}"}
+        here = long[long["penetration"] == penetration]
+        for volume in volumes:
+            hit = here[here["volume"] == volume]
+            if len(hit):
+                mean, sd = hit["mean"].iloc[0], hit["sd"].iloc[0]
+                row[f"{volume} mean"] = _fmt(mean)
+                row[f"{volume} sd"] = _fmt(sd)
+        means = here["mean"].to_numpy(dtype=float)
+        row["all volumes mean"] = _fmt(float(np.mean(means))) if len(means) else ""
+        row["all volumes sd"] = _fmt(float(np.std(means, ddof=1))) if len(means) > 1 else ""
+        rows.append(row)
+    return pd.DataFrame(rows), long
+
+
+def table_t2(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """T2: fuel-economy improvement of the HDVs alone, 40-90 % x volumes."""
+    long = change_table(results, "fuel_economy_change_pct", kind="hdv")
+    long = long[(long["penetration"] >= 40) & (long["penetration"] <= 90)]
+    return _wide(long, _volumes(results)), long
+
+
+# -------------------------------------------------------------------------------- figures
+
+
+def _save(fig, folder: Path, name: str) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = [folder / f"{name}.png", folder / f"{name}.svg"]
+    fig.savefig(paths[0], dpi=130)
+    fig.savefig(paths[1])
+    plt.close(fig)
+    return paths
+
+
+def _focus_volume(results: StudyResults) -> str:
+    volumes = _volumes(results)
+    return "high" if "high" in volumes else volumes[0]
+
+
+def _change_lines(ax, results: StudyResults, column: str) -> None:
+    for volume in _volumes(results):
+        s = summarise(results.changes[results.changes["kind"] == "all"], column)
+        s = s[s["volume"] == volume].sort_values("penetration")
+        ax.plot(s["penetration"], s["mean"], marker="o", ms=4, label=volume)
+        if s["ci_low"].notna().any():
+            ax.fill_between(s["penetration"], s["ci_low"], s["ci_high"], alpha=0.18)
+    ax.axhline(0, color="k", lw=0.7)
+    ax.set_xlabel("CAV penetration [%]")
+    ax.grid(alpha=0.3)
+
+
+def figure_f2(results: StudyResults, folder: Path) -> list[Path]:
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    _change_lines(ax, results, "fuel_economy_change_pct")
+    ax.set_ylabel("fuel economy improvement [%]")
+    ax.set_title("F2: fuel-economy improvement against the baseline (mean, 95 % interval)")
+    ax.legend(title="volume")
+    fig.tight_layout()
+    return _save(fig, folder, "F2")
+
+
+def figure_f3(results: StudyResults, folder: Path) -> list[Path]:
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    for ax, column in zip(axes, CHANGE_COLUMNS, strict=True):
+        _change_lines(ax, results, column)
+        ax.set_ylabel(CHANGE_LABELS[column])
+    axes[0].legend(title="volume")
+    fig.suptitle("F3: change against the baseline per volume (mean, 95 % interval over seeds)")
+    fig.tight_layout()
+    return _save(fig, folder, "F3")
+
+
+def _mean_profiles(results: StudyResults, volume: str) -> pd.DataFrame:
+    p = results.profiles[results.profiles["volume"] == volume]
+    return p.groupby(["penetration", "kind", "position_m"], as_index=False)["speed_mps"].mean()
+
+
+def _zone_shading(ax, results: StudyResults) -> None:
+    for zone in results.resolved.scenario.zones():
+        ax.axvspan(zone.control_start_m, zone.merge_start_m, color="#f4a261", alpha=0.12, lw=0)
+        ax.axvspan(zone.merge_start_m, zone.merge_end_m, color="#e63946", alpha=0.12, lw=0)
+
+
+def figure_f4(results: StudyResults, folder: Path) -> list[Path]:
+    volume = _focus_volume(results)
+    profiles = _mean_profiles(results, volume)
+    profiles = profiles[profiles["kind"] == "all"]
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    _zone_shading(ax, results)
+    rates = sorted(profiles["penetration"].unique())
+    colours = plt.cm.viridis(np.linspace(0, 1, max(len(rates), 2)))
+    for colour, rate in zip(colours, rates, strict=False):
+        p = profiles[profiles["penetration"] == rate]
+        ax.plot(p["position_m"], p["speed_mps"], color=colour, lw=1.4, label=f"{rate:g} %")
+    ax.set_xlabel("corridor position [m]")
+    ax.set_ylabel("average speed [m/s]")
+    ax.set_title(f"F4: average speed profile, {volume} volume (control / merging zones shaded)")
+    ax.legend(title="CAVs", ncol=2, fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, folder, "F4")
+
+
+def critical_penetration(results: StudyResults, volume: str) -> tuple[float | None, str]:
+    """The F5 'critical' rate at a volume and the rule that chose it (see the module doc)."""
+    s = summarise(results.changes[results.changes["kind"] == "all"], "fuel_economy_change_pct")
+    s = s[(s["volume"] == volume) & (s["penetration"] > 0) & (s["penetration"] < 100)]
+    s = s.sort_values("penetration")
+    if s.empty:
+        return None, "no penetration rate between 0 and 100 % in the study"
+    means = s["mean"].to_numpy()
+    rates = s["penetration"].to_numpy()
+    for k in range(len(rates)):
+        if np.all(means[k:] > 0):
+            return float(rates[k]), "lowest rate from which the mean improvement stays positive"
+    k = int(np.nanargmin(means))
+    return float(rates[k]), "no rate with lasting improvement: the rate with the lowest mean"
+
+
+def _speed_traces(ax, results: StudyResults, volume: str, penetration: float) -> bool:
+    hits = results.manifest[
+        (results.manifest["volume"] == volume)
+        & (results.manifest["penetration"] == penetration)
+        & (results.manifest["status"] == "ok")
+    ].sort_values("seed")
+    if hits.empty:
+        return False
+    run_dir = Path(hits["run_dir"].iloc[0])
+    seed = int(hits["seed"].iloc[0])
+    vehicles = pq.read_table(run_dir / "vehicles.parquet").to_pandas()
+    chosen = selected_vehicles(vehicles, results.resolved.study.warmup_s)
+    kind_of = dict(zip(chosen["vehicle_id"], chosen["kind"], strict=True))
+    trace = pq.read_table(
+        run_dir / "trajectories.parquet",
+        columns=["vehicle_id", "time_s", "position_m", "speed_mps"],
+    ).to_pandas()
+    trace["vehicle_id"] = trace["vehicle_id"].astype(str)
+    trace = trace[trace["vehicle_id"].isin(kind_of.keys())].sort_values(["vehicle_id", "time_s"])
+    colours = {"hdv": "#1f77b4", "cav": "#d62728"}
+    for kind in ("hdv", "cav"):
+        segments = [
+            np.column_stack([g["position_m"].to_numpy(), g["speed_mps"].to_numpy()])
+            for vid, g in trace.groupby("vehicle_id", sort=False)
+            if kind_of[vid] == kind
+        ]
+        if segments:
+            ax.add_collection(LineCollection(segments, colors=colours[kind], lw=0.4, alpha=0.35))
+    ax.autoscale()
+    ax.set_title(f"{penetration:g} % CAVs (seed {seed})")
+    ax.set_xlabel("corridor position [m]")
+    ax.grid(alpha=0.3)
+    return True
+
+
+def figure_f5(results: StudyResults, folder: Path) -> tuple[list[Path], str]:
+    volume = _focus_volume(results)
+    critical, rule = critical_penetration(results, volume)
+    rates = [0.0] + ([critical] if critical is not None else []) + [100.0]
+    fig, axes = plt.subplots(1, len(rates), figsize=(5 * len(rates), 4.2), sharey=True)
+    for ax, rate in zip(np.atleast_1d(axes), rates, strict=True):
+        if not _speed_traces(ax, results, volume, rate):
+            ax.set_title(f"{rate:g} % CAVs: not in the study")
+    np.atleast_1d(axes)[0].set_ylabel("speed [m/s]")
+    fig.suptitle(
+        f"F5: speed of every test-route vehicle, {volume} volume (HDV blue, CAV red); "
+        f"critical rate: {rule}"
+    )
+    fig.tight_layout()
+    note = (
+        f"critical penetration {critical:g} % ({rule})"
+        if critical is not None
+        else f"no critical penetration ({rule})"
+    )
+    return _save(fig, folder, "F5"), note
+
+
+def figure_f6(results: StudyResults, folder: Path) -> list[Path]:
+    volume = _focus_volume(results)
+    profiles = _mean_profiles(results, volume)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.3), sharey=True)
+    for ax, rate in zip(axes, (50.0, 60.0), strict=True):
+        _zone_shading(ax, results)
+        lines = [
+            (0.0, "all", "baseline (0 %)", "k", "-"),
+            (rate, "hdv", f"HDVs at {rate:g} %", "#1f77b4", "-"),
+            (rate, "cav", f"CAVs at {rate:g} %", "#d62728", "-"),
+            (100.0, "all", "100 % CAVs", "#2ca02c", "--"),
+        ]
+        drawn = 0
+        for penetration, kind, label, colour, style in lines:
+            p = profiles[(profiles["penetration"] == penetration) & (profiles["kind"] == kind)]
+            if len(p) and p["speed_mps"].notna().any():
+                ax.plot(p["position_m"], p["speed_mps"], style, color=colour, lw=1.3, label=label)
+                drawn += 1
+        ax.set_title(f"{rate:g} % CAVs" + ("" if drawn > 2 else " (rate not in the study)"))
+        ax.set_xlabel("corridor position [m]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("average speed [m/s]")
+    fig.suptitle(f"F6: average speed profile of CAVs and HDVs, {volume} volume")
+    fig.tight_layout()
+    return _save(fig, folder, "F6")
+
+
+def figure_travel_times(results: StudyResults, folder: Path) -> list[Path]:
+    volumes = _volumes(results)
+    fig, axes = plt.subplots(1, len(volumes), figsize=(5 * len(volumes), 4.2), squeeze=False)
+    for ax, volume in zip(axes[0], volumes, strict=True):
+        t = results.travel_times[results.travel_times["volume"] == volume]
+        rates = sorted(t["penetration"].unique())
+        data = [t.loc[t["penetration"] == r, "travel_time_s"].to_numpy() for r in rates]
+        ax.boxplot(
+            data, tick_labels=[f"{r:g}" for r in rates], showfliers=True, flierprops={"ms": 2}
+        )
+        ax.set_title(f"{volume} volume")
+        ax.set_xlabel("CAV penetration [%]")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0][0].set_ylabel("test-route travel time [s]")
+    fig.suptitle("Travel-time distributions per penetration rate (all seeds pooled)")
+    fig.tight_layout()
+    return _save(fig, folder, "travel_time_distribution")
+
+
+def figure_f1(results: StudyResults, folder: Path) -> list[Path]:
+    from cavcoord.network import build_network, load_corridor
+    from cavcoord.plot import plot_corridor
+
+    scenario = results.resolved.scenario
+    files = build_network(scenario)
+    corridor = load_corridor(scenario, files)
+    paths = [folder / "F1.png", folder / "F1.svg"]
+    for path in paths:
+        plot_corridor(scenario, files, corridor, path)
+    return paths
+
+
+# ---------------------------------------------------------------------------------- report
+
+
+def write_report(folder: Path) -> Path:
+    """Write tables/, figures/ and report.html for a study directory; return the HTML path."""
+    folder = Path(folder)
+    results = gather(folder)
+    tables = folder / "tables"
+    figures = folder / "figures"
+    tables.mkdir(parents=True, exist_ok=True)
+    sections: list[tuple[str, str, pd.DataFrame]] = []
+
+    def table(name: str, title: str, shown: pd.DataFrame, long: pd.DataFrame) -> None:
+        long.to_csv(tables / f"{name}.csv", index=False)
+        if shown.empty or not len(shown.columns):
+            shown = pd.DataFrame({"note": ["none of its penetration rates is in this study"]})
+        (tables / f"{name}.md").write_text(f"# {title}\n\n" + markdown_table(shown))
+        sections.append((name, title, shown))
+
+    t1, t1_long = table_t1(results)
+    table("T1", "T1: fuel-economy improvement [%] at 60, 70 and 80 % CAVs", t1, t1_long)
+    t2, t2_long = table_t2(results)
+    table("T2", "T2: fuel-economy improvement [%] of the HDVs alone", t2, t2_long)
+    volumes = _volumes(results)
+    for column in CHANGE_COLUMNS:
+        for kind in ("all", "hdv", "cav"):
+            long = change_table(results, column, kind)
+            if kind != "all" and long["mean"].notna().sum() == 0:
+                continue
+            name = column.removesuffix("_pct") + ("" if kind == "all" else f"_{kind}")
+            who = {"all": "all vehicles", "hdv": "HDVs", "cav": "CAVs"}[kind]
+            title = f"{CHANGE_LABELS[column]}, {who}: mean [95 % interval] over seeds"
+            table(name, title, _wide(long, volumes), long)
+    absolute = results.per_run.groupby(["volume", "penetration", "kind"], as_index=False).mean(
+        numeric_only=True
+    )
+    absolute = absolute.drop(columns="seed")
+    absolute.to_csv(tables / "absolute.csv", index=False)
+    results.per_run.to_csv(tables / "per_run.csv", index=False)
+    results.changes.to_csv(tables / "changes_per_run.csv", index=False)
+    shown = absolute[absolute["kind"] == "all"][
+        [
+            "volume",
+            "penetration",
+            "arrived",
+            "running",
+            "unserved_share",
+            "switched",
+            "fuel_economy_km_per_l",
+            "travel_time_mean_s",
+            "travel_time_p90_s",
+            "average_speed_mps",
+        ]
+    ].copy()
+    shown["unserved_share"] = (100 * shown["unserved_share"]).map(lambda v: f"{v:.1f} %")
+    for column in (
+        "fuel_economy_km_per_l",
+        "travel_time_mean_s",
+        "travel_time_p90_s",
+        "average_speed_mps",
+        "arrived",
+        "running",
+        "switched",
+    ):
+        shown[column] = shown[column].map(lambda v: _fmt(v, 1))
+    shown["penetration"] = shown["penetration"].map(lambda v: f"{v:g}")
+    (tables / "absolute.md").write_text(
+        "# Absolute figures, all test-route vehicles (mean over seeds)\n\n" + markdown_table(shown)
+    )
+    sections.append(
+        ("absolute", "Absolute figures, all test-route vehicles (mean over seeds)", shown)
+    )
+
+    figure_list: list[tuple[str, str, list[Path]]] = [
+        ("F1", "Corridor, control zones and merging zones", figure_f1(results, figures)),
+        ("F2", "Fuel-economy improvement against penetration", figure_f2(results, figures)),
+        ("F3", "Fuel economy, travel time and average speed change", figure_f3(results, figures)),
+        ("F4", "Average speed profile per penetration rate", figure_f4(results, figures)),
+    ]
+    f5, f5_note = figure_f5(results, figures)
+    figure_list.append(("F5", f"Speed profiles of all vehicles; {f5_note}", f5))
+    figure_list.append(
+        ("F6", "Average speed profiles of CAVs and HDVs", figure_f6(results, figures))
+    )
+    figure_list.append(
+        (
+            "travel_time_distribution",
+            "Travel-time distributions",
+            figure_travel_times(results, figures),
+        )
+    )
+    out = folder / "report.html"
+    out.write_text(_html(results, sections, figure_list, folder))
+    return out
+
+
+def _html(
+    results: StudyResults,
+    sections: list[tuple[str, str, pd.DataFrame]],
+    figure_list: list[tuple[str, str, list[Path]]],
+    folder: Path,
+) -> str:
+    study = results.resolved.study
+    scenario = results.resolved.scenario
+    manifest = results.manifest
+    ok = int((manifest["status"] == "ok").sum())
+    failed = manifest[manifest["status"] == "failed"]
+    grid = len(results.resolved.grid())
+    esc = html.escape
+    parts = [
+        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
+        f"<title>cavcoord study '{esc(study.name)}'</title>",
+        "<style>body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;"
+        "padding:0 1em;color:#222}table{border-collapse:collapse;margin:.5em 0 1.5em}"
+        "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right;font-size:13px}"
+        "th{background:#f3f3f3}img{max-width:100%;border:1px solid #eee}"
+        "code{background:#f5f5f5;padding:0 3px}</style></head><body>",
+        f"<h1>cavcoord study '{esc(study.name)}'</h1>",
+        f"<p>{esc(study.description)}</p>",
+        "<h2>Scenario and settings</h2><ul>",
+        f"<li>Scenario <code>{esc(scenario.name)}</code>: {esc(scenario.description)}; "
+        f"content hash <code>{scenario.content_hash()}</code>.</li>",
+        "<li>Zones: "
+        + "; ".join(
+            f"{esc(z.name)} (control {z.control_start_m:g}-{z.merge_start_m:g} m, merging "
+            f"{z.merge_start_m:g}-{z.merge_end_m:g} m, limit {z.speed_limit_mps:g} m/s)"
+            for z in scenario.zones()
+        )
+        + ".</li>",
+        "<li>Volumes [veh/h, test route / adjacent]: "
+        + ", ".join(
+            f"{esc(v)} {scenario.demand.volumes[v].main_vph:g}/"
+            f"{scenario.demand.volumes[v].adjacent_vph:g}"
+            for v in study.volumes
+        )
+        + ".</li>",
+        f"<li>Penetration rates: {', '.join(f'{p:g}' for p in study.penetrations_pct)} %; "
+        f"seeds {study.first_seed}-{study.first_seed + study.seeds - 1}; "
+        f"{study.duration_s:g} s simulated per run, the first {study.warmup_s:g} s of "
+        f"departures left out; trajectories every {study.record_interval_s:g} s.</li>",
+        f"<li>Fuel: Kamal et al. (2013), braking gate "
+        f"{'on' if scenario.fuel.gate_braking else 'off'}, integrated every "
+        f"{scenario.simulation.step_s:g} s step.</li>",
+        f"<li>Runs: {ok} of {grid} finished"
+        + (f", {len(failed)} failed (listed below)" if len(failed) else "")
+        + ". Metrics are over test-route vehicles that completed the route; changes are "
+        "paired by seed with the baseline of the same volume; intervals are 95 % "
+        "t-intervals over seeds (none with one seed).</li></ul>",
+    ]
+    if len(failed):
+        parts.append("<h3>Failed runs</h3><ul>")
+        for row in failed.itertuples(index=False):
+            parts.append(
+                f"<li>{esc(row.volume)}, {row.penetration:g} %, seed {row.seed}: "
+                f"{esc(row.error)}</li>"
+            )
+        parts.append("</ul>")
+    parts.append("<h2>Tables</h2>")
+    for name, title, frame in sections:
+        parts.append(
+            f"<h3>{esc(title)}</h3>"
+            + frame.to_html(index=False, escape=True, na_rep="", border=0)
+            + f"<p><a href='tables/{name}.csv'>CSV</a> · "
+            f"<a href='tables/{name}.md'>Markdown</a></p>"
+        )
+    parts.append("<h2>Figures</h2>")
+    for name, title, paths in figure_list:
+        png = next(p for p in paths if p.suffix == ".png")
+        data = base64.b64encode(png.read_bytes()).decode()
+        svg = png.with_suffix(".svg").relative_to(folder)
+        parts.append(
+            f"<h3>{esc(name)}: {esc(title)}</h3><img alt='{esc(name)}' "
+            f"src='data:image/png;base64,{data}'><p><a href='{svg.as_posix()}'>SVG</a></p>"
+        )
+    parts.append(
+        "<p>Run directories: <code>runs/</code>; one row per grid point in "
+        "<code>manifest.parquet</code>; the study definition in <code>study.json</code>.</p>"
+        f"<p><small>{esc(json.dumps(results.resolved.identity(), sort_keys=True))}</small></p>"
+        "</body></html>"
+    )
+    return "\n".join(parts)

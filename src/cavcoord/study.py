@@ -1,0 +1,597 @@
+"""The penetration study: a grid of runs, executed in parallel, stored so that nothing is lost.
+
+A study file (TOML) names a scenario and the grid: volumes x penetration rates x seeds, plus
+the duration, the warm-up time excluded from the metrics, and the trajectory record interval.
+`execute_study` runs every grid point as one run directory (`cavcoord.simulation`) under
+``DIR/runs/``, in a local process pool or on a Dask cluster through the same
+`concurrent.futures` interface, and keeps ``DIR/manifest.parquet`` with one row per grid
+point, rewritten atomically after every finished run. ``resume`` runs only what is missing.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import logging
+import multiprocessing
+import os
+import resource
+import shutil
+import time
+import tomllib
+import traceback
+from collections.abc import Callable, Iterable
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+from pydantic import Field, field_validator, model_validator
+
+from cavcoord.errors import UserError
+from cavcoord.scenario import Scenario, _Frozen, load_scenario, validate_model
+
+log = logging.getLogger(__name__)
+
+STUDY_FORMAT_VERSION = "1"
+MANIFEST_COLUMNS = {
+    "volume": pa.string(),
+    "penetration": pa.float64(),
+    "seed": pa.int64(),
+    "status": pa.string(),
+    "run_dir": pa.string(),
+    "wall_s": pa.float64(),
+    "error": pa.string(),
+    "worker_peak_rss_mb": pa.float64(),
+}
+# SUMO takes its seed as a 32-bit signed integer.
+MAX_SEED = 2**31 - 1
+
+
+class StudyError(UserError):
+    """A study file, option or directory that cannot be used; the message is one sentence."""
+
+
+class Study(_Frozen):
+    """A penetration-rate sweep: scenario, grid and run settings."""
+
+    name: str = Field(min_length=1, description="short name of the study")
+    description: str = Field("", description="what the study is for")
+    scenario: str = Field(
+        "mcity",
+        description="built-in scenario name, or a TOML file (relative to the study file)",
+    )
+    volumes: list[str] = Field(
+        ["high", "medium", "low"], min_length=1, description="volume levels of the scenario"
+    )
+    penetrations_pct: list[float] = Field(
+        [float(p) for p in range(0, 101, 10)],
+        min_length=1,
+        description="CAV penetration rates [%]; the baseline 0 is always added",
+    )
+    seeds: int = Field(3, ge=1, description="number of seeds per grid point")
+    first_seed: int = Field(1, ge=0, description="the seeds are first_seed, first_seed + 1, ...")
+    duration_s: float = Field(3600.0, gt=0, description="simulated time per run [s]")
+    warmup_s: float = Field(
+        300.0, ge=0, description="vehicles scheduled before this time are left out of metrics [s]"
+    )
+    record_interval_s: float = Field(
+        1.0, gt=0, description="trajectory sampling interval kept on disk [s]"
+    )
+
+    @field_validator("penetrations_pct")
+    @classmethod
+    def _penetrations(cls, values: list[float]) -> list[float]:
+        for value in values:
+            if not 0 <= value <= 100:
+                raise ValueError(f"penetration {value:g} is outside 0-100")
+        return sorted({0.0, *(float(v) for v in values)})
+
+    @field_validator("volumes")
+    @classmethod
+    def _volumes(cls, values: list[str]) -> list[str]:
+        seen: list[str] = []
+        for value in values:
+            if value not in seen:
+                seen.append(value)
+        return seen
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Study:
+        if self.warmup_s >= self.duration_s:
+            raise ValueError(
+                f"warmup_s ({self.warmup_s:g} s) must be shorter than duration_s "
+                f"({self.duration_s:g} s)"
+            )
+        if self.first_seed + self.seeds - 1 > MAX_SEED:
+            raise ValueError(f"seeds must stay below {MAX_SEED + 1} (SUMO's seed range)")
+        return self
+
+
+@dataclass(frozen=True)
+class GridPoint:
+    """One run of a study."""
+
+    volume: str
+    penetration: float
+    seed: int
+
+    @property
+    def name(self) -> str:
+        """The run directory's name, e.g. ``high-p050-s1``."""
+        return f"{self.volume}-p{self.penetration:03g}-s{self.seed}"
+
+
+@dataclass(frozen=True)
+class ResolvedStudy:
+    """A study with its scenario loaded and checked against it."""
+
+    study: Study
+    scenario: Scenario
+
+    def grid(self) -> list[GridPoint]:
+        """Every grid point, in the study's order (volume, penetration, seed)."""
+        s = self.study
+        return [
+            GridPoint(volume, penetration, seed)
+            for volume in s.volumes
+            for penetration in s.penetrations_pct
+            for seed in range(s.first_seed, s.first_seed + s.seeds)
+        ]
+
+    def identity(self) -> dict:
+        """What a resumed study must share with the stored one."""
+        data = self.study.model_dump(mode="json")
+        data.pop("scenario")  # a name or path; the content is what counts
+        data.pop("description")
+        data["scenario_hash"] = self.scenario.content_hash()
+        return data
+
+
+def builtin_studies() -> list[str]:
+    """Names of the studies shipped with the package."""
+    folder = resources.files("cavcoord") / "studies"
+    return sorted(
+        p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
+    )
+
+
+def load_study(spec: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Study:
+    """Load a built-in study by name or a TOML file, with command-line ``overrides`` applied."""
+    spec = "paper" if spec is None else spec
+    path = Path(spec)
+    names = builtin_studies()
+    if not path.suffix and str(spec) in names:
+        text = (resources.files("cavcoord") / "studies" / f"{spec}.toml").read_text()
+        source = f"built-in study '{spec}'"
+        base = None
+    elif path.suffix or path.exists():
+        if not path.is_file():
+            raise StudyError(f"study file {path} does not exist.")
+        text = path.read_text()
+        source = str(path)
+        base = path.parent
+    else:
+        raise StudyError(f"unknown study '{spec}': give a TOML file or one of {', '.join(names)}.")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyError(f"{source} is not valid TOML: {exc}.") from None
+    scenario = data.get("scenario")
+    if base is not None and isinstance(scenario, str) and Path(scenario).suffix:
+        data["scenario"] = str(base / scenario)
+    if overrides:
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        source = f"{source} with the command-line options"
+    return validate_model(Study, data, source, StudyError)
+
+
+def resolve_study(study: Study, scenario: Scenario | None = None) -> ResolvedStudy:
+    """Load the study's scenario (unless given) and check the volumes exist in it."""
+    if scenario is None:
+        scenario = load_scenario(study.scenario)
+    missing = [v for v in study.volumes if v not in scenario.demand.volumes]
+    if missing:
+        raise StudyError(
+            f"study '{study.name}': volume '{missing[0]}' is not defined by scenario "
+            f"'{scenario.name}' (it has {', '.join(scenario.demand.volumes)})."
+        )
+    return ResolvedStudy(study, scenario)
+
+
+# --------------------------------------------------------------------------- one grid point
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """Everything a worker needs to produce one grid point's run directory."""
+
+    scenario: Scenario
+    point: GridPoint
+    duration_s: float
+    record_interval_s: float
+    run_dir: str  # absolute; a cluster needs a file system that every worker shares
+
+
+Runner = Callable[[RunTask], dict]
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_task(task: RunTask) -> dict:
+    """Run one grid point into its directory; return its manifest row (never raises)."""
+    from cavcoord.simulation import RunConfig, run_to_directory
+
+    started = time.perf_counter()
+    row = {
+        "volume": task.point.volume,
+        "penetration": float(task.point.penetration),
+        "seed": int(task.point.seed),
+        "run_dir": task.run_dir,
+    }
+    try:
+        config = RunConfig(
+            scenario=task.scenario,
+            volume=task.point.volume,
+            penetration_pct=task.point.penetration,
+            seed=task.point.seed,
+            duration_s=task.duration_s,
+            record_interval_s=task.record_interval_s,
+        )
+        run_to_directory(config, Path(task.run_dir))
+    except Exception as exc:  # a failed run is recorded, and must not stop the others
+        message = " ".join(f"{type(exc).__name__}: {exc}".split())
+        log_file = Path(task.run_dir).parent.parent / "logs" / f"{task.point.name}.txt"
+        try:
+            log_file.parent.mkdir(parents=True, exist_ok=True)
+            log_file.write_text(traceback.format_exc())
+        except OSError:
+            pass
+        return {
+            **row,
+            "status": "failed",
+            "wall_s": time.perf_counter() - started,
+            "error": message[:1000],
+            "worker_peak_rss_mb": _peak_rss_mb(),
+        }
+    return {
+        **row,
+        "status": "ok",
+        "wall_s": time.perf_counter() - started,
+        "error": "",
+        "worker_peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+# ------------------------------------------------------------------------------ the store
+
+
+class StudyStore:
+    """A study directory: study.json, manifest.parquet, runs/, logs/ (see the README)."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        self.runs = self.folder / "runs"
+        self.manifest_path = self.folder / "manifest.parquet"
+        self.definition_path = self.folder / "study.json"
+
+    def run_dir(self, point: GridPoint) -> Path:
+        return (self.runs / point.name).resolve()
+
+    def exists(self) -> bool:
+        return self.definition_path.is_file()
+
+    def save_definition(self, resolved: ResolvedStudy) -> None:
+        data = {
+            "format_version": STUDY_FORMAT_VERSION,
+            "study": resolved.study.model_dump(mode="json"),
+            "scenario": resolved.scenario.model_dump(mode="json"),
+            "identity": resolved.identity(),
+        }
+        _write_atomic(self.definition_path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+    def load_definition(self) -> ResolvedStudy:
+        try:
+            data = json.loads(self.definition_path.read_text())
+            study = Study.model_validate(data["study"])
+            scenario = Scenario.model_validate(data["scenario"])
+        except (OSError, ValueError, KeyError) as exc:
+            raise StudyError(
+                f"{self.definition_path} cannot be read ({type(exc).__name__}): "
+                "the study directory is damaged."
+            ) from None
+        return ResolvedStudy(study, scenario)
+
+    def read_manifest(self) -> pd.DataFrame:
+        if not self.manifest_path.is_file():
+            return _empty_manifest()
+        return pq.read_table(self.manifest_path).to_pandas()
+
+    def write_manifest(self, rows: list[dict]) -> None:
+        table = pa.Table.from_pylist(rows, schema=pa.schema(MANIFEST_COLUMNS))
+        staging = self.manifest_path.with_name(f".{self.manifest_path.name}.partial")
+        pq.write_table(table, staging)
+        os.replace(staging, self.manifest_path)
+
+    def finished_run(self, point: GridPoint, resolved: ResolvedStudy) -> dict | None:
+        """The manifest row of a run directory that already holds this grid point's run."""
+        meta_path = self.run_dir(point) / "run.json"
+        if not meta_path.is_file():
+            return None
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+        s = resolved.study
+        expected = {
+            "scenario_hash": resolved.scenario.content_hash(),
+            "volume": point.volume,
+            "penetration_pct": float(point.penetration),
+            "seed": point.seed,
+            "duration_s": float(s.duration_s),
+        }
+        if any(meta.get(k) != v for k, v in expected.items()):
+            return None
+        if abs(meta.get("record_interval_s", -1) - s.record_interval_s) > 1e-9:
+            return None
+        return {
+            "volume": point.volume,
+            "penetration": float(point.penetration),
+            "seed": point.seed,
+            "status": "ok",
+            "run_dir": str(self.run_dir(point)),
+            "wall_s": float(meta.get("wall_s", float("nan"))),
+            "error": "",
+            "worker_peak_rss_mb": float("nan"),
+        }
+
+    def remove_stale_staging(self) -> None:
+        """Half-written runs of an interrupted study (hidden staging folders)."""
+        if not self.runs.is_dir():
+            return
+        for path in self.runs.iterdir():
+            if path.name.startswith(".") and ".partial-" in path.name:
+                shutil.rmtree(path, ignore_errors=True)
+
+
+def _empty_manifest() -> pd.DataFrame:
+    return pa.table({k: pa.array([], type=t) for k, t in MANIFEST_COLUMNS.items()}).to_pandas()
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    staging = path.with_name(f".{path.name}.partial")
+    staging.write_text(text)
+    os.replace(staging, path)
+
+
+# ---------------------------------------------------------------------------- execution
+
+
+def open_study(
+    out: Path, resolved: ResolvedStudy | None, resume: bool
+) -> tuple[StudyStore, ResolvedStudy]:
+    """Prepare the study directory; on resume, check the study matches the stored one."""
+    store = StudyStore(out)
+    if store.exists():
+        if not resume:
+            raise StudyError(
+                f"{out} already holds a study: add --resume to finish it, or choose another --out."
+            )
+        stored = store.load_definition()
+        if resolved is None:
+            return store, stored
+        mine, theirs = resolved.identity(), stored.identity()
+        if mine != theirs:
+            differing = ", ".join(k for k in mine if mine[k] != theirs.get(k))
+            raise StudyError(
+                f"{out} holds a different study ({differing} differ): resume it without "
+                "options that change it, or choose another --out."
+            )
+        return store, stored
+    if resume and resolved is None:
+        raise StudyError(f"{out} holds no study to resume: give --study or leave out --resume.")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise StudyError(f"{out} exists and is not an empty directory: choose another --out.")
+    assert resolved is not None
+    store.folder.mkdir(parents=True, exist_ok=True)
+    store.save_definition(resolved)
+    return store, resolved
+
+
+def _longest_first(points: Iterable[GridPoint], resolved: ResolvedStudy) -> list[GridPoint]:
+    """Order the runs so the slow ones (heavy traffic, many CAVs) start first."""
+    volumes = resolved.scenario.demand.volumes
+
+    def load(point: GridPoint) -> tuple[float, float]:
+        level = volumes[point.volume]
+        return (-(level.main_vph + level.adjacent_vph), -point.penetration)
+
+    return sorted(points, key=load)
+
+
+ProgressHook = Callable[[dict, int, int], None]
+
+
+def execute_study(
+    store: StudyStore,
+    resolved: ResolvedStudy,
+    workers: int = 1,
+    dask_address: str | None = None,
+    runner: Runner = run_task,
+    on_result: ProgressHook | None = None,
+    on_start: Callable[[int, int], None] | None = None,
+) -> pd.DataFrame:
+    """Run every missing grid point; return the manifest (one row per grid point).
+
+    Runs go to a local process pool of ``workers`` processes, or to the Dask scheduler at
+    ``dask_address``; either way through a `concurrent.futures` executor with at most as
+    many runs in flight as there are workers, so the store always knows what is running.
+    A finished run is written to the manifest at once; an interruption (KeyboardInterrupt)
+    cancels what has not started and keeps every finished run.
+    """
+    grid = resolved.grid()
+    rows: dict[GridPoint, dict] = {}
+    previous = store.read_manifest()
+    by_point = {
+        GridPoint(r.volume, float(r.penetration), int(r.seed)): r._asdict()
+        for r in previous.itertuples(index=False)
+    }
+    for point in grid:
+        row = by_point.get(point)
+        if row is not None and row["status"] == "ok" and store.finished_run(point, resolved):
+            rows[point] = row
+            continue
+        adopted = store.finished_run(point, resolved)  # finished, but not yet in the manifest
+        if adopted is not None:
+            rows[point] = adopted
+    store.remove_stale_staging()
+    store.runs.mkdir(parents=True, exist_ok=True)
+    todo = _longest_first([p for p in grid if p not in rows], resolved)
+
+    def manifest_rows() -> list[dict]:
+        return [rows[p] for p in grid if p in rows]
+
+    store.write_manifest(manifest_rows())
+    if on_start is not None:
+        on_start(len(grid) - len(todo), len(grid))
+    if not todo:
+        return store.read_manifest()
+    study = resolved.study
+    tasks = {
+        point: RunTask(
+            resolved.scenario,
+            point,
+            study.duration_s,
+            study.record_interval_s,
+            str(store.run_dir(point)),
+        )
+        for point in todo
+    }
+    pool = _Pool(workers, dask_address)
+    pending = list(todo)
+    broken: dict[GridPoint, int] = {}
+    in_flight: dict[cf.Future, GridPoint] = {}
+    try:
+        while pending or in_flight:
+            while pending and len(in_flight) < pool.slots:
+                point = pending.pop(0)
+                in_flight[pool.submit(runner, tasks[point])] = point
+            done, _ = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
+            finished_now = []
+            restart = False
+            for future in done:
+                point = in_flight.pop(future)
+                if isinstance(future.exception(), BrokenProcessPool):
+                    # A local worker died (killed, out of memory, a crash in SUMO); the pool
+                    # fails every run in flight with it. Each gets one more try, so only a
+                    # run that kills its worker twice is recorded as failed.
+                    restart = True
+                    broken[point] = broken.get(point, 0) + 1
+                    if broken[point] < 2:
+                        pending.insert(0, point)
+                        continue
+                rows[point] = _row_of(future, tasks[point])
+                finished_now.append(point)
+            if restart:
+                for future, point in list(in_flight.items()):
+                    pending.insert(0, point)
+                    del in_flight[future]
+                pool.restart()
+            store.write_manifest(manifest_rows())
+            if on_result is not None:
+                finished = sum(1 for p in grid if p in rows)
+                for point in finished_now:
+                    on_result(rows[point], finished, len(grid))
+    except BaseException:
+        for future in in_flight:
+            future.cancel()
+        # Runs that finished while we were interrupted are kept.
+        for future, point in in_flight.items():
+            if future.done() and not future.cancelled() and future.exception() is None:
+                rows[point] = future.result()
+        store.write_manifest(manifest_rows())
+        pool.close(cancel=True)
+        raise
+    pool.close()
+    return store.read_manifest()
+
+
+class _Pool:
+    """A local process pool or a Dask cluster, both as a `concurrent.futures.Executor`."""
+
+    def __init__(self, workers: int, dask_address: str | None):
+        self._workers = workers
+        self._client = None
+        if dask_address is None:
+            self.slots = workers
+            self._executor = self._local()
+            return
+        try:
+            from distributed import Client
+        except ImportError:  # pragma: no cover - a dependency
+            raise StudyError("--dask needs the 'distributed' package.") from None
+        try:
+            self._client = Client(dask_address, timeout="20s")
+        except (OSError, TimeoutError) as exc:
+            raise StudyError(
+                f"cannot reach the Dask scheduler at {dask_address} ({type(exc).__name__})."
+            ) from None
+        threads = self._client.nthreads()
+        if not threads:
+            self._client.close()
+            raise StudyError(f"the Dask scheduler at {dask_address} has no workers.")
+        crowded = {w: n for w, n in threads.items() if n != 1}
+        if crowded:
+            worker, n = next(iter(crowded.items()))
+            self._client.close()
+            raise StudyError(
+                f"Dask worker {worker} runs {n} threads, but libsumo runs one simulation per "
+                "process: start the workers with --nthreads 1."
+            )
+        self.slots = len(threads)
+        self._executor = self._client.get_executor(pure=False)
+
+    def _local(self) -> cf.Executor:
+        # spawn: a fresh interpreter per worker; forking a parent with threads (the progress
+        # bar, Arrow's pools) can deadlock.
+        return cf.ProcessPoolExecutor(
+            max_workers=self._workers, mp_context=multiprocessing.get_context("spawn")
+        )
+
+    def submit(self, fn: Runner, task: RunTask) -> cf.Future:
+        return self._executor.submit(fn, task)
+
+    def restart(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)
+        self._executor = self._local()
+
+    def close(self, cancel: bool = False) -> None:
+        if self._client is not None:
+            # Dask's executor cancels everything when not waiting.
+            self._executor.shutdown(wait=not cancel)
+            self._client.close()
+        else:
+            self._executor.shutdown(wait=True, cancel_futures=cancel)
+
+
+def _row_of(future: cf.Future, task: RunTask) -> dict:
+    """The manifest row a finished future stands for; a crashed worker is a failed run."""
+    try:
+        return future.result()
+    except Exception as exc:  # the worker itself died or the cluster lost the task
+        return {
+            "volume": task.point.volume,
+            "penetration": float(task.point.penetration),
+            "seed": int(task.point.seed),
+            "status": "failed",
+            "run_dir": task.run_dir,
+            "wall_s": float("nan"),
+            "error": " ".join(f"{type(exc).__name__}: {exc}".split())[:1000] or type(exc).__name__,
+            "worker_peak_rss_mb": float("nan"),
+        }
