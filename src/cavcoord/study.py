@@ -73,7 +73,7 @@ class Study(_Frozen):
         min_length=1,
         description="CAV penetration rates [%]; the baseline 0 is always added",
     )
-    seeds: int = Field(3, ge=1, description="number of seeds per grid point")
+    seeds: int = Field(5, ge=1, description="number of seeds per grid point")
     first_seed: int = Field(1, ge=0, description="the seeds are first_seed, first_seed + 1, ...")
     duration_s: float = Field(3600.0, gt=0, description="simulated time per run [s]")
     warmup_s: float = Field(
@@ -480,6 +480,10 @@ def execute_study(
     try:
         while pending or in_flight:
             while pending and len(in_flight) < pool.slots:
+                if any(p in broken for p in in_flight.values()):
+                    break  # a suspect runs alone
+                if pending[0] in broken and in_flight:
+                    break
                 point = pending.pop(0)
                 in_flight[pool.submit(runner, tasks[point])] = point
             done, _ = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
@@ -489,8 +493,8 @@ def execute_study(
                 point = in_flight.pop(future)
                 if isinstance(future.exception(), BrokenProcessPool):
                     # A local worker died (killed, out of memory, a crash in SUMO); the pool
-                    # fails every run in flight with it. Each gets one more try, so only a
-                    # run that kills its worker twice is recorded as failed.
+                    # fails every run in flight with it. Each of them is tried once more,
+                    # alone, so a second crash is its own and only then recorded as failed.
                     restart = True
                     broken[point] = broken.get(point, 0) + 1
                     if broken[point] < 2:

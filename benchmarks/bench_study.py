@@ -1,0 +1,92 @@
+"""Benchmark: the one-seed `paper` study (33 one-hour runs) with 1 and with 2 workers.
+
+For each repetition, `cavcoord study --seeds 1 --no-report` runs with 1 worker and then with
+2 workers (alternating, on the same network cache), then `cavcoord report` on the result.
+Prints medians: total wall time, runs per minute, parallel efficiency T1 / (2 T2), the
+workers' peak memory, the report's time, and the disk used per run. Targets: under 3 minutes
+on 2 cores, efficiency at 2 workers of at least 85 %.
+
+    python benchmarks/bench_study.py [--repeats 3] [--duration 3600] [--seeds 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import timed  # noqa: E402
+
+
+def _disk_mb(folder: Path) -> float:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) / 1e6
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--duration", type=float, default=3600.0)
+    parser.add_argument("--seeds", type=int, default=1)
+    args = parser.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="cavcoord-bench-study-"))
+    os.environ.setdefault("CAVCOORD_CACHE", str(work / "cache"))
+    cli = [sys.executable, "-m", "cavcoord.cli"]
+    # Build the network once, so that no timed run pays for it.
+    timed([*cli, "run", "--out", str(work / "warm"), "--duration", "10", "--quiet"])
+
+    walls: dict[int, list[float]] = {1: [], 2: []}
+    serial: list[float] = []
+    peaks: list[float] = []
+    reports: list[float] = []
+    disk: list[float] = []
+    runs = 0
+    for repeat in range(args.repeats):
+        for workers in (1, 2):
+            out = work / f"study-{repeat}-{workers}"
+            command = [
+                *cli, "study", "--out", str(out), "--seeds", str(args.seeds),
+                "--duration", f"{args.duration:g}", "--workers", str(workers),
+                "--quiet", "--no-report",
+            ]  # fmt: skip
+            wall, _ = timed(command)
+            manifest = pq.read_table(out / "manifest.parquet").to_pandas()
+            if not (manifest["status"] == "ok").all():
+                raise SystemExit(f"failed runs in {out}: {manifest['error'].tolist()}")
+            runs = len(manifest)
+            walls[workers].append(wall)
+            peaks.append(float(manifest["worker_peak_rss_mb"].max()))
+            if workers == 1:
+                serial.append(float(manifest["wall_s"].sum()))
+                report_wall, _ = timed([*cli, "report", str(out)])
+                reports.append(report_wall)
+                disk.append(_disk_mb(out / "runs") / runs)
+            print(
+                f"repeat {repeat + 1}, {workers} worker(s): {wall:.1f} s for {runs} runs",
+                flush=True,
+            )
+            if workers == 2 and repeat < args.repeats - 1:
+                shutil.rmtree(out, ignore_errors=True)
+
+    one, two = statistics.median(walls[1]), statistics.median(walls[2])
+    efficiency = statistics.median(a / (2 * b) for a, b in zip(walls[1], walls[2], strict=True))
+    print()
+    print(f"paper study, {args.seeds} seed(s), {args.duration:g} s per run, {runs} runs")
+    print(f"  1 worker : {one:7.1f} s  ({60 * runs / one:.1f} runs/min)")
+    print(f"  2 workers: {two:7.1f} s  ({60 * runs / two:.1f} runs/min)")
+    print(f"  parallel efficiency at 2 workers (median of pairs): {efficiency:.0%}")
+    print(f"  sum of the runs' own wall times (1 worker): {statistics.median(serial):.1f} s")
+    print(f"  report: {statistics.median(reports):.1f} s")
+    print(f"  peak memory per worker: {max(peaks):.0f} MB")
+    print(f"  disk per run: {statistics.median(disk):.2f} MB")
+    print(f"  (work folder {work})")
+
+
+if __name__ == "__main__":
+    main()

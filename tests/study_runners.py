@@ -1,0 +1,27 @@
+"""Runners that fail on purpose, for the study's failure handling (importable by workers)."""
+
+from __future__ import annotations
+
+import os
+
+from cavcoord.study import RunTask, run_task
+
+FAIL_POINT = ("low", 50.0)
+
+
+def _hits(task: RunTask) -> bool:
+    return (task.point.volume, task.point.penetration) == FAIL_POINT
+
+
+def raising_runner(task: RunTask) -> dict:
+    """The real run, except that one grid point's run raises inside the worker."""
+    if _hits(task):
+        raise RuntimeError("injected failure in the worker")
+    return run_task(task)
+
+
+def crashing_runner(task: RunTask) -> dict:
+    """The real run, except that one grid point kills its worker process outright."""
+    if _hits(task):
+        os._exit(3)
+    return run_task(task)

@@ -1,0 +1,330 @@
+"""The study: definition, execution (process pool and Dask), the store, resume, the report."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from cavcoord.cli import app
+from cavcoord.study import (
+    StudyError,
+    execute_study,
+    load_study,
+    open_study,
+    resolve_study,
+)
+
+TINY = {
+    "volumes": ["high", "low"],
+    "penetrations_pct": [0.0, 50.0, 100.0],
+    "seeds": 1,
+    "duration_s": 600.0,
+    "warmup_s": 60.0,
+}
+TINY_CLI = [
+    "--volumes",
+    "high,low",
+    "--penetrations",
+    "0,50,100",
+    "--seeds",
+    "1",
+    "--duration",
+    "600",
+    "--warmup",
+    "60",
+]
+TABLES = ["T1", "T2", "fuel_economy_change", "travel_time_change", "average_speed_change"]
+FIGURES = ["F1", "F2", "F3", "F4", "F5", "F6", "travel_time_distribution"]
+
+
+def _tiny():
+    return resolve_study(load_study("paper", TINY))
+
+
+def _run_study(out: Path, workers: int = 2, **kwargs):
+    store, resolved = open_study(out, _tiny(), resume=False)
+    return execute_study(store, resolved, workers=workers, **kwargs)
+
+
+def _tables_of(run_dir: Path) -> dict[str, pd.DataFrame]:
+    return {
+        name: pq.read_table(run_dir / f"{name}.parquet").to_pandas()
+        for name in ("vehicles", "events", "trajectories", "collisions")
+    }
+
+
+def _assert_same_results(a: Path, b: Path) -> None:
+    runs_a = sorted(p.name for p in (a / "runs").iterdir())
+    runs_b = sorted(p.name for p in (b / "runs").iterdir())
+    assert runs_a == runs_b
+    for name in runs_a:
+        ta, tb = _tables_of(a / "runs" / name), _tables_of(b / "runs" / name)
+        for table in ta:
+            pd.testing.assert_frame_equal(ta[table], tb[table], obj=f"{name}/{table}")
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory):
+    """The tiny study (2 volumes x 3 rates x 1 seed, 10 min) with its report."""
+    from cavcoord.report import write_report
+
+    out = tmp_path_factory.mktemp("study") / "tiny"
+    manifest = _run_study(out)
+    write_report(out)
+    return out, manifest
+
+
+# ------------------------------------------------------------------------------ definition
+
+
+def test_paper_study_is_the_original_grid():
+    resolved = resolve_study(load_study("paper"))
+    study = resolved.study
+    assert study.volumes == ["high", "medium", "low"]
+    assert study.penetrations_pct == [float(p) for p in range(0, 101, 10)]
+    assert len(resolved.grid()) == 3 * 11 * study.seeds
+    assert len({p.name for p in resolved.grid()}) == len(resolved.grid())
+
+
+def test_overrides_replace_fields_and_the_baseline_is_always_run():
+    study = load_study("paper", {"volumes": ["low"], "penetrations_pct": [70, 30], "seeds": 2})
+    assert study.volumes == ["low"]
+    assert study.penetrations_pct == [0.0, 30.0, 70.0]
+    assert study.seeds == 2
+    assert study.duration_s == 3600.0  # untouched fields keep the file's value
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ('name = "x"\nvolumes = ["high"]\nspeed = 3\n', "unknown key 'speed'"),
+        ('name = "x"\nseeds = 0\n', "'seeds' is 0 but must be at least 1"),
+        ('name = "x"\npenetrations_pct = [0, 120]\n', "penetration 120 is outside 0-100"),
+        ('name = "x"\nduration_s = 100\nwarmup_s = 300\n', "must be shorter than duration_s"),
+        ('name = "x"\nvolumes = "high"\n', "'volumes'"),
+        ('name = "x"\nseeds = [1\n', "is not valid TOML"),
+    ],
+)
+def test_bad_study_file_is_one_sentence_naming_file_and_key(tmp_path, text, fragment):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(StudyError) as caught:
+        load_study(path)
+    message = str(caught.value)
+    assert fragment in message and str(path) in message
+    assert message.count(". ") == 0 or "TOML" in message
+
+
+def test_volume_missing_from_the_scenario_is_reported(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text('name = "s"\nvolumes = ["rush"]\n')
+    with pytest.raises(StudyError, match="volume 'rush' is not defined by scenario 'mcity'"):
+        resolve_study(load_study(path))
+
+
+def test_study_scenario_path_is_relative_to_the_study_file(tmp_path):
+    from cavcoord.scenario import load_scenario, scenario_to_toml
+
+    (tmp_path / "corridor.toml").write_text(scenario_to_toml(load_scenario("mcity")))
+    (tmp_path / "s.toml").write_text('name = "s"\nscenario = "corridor.toml"\n')
+    study = load_study(tmp_path / "s.toml")
+    assert Path(study.scenario) == tmp_path / "corridor.toml"
+    assert resolve_study(study).scenario == load_scenario("mcity")
+
+
+def test_cli_errors_are_one_sentence_and_exit_2(tmp_path):
+    runner = CliRunner()
+    cases = [
+        (["study", "--out", str(tmp_path / "a"), "--study", "nope"], "unknown study 'nope'"),
+        (["study", "--out", str(tmp_path / "b"), "--penetrations", "0,x"], "comma-separated"),
+        (["study", "--out", str(tmp_path / "c"), "--volumes", "rush"], "volume 'rush'"),
+        (["study", "--out", str(tmp_path / "d"), "--resume"], "holds no study to resume"),
+        (["report", str(tmp_path)], "holds no study"),
+    ]
+    (tmp_path / "occupied").mkdir()
+    (tmp_path / "occupied" / "x.txt").write_text("mine")
+    cases.append(
+        (["study", "--out", str(tmp_path / "occupied")] + TINY_CLI, "not an empty directory")
+    )
+    for args, fragment in cases:
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, (args, result.output)
+        assert fragment in result.output, (args, result.output)
+        assert "Traceback" not in result.output
+    assert not (tmp_path / "a").exists()
+
+
+# ------------------------------------------------------------------------------ execution
+
+
+@pytest.mark.sumo
+def test_tiny_study_end_to_end(tiny_study):
+    out, manifest = tiny_study
+    assert len(manifest) == 6
+    assert (manifest["status"] == "ok").all(), manifest["error"].tolist()
+    keys = set(zip(manifest["volume"], manifest["penetration"], manifest["seed"], strict=True))
+    assert keys == {(v, p, 1) for v in ("high", "low") for p in (0.0, 50.0, 100.0)}
+    for row in manifest.itertuples():
+        assert (Path(row.run_dir) / "vehicles.parquet").is_file()
+        assert row.wall_s > 0 and row.worker_peak_rss_mb > 50
+    for name in TABLES:
+        assert (out / "tables" / f"{name}.csv").is_file(), name
+        assert (out / "tables" / f"{name}.md").is_file(), name
+    for name in FIGURES:
+        for suffix in (".png", ".svg"):
+            assert (out / "figures" / f"{name}{suffix}").stat().st_size > 1000, name
+    html = (out / "report.html").read_text()
+    references = re.findall(r"(?:href|src)='([^']+)'", html)
+    local = [r for r in references if not r.startswith("data:")]
+    assert local, "the report links its tables and figures"
+    for ref in local:
+        assert (out / ref).is_file(), ref
+    assert html.count("data:image/png;base64,") == len(FIGURES)
+
+
+@pytest.mark.sumo
+def test_report_tables_match_the_runs(tiny_study):
+    """The fuel-economy change in the table is the one computed from the two run tables."""
+    out, _ = tiny_study
+    table = pd.read_csv(out / "tables" / "fuel_economy_change.csv")
+    row = table[(table["volume"] == "high") & (table["penetration"] == 100)].iloc[0]
+
+    def economy(name: str) -> float:
+        v = pq.read_table(out / "runs" / name / "vehicles.parquet").to_pandas()
+        v = v[(v["route"] == "main") & (v["scheduled_s"] >= 60) & (v["status"] == "arrived")]
+        return v["distance_m"].sum() / v["fuel_ml"].sum()
+
+    expected = 100 * (economy("high-p100-s1") / economy("high-p000-s1") - 1)
+    assert row["mean"] == pytest.approx(expected, rel=1e-9)
+    assert row["seeds"] == 1
+
+
+@pytest.mark.sumo
+def test_a_finished_study_is_not_rerun_and_resume_adds_nothing(tiny_study):
+    out, manifest = tiny_study
+    before = {p.name: (p / "run.json").stat().st_mtime_ns for p in (out / "runs").iterdir()}
+    store, resolved = open_study(out, None, resume=True)
+    again = execute_study(store, resolved, workers=2)
+    assert len(again) == 6 and (again["status"] == "ok").all()
+    after = {p.name: (p / "run.json").stat().st_mtime_ns for p in (out / "runs").iterdir()}
+    assert after == before
+    with pytest.raises(StudyError, match="already holds a study"):
+        open_study(out, _tiny(), resume=False)
+    changed = resolve_study(load_study("paper", {**TINY, "seeds": 2}))
+    with pytest.raises(StudyError, match="holds a different study \\(seeds differ\\)"):
+        open_study(out, changed, resume=True)
+
+
+def _interrupted_study(out: Path, sig: int) -> int:
+    """Start the CLI study, stop it with ``sig`` after two finished runs; return finished."""
+    command = [sys.executable, "-m", "cavcoord.cli", "study", "--out", str(out), "--workers", "1"]
+    process = subprocess.Popen(
+        [*command, *TINY_CLI, "--quiet", "--no-report"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+        env=os.environ.copy(),
+    )
+    manifest = out / "manifest.parquet"
+    deadline = time.monotonic() + 240
+    finished = 0
+    while time.monotonic() < deadline and process.poll() is None:
+        if manifest.is_file():
+            try:
+                finished = int((pq.read_table(manifest).to_pandas()["status"] == "ok").sum())
+            except OSError:
+                finished = 0
+            if finished >= 2:
+                break
+        time.sleep(0.02)
+    assert process.poll() is None, process.communicate()
+    os.killpg(process.pid, sig)  # the whole group, as Ctrl-C in a terminal or a kill would
+    _, stderr = process.communicate(timeout=120)
+    if sig == signal.SIGINT:
+        assert process.returncode == 130, stderr.decode()
+        assert b"--resume" in stderr
+    return finished
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["ctrl-c", "killed"])
+def test_interrupted_study_resumes_to_the_same_results(tiny_study, tmp_path, sig):
+    out = tmp_path / "stopped"
+    finished = _interrupted_study(out, sig)
+    stopped = pq.read_table(out / "manifest.parquet").to_pandas()
+    assert 2 <= (stopped["status"] == "ok").sum() < 6
+    kept = {Path(r).name for r in stopped.loc[stopped["status"] == "ok", "run_dir"]}
+    mtimes = {name: (out / "runs" / name / "run.json").stat().st_mtime_ns for name in kept}
+    result = CliRunner().invoke(app, ["study", "--out", str(out), "--resume", "--no-report"])
+    assert result.exit_code == 0, result.output
+    manifest = pq.read_table(out / "manifest.parquet").to_pandas()
+    keys = list(zip(manifest["volume"], manifest["penetration"], manifest["seed"], strict=True))
+    assert len(keys) == 6 and len(set(keys)) == 6
+    assert (manifest["status"] == "ok").all()
+    for name, mtime in mtimes.items():  # finished runs were kept, not rerun
+        assert (out / "runs" / name / "run.json").stat().st_mtime_ns == mtime
+    assert not [p for p in (out / "runs").iterdir() if p.name.startswith(".")]
+    assert finished >= 2
+    _assert_same_results(out, tiny_study[0])
+
+
+@pytest.mark.sumo
+def test_a_failing_run_is_recorded_and_the_others_finish(tiny_study, tmp_path):
+    out = tmp_path / "blocked"
+    store, resolved = open_study(out, _tiny(), resume=False)
+    blocked = store.run_dir(next(p for p in resolved.grid() if p.name == "low-p050-s1"))
+    blocked.mkdir(parents=True)
+    (blocked / "notes.txt").write_text("a user's file where a run must go")
+    manifest = execute_study(store, resolved, workers=2).set_index(["volume", "penetration"])
+    failed = manifest.loc[("low", 50.0)]
+    assert failed["status"] == "failed"
+    assert "holds no cavcoord run" in failed["error"]
+    assert (out / "logs" / "low-p050-s1.txt").is_file()
+    assert (manifest.drop(index=("low", 50.0))["status"] == "ok").all()
+    from cavcoord.report import write_report
+
+    html = write_report(out).read_text()
+    assert "1 failed" in html and "holds no cavcoord run" in html
+
+
+@pytest.mark.sumo
+def test_a_crashing_worker_fails_only_its_run(tmp_path):
+    from study_runners import crashing_runner
+
+    manifest = _run_study(tmp_path / "crash", runner=crashing_runner)
+    manifest = manifest.set_index(["volume", "penetration"])
+    crashed = manifest.loc[("low", 50.0)]
+    assert crashed["status"] == "failed" and "BrokenProcessPool" in crashed["error"]
+    assert (manifest.drop(index=("low", 50.0))["status"] == "ok").all()
+
+
+@pytest.mark.sumo
+def test_dask_cluster_gives_the_results_of_the_local_pool(tiny_study, tmp_path):
+    from distributed import LocalCluster
+
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        manifest = _run_study(tmp_path / "dask", dask_address=cluster.scheduler_address)
+    assert len(manifest) == 6 and (manifest["status"] == "ok").all()
+    _assert_same_results(tmp_path / "dask", tiny_study[0])
+
+
+def test_dask_workers_with_several_threads_are_refused(tmp_path):
+    from distributed import LocalCluster
+
+    with LocalCluster(
+        n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None
+    ) as cluster:
+        with pytest.raises(StudyError, match="start the workers with --nthreads 1"):
+            _run_study(tmp_path / "threads", dask_address=cluster.scheduler_address)
