@@ -309,7 +309,7 @@ def test_cli_run_end_to_end_and_bad_input(tmp_path):
     )
     assert result.returncode == 0, result.stderr
     assert "route main" in result.stdout and "collisions: 0" in result.stdout
-    assert "90th percentile" in result.stdout
+    assert "90th percentile" in result.stdout and "km/L" in result.stdout
     vehicles = pd.read_parquet(out / "vehicles.parquet")
     assert set(vehicles["kind"]) <= {"hdv", "cav"} and (vehicles["kind"] == "cav").any()
     before = sorted(p.name for p in tmp_path.iterdir())

@@ -175,7 +175,8 @@ def test_tiny_study_end_to_end(tiny_study):
     keys = set(zip(manifest["volume"], manifest["penetration"], manifest["seed"], strict=True))
     assert keys == {(v, p, 1) for v in ("high", "low") for p in (0.0, 50.0, 100.0)}
     for row in manifest.itertuples():
-        assert (Path(row.run_dir) / "vehicles.parquet").is_file()
+        assert row.run_dir == f"runs/{row.volume}-p{row.penetration:03g}-s1"
+        assert (out / row.run_dir / "vehicles.parquet").is_file()
         assert row.wall_s > 0 and row.worker_peak_rss_mb > 50
     for name in TABLES:
         assert (out / "tables" / f"{name}.csv").is_file(), name
@@ -223,6 +224,53 @@ def test_a_finished_study_is_not_rerun_and_resume_adds_nothing(tiny_study):
     changed = resolve_study(load_study("paper", {**TINY, "seeds": 2}))
     with pytest.raises(StudyError, match="holds a different study \\(seeds differ\\)"):
         open_study(out, changed, resume=True)
+    # On the command line, options given with --resume apply to the stored study.
+    runner = CliRunner()
+    same = runner.invoke(app, ["study", "--out", str(out), "--resume", "--duration", "600"])
+    assert same.exit_code == 0, same.output
+    assert "6 of 6 runs already finished" in same.output
+    other = runner.invoke(app, ["study", "--out", str(out), "--resume", "--seeds", "2"])
+    assert other.exit_code == 2 and "seeds differ" in other.output
+    after = {p.name: (p / "run.json").stat().st_mtime_ns for p in (out / "runs").iterdir()}
+    assert after == before
+
+
+@pytest.mark.sumo
+def test_report_survives_missing_baselines_and_rates(tiny_study, tmp_path):
+    """Failed baselines leave changes undefined: the report says so instead of crashing."""
+    import shutil
+
+    from cavcoord.report import write_report
+    from cavcoord.study import StudyStore
+
+    out = tmp_path / "copy"
+    shutil.copytree(tiny_study[0], out, ignore=shutil.ignore_patterns("figures", "tables"))
+    store = StudyStore(out)  # the copy reads its own runs: run_dir is relative
+    manifest = store.read_manifest()
+    manifest.loc[manifest["penetration"] == 0, "status"] = "failed"
+    manifest.loc[manifest["penetration"] == 0, "error"] = "RuntimeError: lost"
+    store.write_manifest(manifest.to_dict("records"))
+    html = write_report(out).read_text()
+    assert "2 failed" in html
+    assert "no change against a baseline" in html
+    assert (out / "tables" / "T1.md").is_file() and (out / "figures" / "F5.png").is_file()
+
+
+def test_run_directory_names_are_exact():
+    from cavcoord.study import GridPoint
+
+    assert GridPoint("high", 50.0, 1).name == "high-p050-s1"
+    assert GridPoint("high", 100.0, 2).name == "high-p100-s2"
+    assert GridPoint("low", 12.5, 1).name == "low-p012.5-s1"
+    assert GridPoint("low", 99.99999, 1).name != GridPoint("low", 100.0, 1).name
+
+
+def test_one_study_process_per_directory(tmp_path):
+    from cavcoord.study import StudyStore, _StudyLock
+
+    store, resolved = open_study(tmp_path / "locked", _tiny(), resume=False)
+    with _StudyLock(StudyStore(store.folder)), pytest.raises(StudyError, match="in use"):
+        execute_study(store, resolved)
 
 
 def _interrupted_study(out: Path, sig: int) -> int:
@@ -323,8 +371,10 @@ def test_dask_cluster_gives_the_results_of_the_local_pool(tiny_study, tmp_path):
 def test_dask_workers_with_several_threads_are_refused(tmp_path):
     from distributed import LocalCluster
 
-    with LocalCluster(
-        n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None
-    ) as cluster:
-        with pytest.raises(StudyError, match="start the workers with --nthreads 1"):
-            _run_study(tmp_path / "threads", dask_address=cluster.scheduler_address)
+    with (
+        LocalCluster(
+            n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None
+        ) as cluster,
+        pytest.raises(StudyError, match="start the workers with --nthreads 1"),
+    ):
+        _run_study(tmp_path / "threads", dask_address=cluster.scheduler_address)

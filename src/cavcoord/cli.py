@@ -146,6 +146,9 @@ def study(
         str | None,
         typer.Option("--study", help="built-in study name or TOML file [default: paper]"),
     ] = None,
+    scenario: Annotated[
+        str | None, typer.Option("--scenario", "-s", help="scenario name or TOML file")
+    ] = None,
     volumes: Annotated[
         str | None, typer.Option(help="comma-separated volume levels, e.g. high,low")
     ] = None,
@@ -174,9 +177,17 @@ def study(
     """Run a penetration study (every volume, rate and seed) and write its report."""
     import os
 
-    from cavcoord.study import execute_study, load_study, open_study, resolve_study
+    from cavcoord.study import (
+        StudyStore,
+        execute_study,
+        load_study,
+        open_study,
+        resolve_study,
+        with_overrides,
+    )
 
     overrides = {
+        "scenario": scenario,
         "volumes": _split("--volumes", volumes),
         "penetrations_pct": _split("--penetrations", penetrations, float),
         "seeds": seeds,
@@ -185,10 +196,17 @@ def study(
         "warmup_s": warmup,
         "record_interval_s": record_interval,
     }
-    changed = study_spec is not None or any(v is not None for v in overrides.values())
+    changed = any(v is not None for v in overrides.values())
     try:
         resolved = None
-        if changed or not resume:
+        exists = StudyStore(out).exists()
+        if resume and study_spec is None and exists:
+            # Resuming: options apply to the stored study, so that only real changes differ.
+            if changed:
+                resolved = with_overrides(StudyStore(out).load_definition(), overrides)
+        elif resume and not exists:
+            pass  # open_study says there is nothing to resume
+        else:
             resolved = resolve_study(load_study(study_spec, overrides))
         store, resolved = open_study(out, resolved, resume)
         from cavcoord.simulation import RunConfig

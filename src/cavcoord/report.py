@@ -58,6 +58,7 @@ CHANGE_LABELS = {
 class StudyResults:
     """A study's per-run figures, gathered from its run directories."""
 
+    folder: Path
     resolved: ResolvedStudy
     manifest: pd.DataFrame
     per_run: pd.DataFrame  # volume, penetration, seed, kind + run_metrics columns
@@ -76,12 +77,16 @@ def gather(folder: Path) -> StudyResults:
     warmup = resolved.study.warmup_s
     runs, profiles, times = [], [], []
     for row in manifest[manifest["status"] == "ok"].itertuples(index=False):
-        run_dir = Path(row.run_dir)
-        if not run_dir.is_absolute():
-            run_dir = store.folder / run_dir
+        run_dir = store.resolve(row.run_dir)
         key = {"volume": row.volume, "penetration": row.penetration, "seed": row.seed}
-        vehicles = pq.read_table(run_dir / "vehicles.parquet").to_pandas()
-        events = pq.read_table(run_dir / "events.parquet").to_pandas()
+        try:
+            vehicles = pq.read_table(run_dir / "vehicles.parquet").to_pandas()
+            events = pq.read_table(run_dir / "events.parquet").to_pandas()
+        except OSError:
+            raise StudyError(
+                f"run directory {run_dir} of the manifest is missing or damaged: remove it "
+                "and finish the study with --resume."
+            ) from None
         metrics = run_metrics(vehicles, events, warmup)
         runs.append(metrics.assign(**key))
         trajectories = pq.read_table(
@@ -97,6 +102,7 @@ def gather(folder: Path) -> StudyResults:
         raise StudyError(f"{folder} has no finished run to report on.")
     per_run = pd.concat(runs, ignore_index=True)
     return StudyResults(
+        folder=store.folder,
         resolved=resolved,
         manifest=manifest,
         per_run=per_run,
@@ -159,21 +165,28 @@ def table_t1(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
     volumes = _volumes(results)
     long = change_table(results, "fuel_economy_change_pct")
     long = long[long["penetration"].isin([60.0, 70.0, 80.0])]
+    columns = ["penetration [%]"]
+    for volume in volumes:
+        columns += [f"{volume} mean", f"{volume} sd"]
+    columns += ["volumes", "all volumes mean", "all volumes sd"]
     rows = []
     for penetration in sorted(long["penetration"].unique()):
         row = {"penetration [%]": f"{penetration:g}"}
         here = long[long["penetration"] == penetration]
+        means = []
         for volume in volumes:
             hit = here[here["volume"] == volume]
-            if len(hit):
-                mean, sd = hit["mean"].iloc[0], hit["sd"].iloc[0]
-                row[f"{volume} mean"] = _fmt(mean)
-                row[f"{volume} sd"] = _fmt(sd)
-        means = here["mean"].to_numpy(dtype=float)
-        row["all volumes mean"] = _fmt(float(np.mean(means))) if len(means) else ""
+            mean = float(hit["mean"].iloc[0]) if len(hit) else np.nan
+            sd = float(hit["sd"].iloc[0]) if len(hit) else np.nan
+            row[f"{volume} mean"] = _fmt(mean) or "n/a"
+            row[f"{volume} sd"] = _fmt(sd)
+            if np.isfinite(mean):
+                means.append(mean)
+        row["volumes"] = len(means)
+        row["all volumes mean"] = _fmt(float(np.mean(means))) if means else "n/a"
         row["all volumes sd"] = _fmt(float(np.std(means, ddof=1))) if len(means) > 1 else ""
         rows.append(row)
-    return pd.DataFrame(rows), long
+    return pd.DataFrame(rows, columns=columns), long
 
 
 def table_t2(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -271,8 +284,10 @@ def critical_penetration(results: StudyResults, volume: str) -> tuple[float | No
     s = s.sort_values("penetration")
     if s.empty:
         return None, "no penetration rate between 0 and 100 % in the study"
-    means = s["mean"].to_numpy()
+    means = s["mean"].to_numpy(dtype=float)
     rates = s["penetration"].to_numpy()
+    if not np.isfinite(means).any():
+        return None, "no change against a baseline could be computed at this volume"
     for k in range(len(rates)):
         if np.all(means[k:] > 0):
             return float(rates[k]), "lowest rate from which the mean improvement stays positive"
@@ -288,7 +303,7 @@ def _speed_traces(ax, results: StudyResults, volume: str, penetration: float) ->
     ].sort_values("seed")
     if hits.empty:
         return False
-    run_dir = Path(hits["run_dir"].iloc[0])
+    run_dir = StudyStore(results.folder).resolve(hits["run_dir"].iloc[0])
     seed = int(hits["seed"].iloc[0])
     vehicles = pq.read_table(run_dir / "vehicles.parquet").to_pandas()
     chosen = selected_vehicles(vehicles, results.resolved.study.warmup_s)

@@ -32,7 +32,7 @@ from cavcoord.control.coordinator import Controller
 from cavcoord.control.layer import LOOKAHEAD_M, MODE_RELEASE, build_control_layer
 from cavcoord.demand import generate_demand, write_routes
 from cavcoord.errors import UserError
-from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l
+from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l, km_per_l_to_mpg
 from cavcoord.network import (
     ROUTE_MAIN,
     Corridor,
@@ -44,7 +44,7 @@ from cavcoord.network import (
 from cavcoord.recorder import TrajectoryBuffer
 from cavcoord.scenario import Scenario
 
-OUTPUT_FORMAT_VERSION = "1"
+OUTPUT_FORMAT_VERSION = "2"
 DEFAULT_SPEED_MODE = 31  # SUMO's default: all safety checks on
 
 COLLISION_COLUMNS = {
@@ -600,11 +600,16 @@ def summary_lines(result: RunResult) -> list[str]:
             f"route {route:<10} vehicles {len(group):5d}  served {served:5d}  "
             f"unserved {unserved:4d} ({share:.1%})"
         )
-    main = v[(v["route"] == ROUTE_MAIN) & v["arrival_s"].notna()]["travel_time_s"]
+    arrived = v[(v["route"] == ROUTE_MAIN) & v["arrival_s"].notna()]
+    main = arrived["travel_time_s"]
     if len(main):
         lines.append(
             f"test route travel time: mean {main.mean():.1f} s, "
             f"90th percentile {np.percentile(main, 90):.1f} s ({len(main)} arrived)"
+        )
+        economy = arrived["distance_m"].sum() / arrived["fuel_ml"].sum()
+        lines.append(
+            f"test route fuel economy: {economy:.2f} km/L ({km_per_l_to_mpg(economy):.1f} mpg)"
         )
     else:
         lines.append("test route travel time: no vehicle arrived")

@@ -34,6 +34,7 @@ from pydantic import Field, field_validator, model_validator
 
 from cavcoord.errors import UserError
 from cavcoord.scenario import Scenario, _Frozen, load_scenario, validate_model
+from cavcoord.simulation import OUTPUT_FORMAT_VERSION
 
 log = logging.getLogger(__name__)
 
@@ -122,8 +123,14 @@ class GridPoint:
 
     @property
     def name(self) -> str:
-        """The run directory's name, e.g. ``high-p050-s1``."""
-        return f"{self.volume}-p{self.penetration:03g}-s{self.seed}"
+        """The run directory's name, e.g. ``high-p050-s1`` or ``high-p012.5-s1``.
+
+        The rate is written exactly (the shortest repr of the float), so two different rates
+        never share a directory.
+        """
+        whole, _, fraction = repr(float(self.penetration)).partition(".")
+        rate = whole.zfill(3) + ("" if fraction in ("", "0") else f".{fraction}")
+        return f"{self.volume}-p{rate}-s{self.seed}"
 
 
 @dataclass(frozen=True)
@@ -188,6 +195,15 @@ def load_study(spec: str | Path | None = None, overrides: dict[str, Any] | None 
         data.update({k: v for k, v in overrides.items() if v is not None})
         source = f"{source} with the command-line options"
     return validate_model(Study, data, source, StudyError)
+
+
+def with_overrides(stored: ResolvedStudy, overrides: dict[str, Any]) -> ResolvedStudy:
+    """A stored study with command-line ``overrides`` applied (for ``--resume`` with options)."""
+    given = {k: v for k, v in overrides.items() if v is not None}
+    data = {**stored.study.model_dump(mode="json"), **given}
+    source = "the stored study with the command-line options"
+    study = validate_model(Study, data, source, StudyError)
+    return resolve_study(study, None if "scenario" in given else stored.scenario)
 
 
 def resolve_study(study: Study, scenario: Scenario | None = None) -> ResolvedStudy:
@@ -282,7 +298,17 @@ class StudyStore:
         self.definition_path = self.folder / "study.json"
 
     def run_dir(self, point: GridPoint) -> Path:
+        """The absolute run directory of a grid point."""
         return (self.runs / point.name).resolve()
+
+    def relative_run_dir(self, point: GridPoint) -> str:
+        """The run directory as the manifest keeps it: relative to the study directory."""
+        return f"{self.runs.name}/{point.name}"
+
+    def resolve(self, run_dir: str) -> Path:
+        """A manifest's run directory as a path (older manifests may hold absolute ones)."""
+        path = Path(run_dir)
+        return path if path.is_absolute() else self.folder / path
 
     def exists(self) -> bool:
         return self.definition_path.is_file()
@@ -336,6 +362,8 @@ class StudyStore:
             "seed": point.seed,
             "duration_s": float(s.duration_s),
         }
+        if meta.get("format_version") != OUTPUT_FORMAT_VERSION:
+            return None
         if any(meta.get(k) != v for k, v in expected.items()):
             return None
         if abs(meta.get("record_interval_s", -1) - s.record_interval_s) > 1e-9:
@@ -345,7 +373,7 @@ class StudyStore:
             "penetration": float(point.penetration),
             "seed": point.seed,
             "status": "ok",
-            "run_dir": str(self.run_dir(point)),
+            "run_dir": self.relative_run_dir(point),
             "wall_s": float(meta.get("wall_s", float("nan"))),
             "error": "",
             "worker_peak_rss_mb": float("nan"),
@@ -394,8 +422,8 @@ def open_study(
                 "options that change it, or choose another --out."
             )
         return store, stored
-    if resume and resolved is None:
-        raise StudyError(f"{out} holds no study to resume: give --study or leave out --resume.")
+    if resume:
+        raise StudyError(f"{out} holds no study to resume: leave out --resume to start one.")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise StudyError(f"{out} exists and is not an empty directory: choose another --out.")
     assert resolved is not None
@@ -435,6 +463,11 @@ def execute_study(
     A finished run is written to the manifest at once; an interruption (KeyboardInterrupt)
     cancels what has not started and keeps every finished run.
     """
+    with _StudyLock(store):
+        return _execute(store, resolved, workers, dask_address, runner, on_result, on_start)
+
+
+def _execute(store, resolved, workers, dask_address, runner, on_result, on_start) -> pd.DataFrame:
     grid = resolved.grid()
     rows: dict[GridPoint, dict] = {}
     previous = store.read_manifest()
@@ -443,16 +476,20 @@ def execute_study(
         for r in previous.itertuples(index=False)
     }
     for point in grid:
+        # A finished run is one whose directory holds this grid point's run, whether or not
+        # the manifest got to record it before the study stopped.
+        finished = store.finished_run(point, resolved)
         row = by_point.get(point)
-        if row is not None and row["status"] == "ok" and store.finished_run(point, resolved):
-            rows[point] = row
+        if finished is not None:
+            rows[point] = row if row is not None and row["status"] == "ok" else finished
+        elif row is not None and row["status"] == "failed":
+            rows[point] = row  # kept in the manifest until its rerun replaces it
+        else:
             continue
-        adopted = store.finished_run(point, resolved)  # finished, but not yet in the manifest
-        if adopted is not None:
-            rows[point] = adopted
+        rows[point]["run_dir"] = store.relative_run_dir(point)
     store.remove_stale_staging()
     store.runs.mkdir(parents=True, exist_ok=True)
-    todo = _longest_first([p for p in grid if p not in rows], resolved)
+    todo = _longest_first([p for p in grid if rows.get(p, {}).get("status") != "ok"], resolved)
 
     def manifest_rows() -> list[dict]:
         return [rows[p] for p in grid if p in rows]
@@ -473,6 +510,19 @@ def execute_study(
         )
         for point in todo
     }
+    _run_grid(store, grid, rows, todo, tasks, workers, dask_address, runner, on_result)
+    return store.read_manifest()
+
+
+def _run_grid(store, grid, rows, todo, tasks, workers, dask_address, runner, on_result) -> None:
+    """The scheduling loop of `execute_study`: fill the workers, record each result."""
+
+    def manifest_rows() -> list[dict]:
+        return [rows[p] for p in grid if p in rows]
+
+    def record(point: GridPoint, future: cf.Future) -> None:
+        rows[point] = {**_row_of(future, tasks[point]), "run_dir": store.relative_run_dir(point)}
+
     pool = _Pool(workers, dask_address)
     pending = list(todo)
     broken: dict[GridPoint, int] = {}
@@ -481,11 +531,17 @@ def execute_study(
         while pending or in_flight:
             while pending and len(in_flight) < pool.slots:
                 if any(p in broken for p in in_flight.values()):
-                    break  # a suspect runs alone
+                    break  # a crash suspect runs alone
                 if pending[0] in broken and in_flight:
                     break
-                point = pending.pop(0)
-                in_flight[pool.submit(runner, tasks[point])] = point
+                try:
+                    future = pool.submit(runner, tasks[pending[0]])
+                except BrokenProcessPool:
+                    break  # a worker died just now; the runs in flight report it below
+                in_flight[future] = pending.pop(0)
+            if not in_flight:
+                pool.restart()  # broken before anything could be submitted
+                continue
             done, _ = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
             finished_now = []
             restart = False
@@ -500,7 +556,7 @@ def execute_study(
                     if broken[point] < 2:
                         pending.insert(0, point)
                         continue
-                rows[point] = _row_of(future, tasks[point])
+                record(point, future)
                 finished_now.append(point)
             if restart:
                 for future, point in list(in_flight.items()):
@@ -509,21 +565,61 @@ def execute_study(
                 pool.restart()
             store.write_manifest(manifest_rows())
             if on_result is not None:
-                finished = sum(1 for p in grid if p in rows)
+                finished = len(grid) - len(pending) - len(in_flight)
                 for point in finished_now:
                     on_result(rows[point], finished, len(grid))
     except BaseException:
         for future in in_flight:
             future.cancel()
-        # Runs that finished while we were interrupted are kept.
+        # Wait for the runs already running (a local pool cannot stop them; on Ctrl-C they
+        # stop themselves), then keep every one that finished.
+        pool.close(cancel=True)
         for future, point in in_flight.items():
             if future.done() and not future.cancelled() and future.exception() is None:
-                rows[point] = future.result()
+                record(point, future)
         store.write_manifest(manifest_rows())
-        pool.close(cancel=True)
         raise
     pool.close()
-    return store.read_manifest()
+
+
+class _StudyLock:
+    """One study process per directory: an exclusive lock on DIR/.lock while runs execute."""
+
+    def __init__(self, store: StudyStore):
+        self._path = store.folder / ".lock"
+        self._file = None
+
+    def __enter__(self) -> _StudyLock:
+        import fcntl
+
+        self._file = open(self._path, "w")  # noqa: SIM115 - held until __exit__
+        try:
+            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._file.close()
+            raise StudyError(
+                f"{self._path.parent} is in use by another cavcoord study process: wait for it "
+                "or stop it first."
+            ) from None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        assert self._file is not None
+        self._file.close()
+
+
+def _end_with_parent() -> None:
+    """In a local worker: die with the study process (Linux), so that a killed study leaves
+    no orphan simulation writing into its directory while it is resumed."""
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: orphans finish their run and exit
+        pass
 
 
 class _Pool:
@@ -565,7 +661,9 @@ class _Pool:
         # spawn: a fresh interpreter per worker; forking a parent with threads (the progress
         # bar, Arrow's pools) can deadlock.
         return cf.ProcessPoolExecutor(
-            max_workers=self._workers, mp_context=multiprocessing.get_context("spawn")
+            max_workers=self._workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_end_with_parent,
         )
 
     def submit(self, fn: Runner, task: RunTask) -> cf.Future:
@@ -588,7 +686,7 @@ def _row_of(future: cf.Future, task: RunTask) -> dict:
     """The manifest row a finished future stands for; a crashed worker is a failed run."""
     try:
         return future.result()
-    except Exception as exc:  # the worker itself died or the cluster lost the task
+    except BaseException as exc:  # the worker died, was interrupted, or the cluster lost it
         return {
             "volume": task.point.volume,
             "penetration": float(task.point.penetration),
