@@ -142,13 +142,16 @@ def test_coordinated_cavs_keep_delta_in_control_zones(full_cav, scenario):
     assert in_zone["slack"].min() >= -0.05, in_zone.nsmallest(3, "slack")
 
 
-def test_mixed_traffic_has_no_collision_caused_by_a_cav_and_logs_switches(mixed):
-    """No CAV runs into anything. (SUMO's W99 lets a human driver that comes within CC0 of a
-    stopped leader creep into it at constant speed; such HDV-into-CAV contacts are reported
-    in collisions.parquet and are not the CAV's doing. See the README.)"""
+def test_mixed_traffic_has_no_collision_and_logs_switches(mixed):
+    """Zero collisions with a CAV in them (and none at all) at 20 and 50 %, high volume.
+
+    Two mechanisms used to produce contacts here: SUMO's W99 lets a driver within CC0 of a
+    stopped leader creep into it (now held by the creep guard), and a switched CAV yielding
+    late at a junction was stopped within one step by SUMO and rear-ended (now its braking is
+    bounded by the emergency deceleration)."""
     for _p, (_, result) in mixed.items():
         collisions = result.collisions.to_pandas()
-        assert (collisions.collider_kind != "cav").all(), collisions
+        assert len(collisions) == 0, collisions
         events = _events(result)
         switched = events[events.switched]
         assert len(switched) > 0
@@ -280,6 +283,18 @@ def test_cavs_enter_the_speed_reduction_zone_at_most_at_its_limit(full_cav, scen
     assert (planned.planned_vm_mps <= limit + 1e-6).all()
     speeds = _cav_speeds_inside_the_srz(result, scenario)
     assert len(speeds) > 1000 and speeds.max() <= limit + 1e-6
+
+
+def test_no_vehicle_brakes_harder_than_its_emergency_deceleration(mixed, full_cav, scenario):
+    """Every step's speed change stays within the emergency deceleration (9 m/s^2).
+
+    A switched CAV used to be stopped from 16 m/s within one step by SUMO's junction logic
+    when it had to yield late; recorded every step, the bound is exact."""
+    bound = scenario.vehicles.emergency_decel_mps2 + 1e-6
+    for _, result in [*mixed.values(), full_cav]:
+        accel = result.trajectories.column("accel_mps2").to_numpy()
+        assert len(accel) > 100_000
+        assert accel.min() >= -bound, accel.min()
 
 
 def test_switched_cavs_keep_the_speed_reduction_limit_too(mixed, scenario):

@@ -327,3 +327,25 @@ def test_cli_run_end_to_end_and_bad_input(tmp_path):
         assert "Traceback" not in bad.stderr
     # nothing half-written left behind
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+@pytest.mark.sumo
+def test_creep_guard_removes_w99_standstill_contacts(scenario, tmp_path):
+    """SUMO's W99 lets a driver within CC0 of a stopped leader creep into it at constant speed.
+
+    The HDV baseline of seed 2 at the high volume has such contacts without the guard and none
+    with it (the default)."""
+    data = scenario.model_dump(mode="json")
+    data["vehicles"]["hdv_creep_guard"] = False
+    unguarded = scenario_from_dict(data, "test")
+    with_guard = simulate(RunConfig(scenario, "high", 0.0, 2, 3600.0, 1.0), tmp_path / "a")
+    without = simulate(RunConfig(unguarded, "high", 0.0, 2, 3600.0, 1.0), tmp_path / "b")
+    assert len(without.collisions) > 0
+    assert len(with_guard.collisions) == 0
+
+    # The guard acts only at standstill: the hour's mean travel time moves by under 5 %.
+    def mean_time(result):
+        v = result.vehicles
+        return v.loc[(v.route == "main") & (v.status == "arrived"), "travel_time_s"].mean()
+
+    assert mean_time(with_guard) == pytest.approx(mean_time(without), rel=0.05)

@@ -200,6 +200,12 @@ class Vehicles(_Frozen):
         description="W99 CC1 headway of CAVs between control zones; empty: phi, so that CAVs "
         "keep delta and enter control zones at a gap their plans can keep [s]",
     )
+    hdv_creep_guard: bool = Field(
+        True,
+        description="hold an HDV at a standstill when SUMO's W99 would let it creep into a "
+        "stopped leader (gap below gamma + 1 m at under 1 m/s); an artefact of SUMO's W99 "
+        "regime A that VISSIM drivers do not have. CAVs between zones always get the guard",
+    )
     cav_decel_mps2: float = Field(
         2.4,
         gt=0,

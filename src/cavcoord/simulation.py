@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 
 from cavcoord import __version__, sumo_version
 from cavcoord.control.coordinator import Controller
-from cavcoord.control.layer import LOOKAHEAD_M, MODE_RELEASE, build_control_layer
+from cavcoord.control.layer import LOOKAHEAD_M, MODE_FOLLOW, MODE_RELEASE, build_control_layer
 from cavcoord.demand import generate_demand, write_routes
 from cavcoord.errors import UserError
 from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l, km_per_l_to_mpg
@@ -283,6 +283,10 @@ def simulate(
     get_lane_position = vehicle.getLanePosition
     set_speed = vehicle.setSpeed
     set_speed_mode = vehicle.setSpeedMode
+    set_decel = vehicle.setDecel
+    # A following CAV may brake as hard as an emergency needs, not harder (no instant stops).
+    follow_decel = scenario.vehicles.emergency_decel_mps2
+    cav_decel = scenario.vehicles.cav_decel_mps2
     get_leader = vehicle.getLeader
     simulation = libsumo.simulation
     layer = build_control_layer(scenario, corridor, demand, controller)
@@ -366,11 +370,17 @@ def simulate(
                     if mode == MODE_RELEASE:
                         set_speed(vid, -1.0)
                         set_speed_mode(vid, DEFAULT_SPEED_MODE)
-                        controlled.pop(vid, None)
+                        if controlled.pop(vid, None) == MODE_FOLLOW:
+                            set_decel(vid, cav_decel)
                         continue
-                    if controlled.get(vid) != mode:
+                    previous = controlled.get(vid)
+                    if previous != mode:
                         set_speed_mode(vid, mode)
                         controlled[vid] = mode
+                        if mode == MODE_FOLLOW:
+                            set_decel(vid, follow_decel)
+                        elif previous == MODE_FOLLOW:
+                            set_decel(vid, cav_decel)
                     set_speed(vid, command)
                 control_s += perf_counter() - control_started
                 commanded_vehicle_steps += len(commands)

@@ -49,7 +49,11 @@ ENTER_CONTROL, ENTER_MERGING, EXIT_MERGING = 0, 1, 2
 # Speed modes (SUMO bit field) the loop applies with each command.
 MODE_PLAN = 0  # no checks of ours to interfere with the plan; foes already inside a junction
 #               are still regarded (bit 32 unset), a last net under the coordination
-MODE_FOLLOW = 1 + 8 + 16  # switched CAVs: safe speed and right of way, no accel caps
+# Switched CAVs: safe speed, right of way, and the deceleration limit. While following, the
+# loop sets the CAV's decel to its emergency deceleration: SUMO's safe speed may brake that
+# hard, but a late yield at a junction no longer stops the CAV within one step, which SUMO
+# does without the limit bit and which rear-ends its follower.
+MODE_FOLLOW = 1 + 4 + 8 + 16
 MODE_GUARD = 1 + 2 + 4  # the creep guard: safe speed, within accel/decel, at a standstill
 MODE_RELEASE = -1  # hand back to the car-following model with SUMO's default checks
 
@@ -57,6 +61,7 @@ ACC_GAP_GAIN = 0.23  # [1/s^2]
 ACC_SPEED_GAIN = 0.07  # [1/s]
 CREEP_SPEED_MPS = 1.0  # a CAV slower than this within CREEP_GAP_M of its leader is stopped
 CREEP_GAP_M = 1.0  # [m] beyond gamma
+CREEP_HDV_MARGIN_M = 0.1  # [m] beyond CC0 for HDVs
 LOOKAHEAD_M = 300.0  # leader search distance [m]
 
 
@@ -139,6 +144,10 @@ class ControlLayer:
     vehicle_length: float
     u_min: float
     controller: Controller = field(default_factory=OptimalCoordination)
+    guard_hdvs: bool = False  # the creep guard for HDVs too (scenario vehicles.hdv_creep_guard)
+    hdv_standstill_m: float = (
+        1.5  # W99 CC0: below it, SUMO's W99 stops braking for a stopped leader
+    )
     coordinators: dict[str, ZoneCoordinator] = field(init=False)
     next_boundary: np.ndarray = field(init=False)
     _cursor: np.ndarray = field(init=False)
@@ -172,7 +181,13 @@ class ControlLayer:
         self._slot = np.full(count, -1, dtype=np.int64)
         self._index_seen = np.empty(0, dtype=np.int64)
         self._is_cav = np.asarray(self.kinds) == "cav"
-        self._any_cav = bool(self._is_cav.any())
+        self._guard = self._is_cav | self.guard_hdvs
+        self._any_guard = bool(self._guard.any())
+        # CAVs are held within gamma + 1 m; HDVs only where W99 itself has stopped braking
+        # (CC0, plus one slow step), so that their queues keep W99's standstill spacing.
+        self._creep_gap = np.where(
+            self._is_cav, self.gamma + CREEP_GAP_M, self.hdv_standstill_m + CREEP_HDV_MARGIN_M
+        )
         self._cursor = np.zeros(count, dtype=np.int64)
         first = {r: (b[0][0] if b else math.inf) for r, b in self._boundaries.items()}
         self.next_boundary = np.array([first[r] for r in self.routes], dtype=float)
@@ -221,29 +236,30 @@ class ControlLayer:
         return commands
 
     def _creep_guard(self, index, speeds, leader) -> list[tuple[str, float, int]]:
-        """Stop a CAV that W99 lets creep into a stopped leader.
+        """Stop a vehicle that W99 lets creep into a stopped leader.
 
         SUMO's W99 sets a = 0 when the leader is stopped and the gap is below CC0 (its
         regime A), so a follower still rolling there creeps into the leader at constant
-        speed. CAVs driving W99 between zones get this guard: when rolling slowly within
-        gamma + 1 m of a slower leader, they are held at a standstill until the gap opens.
-        Vehicles under a plan or following are not concerned (their own laws keep the gap).
+        speed, which VISSIM's drivers do not. CAVs driving W99 between zones, and HDVs when
+        ``guard_hdvs`` is on, get this guard: when rolling slowly within gamma + 1 m of
+        their leader, they are held at a standstill until the gap opens. Vehicles under a
+        plan or following are not concerned (their own laws keep the gap).
         """
         commands = []
-        if not self._any_cav:
+        if not self._any_guard:
             return commands
-        rolling = index[(speeds > 0.0) & (speeds < CREEP_SPEED_MPS) & self._is_cav[index]]
+        rolling = index[(speeds > 0.0) & (speeds < CREEP_SPEED_MPS) & self._guard[index]]
         for k in rolling.tolist():
             if k in self._controlled or k in self._guarded:
                 continue
             vid = self.vehicle_ids[k]
             found = leader(vid)
-            if found is not None and found[1] < self.gamma + CREEP_GAP_M:
+            if found is not None and found[1] < self._creep_gap[k]:
                 self._guarded[k] = vid
                 commands.append((vid, 0.0, MODE_GUARD))
         for k, vid in list(self._guarded.items()):
             found = leader(vid)
-            if found is None or found[1] >= self.gamma + CREEP_GAP_M + 0.5:
+            if found is None or found[1] >= self._creep_gap[k] + 0.5:
                 del self._guarded[k]
                 if k not in self._controlled:
                     commands.append((vid, -1.0, MODE_RELEASE))
@@ -559,4 +575,6 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
         vehicle_length=v.length_m,
         u_min=v.u_min_mps2,
         controller=controller or OptimalCoordination(),
+        guard_hdvs=v.hdv_creep_guard,
+        hdv_standstill_m=v.w99.cc0_m,
     )
