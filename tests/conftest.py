@@ -54,6 +54,18 @@ def high_run(scenario, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def plain_w99_run(scenario, tmp_path_factory):
+    """The 1 h high-volume baseline without the HDV creep guard: SUMO's W99 untouched, so
+    that bare SUMO on the replay files reproduces it exactly."""
+    from cavcoord.scenario import scenario_from_dict
+
+    data = scenario.model_dump(mode="json")
+    data["vehicles"]["hdv_creep_guard"] = False
+    out = tmp_path_factory.mktemp("runs") / "high-plain"
+    return out, _run(scenario_from_dict(data, "test"), "high", 3600.0, out)
+
+
+@pytest.fixture(scope="session")
 def low_run(scenario, tmp_path_factory):
     """A 1 h baseline at the low volume, recorded every second."""
     out = tmp_path_factory.mktemp("runs") / "low"

@@ -105,9 +105,9 @@ def replay(run_dir, *options: str) -> None:
     subprocess.run([sumo_binary(), "-c", config, *options], check=True, capture_output=True)
 
 
-def test_trajectory_positions_agree_with_sumo_lane_positions(scenario, high_run, tmp_path):
+def test_trajectory_positions_agree_with_sumo_lane_positions(scenario, plain_w99_run, tmp_path):
     """Our corridor positions against SUMO's own FCD (lane, position) of the replayed run."""
-    out, result = high_run
+    out, result = plain_w99_run
     fcd = tmp_path / "fcd.xml"
     replay(
         out,
@@ -251,8 +251,9 @@ def test_run_directory_follows_the_output_contract(high_run, scenario):
         assert (out / "sumo" / name).is_file()
 
 
-def test_replay_configuration_reproduces_the_baseline_traffic(high_run, tmp_path):
-    out, result = high_run
+def test_replay_configuration_reproduces_the_baseline_traffic(plain_w99_run, tmp_path):
+    """Bare SUMO on the replay files gives the same trips, when no creep guard acts."""
+    out, result = plain_w99_run
     tripinfo = tmp_path / "replay-tripinfo.xml"
     replay(out, "--tripinfo-output", str(tripinfo))
     replayed = _tripinfo(tripinfo)
