@@ -365,7 +365,7 @@ def simulate(
                     buffer.append(index, now, position, speed, accel)
                 last_speed[index] = speed
                 control_started = perf_counter()
-                commands = layer.step(now, index, position, speed, leader)
+                commands = layer.step(now, index, position, speed, leader, start_speed)
                 for vid, command, mode in commands:
                     if mode == MODE_RELEASE:
                         set_speed(vid, -1.0)

@@ -181,8 +181,7 @@ class ControlLayer:
         self._slot = np.full(count, -1, dtype=np.int64)
         self._index_seen = np.empty(0, dtype=np.int64)
         self._is_cav = np.asarray(self.kinds) == "cav"
-        self._guard = self._is_cav | self.guard_hdvs
-        self._any_guard = bool(self._guard.any())
+        self._any_guard = self.guard_hdvs or bool(self._is_cav.any())
         # CAVs are held within gamma + 1 m; HDVs only where W99 itself has stopped braking
         # (CC0, plus one slow step), so that their queues keep W99's standstill spacing.
         self._creep_gap = np.where(
@@ -201,8 +200,12 @@ class ControlLayer:
         positions: np.ndarray,
         speeds: np.ndarray,
         leader: Callable[[str], tuple[str, float] | None],
+        start_speeds: np.ndarray | None = None,
     ) -> list[tuple[str, float, int]]:
         """Process boundary crossings and return this step's commands.
+
+        ``start_speeds`` are the same vehicles' speeds one step earlier [m/s]; the HDV creep
+        guard needs them (a creeping W99 driver keeps its speed exactly).
 
         ``index``, ``positions`` and ``speeds`` are the vehicles in the network (index into the
         demand table, distance along their own route [m], speed [m/s]); ``leader(id)`` gives
@@ -217,7 +220,7 @@ class ControlLayer:
             (vid, -1.0, MODE_RELEASE) for vid in self._releases
         ]
         self._releases.clear()
-        commands += self._creep_guard(index, speeds, leader)
+        commands += self._creep_guard(index, speeds, leader, start_speeds)
         if not self._controlled:
             return commands
         if index is not self._index_seen:
@@ -235,7 +238,7 @@ class ControlLayer:
                 commands.append(command)
         return commands
 
-    def _creep_guard(self, index, speeds, leader) -> list[tuple[str, float, int]]:
+    def _creep_guard(self, index, speeds, leader, start_speeds) -> list[tuple[str, float, int]]:
         """Stop a vehicle that W99 lets creep into a stopped leader.
 
         SUMO's W99 sets a = 0 when the leader is stopped and the gap is below CC0 (its
@@ -243,12 +246,17 @@ class ControlLayer:
         speed, which VISSIM's drivers do not. CAVs driving W99 between zones, and HDVs when
         ``guard_hdvs`` is on, get this guard: when rolling slowly within gamma + 1 m of
         their leader, they are held at a standstill until the gap opens. Vehicles under a
-        plan or following are not concerned (their own laws keep the gap).
+        plan or following are not concerned (their own laws keep the gap). Regime A keeps the
+        speed exactly, so only HDVs whose speed did not change over the step are looked at.
         """
         commands = []
         if not self._any_guard:
             return commands
-        rolling = index[(speeds > 0.0) & (speeds < CREEP_SPEED_MPS) & self._guard[index]]
+        slow = (speeds > 0.0) & (speeds < CREEP_SPEED_MPS)
+        candidates = slow & self._is_cav[index]
+        if self.guard_hdvs and start_speeds is not None:
+            candidates |= slow & (speeds == start_speeds)
+        rolling = index[candidates]
         for k in rolling.tolist():
             if k in self._controlled or k in self._guarded:
                 continue
