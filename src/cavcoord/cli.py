@@ -22,6 +22,7 @@ app = typer.Typer(
     no_args_is_help=True,
     help="Coordinated CAVs in mixed traffic on Eclipse SUMO.",
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # help texts carry units in brackets, e.g. [s], not markup
 )
 scenario_app = typer.Typer(no_args_is_help=True, help="Inspect scenarios.")
 app.add_typer(scenario_app, name="scenario")
