@@ -273,6 +273,10 @@ def test_one_study_process_per_directory(tmp_path):
         execute_study(store, resolved)
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupted_study(out: Path, sig: int) -> int:
     """Start the CLI study, stop it with ``sig`` after two finished runs; return finished."""
     command = [sys.executable, "-m", "cavcoord.cli", "study", "--out", str(out), "--workers", "1"]
@@ -282,6 +286,9 @@ def _interrupted_study(out: Path, sig: int) -> int:
         stderr=subprocess.PIPE,
         start_new_session=True,
         env=os.environ.copy(),
+        # A shell that runs the tests in the background ignores SIGINT, and children inherit
+        # that; Ctrl-C in a terminal reaches a study with the default handler.
+        preexec_fn=_default_sigint,
     )
     manifest = out / "manifest.parquet"
     deadline = time.monotonic() + 240
