@@ -57,7 +57,10 @@ def test_run_metrics_by_kind():
     assert everyone["travel_time_median_s"] == pytest.approx(50.0)
     assert everyone["travel_time_p90_s"] == pytest.approx(50.0 + 0.8 * 20.0)
     assert everyone["fuel_economy_mpg"] == pytest.approx(10.0 * 3785.41 / 1609.344)
+    assert everyone["unserved_share_main"] == pytest.approx(0.2)
+    assert everyone["unserved_share_ramp"] == pytest.approx(0.0)
     hdv, cav = m.loc["hdv"], m.loc["cav"]
+    assert hdv["unserved_share_main"] == pytest.approx(1 / 3)
     assert hdv["fuel_economy_km_per_l"] == pytest.approx(2000.0 / 220.0)
     assert cav["fuel_economy_km_per_l"] == pytest.approx(1000.0 / 80.0)
     assert cav["arrived"] == 1 and np.isnan(cav["travel_time_std_s"])

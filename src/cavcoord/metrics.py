@@ -3,7 +3,9 @@
 Which vehicles count: those of one route (the test route by default) scheduled at or after the
 warm-up time. Travel time, fuel economy and average speed are taken over the vehicles that
 completed the route (``status == "arrived"``); vehicles still running at the end and vehicles
-SUMO could not insert are counted, not averaged.
+SUMO could not insert are counted, not averaged. The unserved share is also given for every
+road (``unserved_share_<route>``): a queue on an adjacent road that reaches the road's start
+keeps vehicles out of the network there, not on the test route.
 
 - fuel economy = total distance / total fuel [km/L] (a fleet figure, so that a long trip
   weighs more than a short one, as distance per fuel of the whole flow);
@@ -52,6 +54,8 @@ def run_metrics(
 ) -> pd.DataFrame:
     """One row per vehicle kind ("all", "hdv", "cav") with the run's figures."""
     chosen = selected_vehicles(vehicles, warmup_s, route)
+    after_warmup = vehicles[vehicles["scheduled_s"] >= warmup_s]
+    roads = sorted(after_warmup["route"].unique())
     switched_ids: set[str] = set()
     if events is not None and len(events):
         switched_ids = set(events.loc[events["switched"].astype(bool), "vehicle_id"])
@@ -88,9 +92,20 @@ def run_metrics(
                 "travel_time_p90_s": pct(90),
                 "travel_time_p95_s": pct(95),
                 "average_speed_mps": distance / time_total if time_total > 0 else np.nan,
+                # every road's share of vehicles SUMO could not insert (study.md 2: report
+                # the unserved share of every run), for this kind
+                **{
+                    f"unserved_share_{road}": _unserved_share(after_warmup, road, kind)
+                    for road in roads
+                },
             }
         )
     return pd.DataFrame(rows)
+
+
+def _unserved_share(vehicles: pd.DataFrame, road: str, kind: str) -> float:
+    group = _of_kind(vehicles[vehicles["route"] == road], kind)
+    return float(group["unserved"].mean()) if len(group) else np.nan
 
 
 def speed_profile(

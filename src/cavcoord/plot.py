@@ -108,7 +108,7 @@ def plot_corridor(scenario: Scenario, files: NetworkFiles, corridor: Corridor, o
             Line2D([], [], color=_ZONE_COLOURS["control"], lw=6, label="control zone (L_z)"),
             Line2D([], [], color=_ZONE_COLOURS["merging"], lw=6, label="merging zone (S_z)"),
         ],
-        loc="lower left",
+        loc="upper left",
         fontsize=8,
         frameon=False,
     )

@@ -452,6 +452,11 @@ def write_report(folder: Path) -> Path:
     absolute.to_csv(tables / "absolute.csv", index=False)
     results.per_run.to_csv(tables / "per_run.csv", index=False)
     results.changes.to_csv(tables / "changes_per_run.csv", index=False)
+    other_roads = sorted(
+        c
+        for c in absolute.columns
+        if c.startswith("unserved_share_") and c != "unserved_share_main"
+    )
     shown = absolute[absolute["kind"] == "all"][
         [
             "volume",
@@ -459,6 +464,7 @@ def write_report(folder: Path) -> Path:
             "arrived",
             "running",
             "unserved_share",
+            *other_roads,
             "switched",
             "fuel_economy_km_per_l",
             "travel_time_mean_s",
@@ -466,7 +472,14 @@ def write_report(folder: Path) -> Path:
             "average_speed_mps",
         ]
     ].copy()
-    shown["unserved_share"] = (100 * shown["unserved_share"]).map(lambda v: f"{v:.1f} %")
+    for column in ("unserved_share", *other_roads):
+        shown[column] = (100 * shown[column]).map(lambda v: f"{v:.1f} %")
+    shown = shown.rename(
+        columns={
+            "unserved_share": "unserved (test route)",
+            **{c: f"unserved ({c.removeprefix('unserved_share_')})" for c in other_roads},
+        }
+    )
     for column in (
         "fuel_economy_km_per_l",
         "travel_time_mean_s",
@@ -479,10 +492,15 @@ def write_report(folder: Path) -> Path:
         shown[column] = shown[column].map(lambda v: _fmt(v, 1))
     shown["penetration"] = shown["penetration"].map(lambda v: f"{v:g}")
     (tables / "absolute.md").write_text(
-        "# Absolute figures, all test-route vehicles (mean over seeds)\n\n" + markdown_table(shown)
+        "# Absolute figures (mean over seeds): test-route vehicles, every road's unserved share\n\n"
+        + markdown_table(shown)
     )
     sections.append(
-        ("absolute", "Absolute figures, all test-route vehicles (mean over seeds)", shown)
+        (
+            "absolute",
+            "Absolute figures (mean over seeds): test-route vehicles, every road's unserved share",
+            shown,
+        )
     )
 
     figure_list: list[tuple[str, str, list[Path]]] = [
