@@ -365,7 +365,13 @@ def simulate(
                     buffer.append(index, now, position, speed, accel)
                 last_speed[index] = speed
                 control_started = perf_counter()
-                commands = layer.step(now, index, position, speed, leader, start_speed)
+                guard_start = start_speed
+                if departed:
+                    # a vehicle inserted this step has shown no creep at constant speed yet
+                    guard_start = start_speed.copy()
+                    for vid in departed:
+                        guard_start[slot_of(vid)] = math.nan
+                commands = layer.step(now, index, position, speed, leader, guard_start)
                 for vid, command, mode in commands:
                     if mode == MODE_RELEASE:
                         set_speed(vid, -1.0)

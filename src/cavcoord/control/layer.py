@@ -14,15 +14,16 @@ and a way to ask for a vehicle's leader; it returns the commands for the CAVs. W
 - makes a CAV yield (hand it to SUMO's right-of-way rules) when a vehicle on a conflicting
   approach that is not following a coordinated plan (an HDV, or a switched CAV) is predicted in
   the merging zone during its own crossing;
-- holds a CAV between zones at a standstill when SUMO's W99 would let it creep into a stopped
-  leader (the creep guard);
+- holds a CAV between zones, and an HDV, at a standstill when SUMO's W99 would let it creep
+  into a stopped leader (the creep guard);
 - records one event row per vehicle and zone: entry state, requested, planned and realised
   merging times, the planned crossing speed, switches, the plan's case, and the planned and
   realised control effort.
 
 Speed modes: planned CAVs run with mode 0 (our commands only; foes already inside a junction
-are still regarded), switched ones with 25 (safe speed, right of way), released ones go back
-to SUMO's default 31.
+are still regarded), switched ones with 29 (safe speed, deceleration limit, right of way; the
+loop raises their decel to the emergency deceleration while they follow), guarded ones with 7,
+released ones go back to SUMO's default 31.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ MODE_RELEASE = -1  # hand back to the car-following model with SUMO's default ch
 
 ACC_GAP_GAIN = 0.23  # [1/s^2]
 ACC_SPEED_GAIN = 0.07  # [1/s]
-CREEP_SPEED_MPS = 1.0  # a CAV slower than this within CREEP_GAP_M of its leader is stopped
+CREEP_SPEED_MPS = 1.0  # a vehicle rolling slower than this close to its leader may be creeping
 CREEP_GAP_M = 1.0  # [m] beyond gamma
 CREEP_HDV_MARGIN_M = 0.1  # [m] beyond CC0 for HDVs
 LOOKAHEAD_M = 300.0  # leader search distance [m]
@@ -257,6 +258,7 @@ class ControlLayer:
         if self.guard_hdvs and start_speeds is not None:
             candidates |= slow & (speeds == start_speeds)
         rolling = index[candidates]
+        held = list(self._guarded.items())  # before this step's new ones: one command each
         for k in rolling.tolist():
             if k in self._controlled or k in self._guarded:
                 continue
@@ -265,13 +267,15 @@ class ControlLayer:
             if found is not None and found[1] < self._creep_gap[k]:
                 self._guarded[k] = vid
                 commands.append((vid, 0.0, MODE_GUARD))
-        for k, vid in list(self._guarded.items()):
+        for k, vid in held:
+            if k in self._controlled:
+                del self._guarded[k]  # under a plan or following now: its own law keeps the gap
+                continue
             found = leader(vid)
             if found is None or found[1] >= self._creep_gap[k] + 0.5:
                 del self._guarded[k]
-                if k not in self._controlled:
-                    commands.append((vid, -1.0, MODE_RELEASE))
-            elif k not in self._controlled:
+                commands.append((vid, -1.0, MODE_RELEASE))
+            else:
                 commands.append((vid, 0.0, MODE_GUARD))
         return commands
 
@@ -483,6 +487,7 @@ class ControlLayer:
         self.active[k] = act
         if plan is not None:
             self._controlled[k] = act
+            self._guarded.pop(k, None)  # the plan takes over from the creep guard
         else:
             self._uncoordinated.setdefault(rz.name, {})[k] = act
 
