@@ -214,9 +214,9 @@ def _focus_volume(results: StudyResults) -> str:
 
 
 def _change_lines(ax, results: StudyResults, column: str) -> None:
+    summary = summarise(results.changes[results.changes["kind"] == "all"], column)
     for volume in _volumes(results):
-        s = summarise(results.changes[results.changes["kind"] == "all"], column)
-        s = s[s["volume"] == volume].sort_values("penetration")
+        s = summary[summary["volume"] == volume].sort_values("penetration")
         ax.plot(s["penetration"], s["mean"], marker="o", ms=4, label=volume)
         if s["ci_low"].notna().any():
             ax.fill_between(s["penetration"], s["ci_low"], s["ci_high"], alpha=0.18)

@@ -406,12 +406,39 @@ class Zone(_Frozen):
 # ---------------------------------------------------------------------------- loading
 
 
+def builtin_names(folder: str) -> list[str]:
+    """Names of the TOML files shipped in a package folder ("scenarios", "studies")."""
+    files = resources.files("cavcoord") / folder
+    return sorted(p.name.removesuffix(".toml") for p in files.iterdir() if p.name.endswith(".toml"))
+
+
 def builtin_scenarios() -> list[str]:
     """Names of the scenarios shipped with the package."""
-    folder = resources.files("cavcoord") / "scenarios"
-    return sorted(
-        p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
-    )
+    return builtin_names("scenarios")
+
+
+def read_toml_spec(
+    spec: str | Path, folder: str, what: str, error: type[Exception]
+) -> tuple[dict, str, Path | None]:
+    """A built-in name (from ``folder``) or a TOML file, parsed: (data, source, file's folder).
+
+    Errors are one sentence of type ``error``; ``what`` names the kind ("scenario", "study").
+    """
+    path = Path(spec)
+    names = builtin_names(folder)
+    if not path.suffix and str(spec) in names:
+        text = (resources.files("cavcoord") / folder / f"{spec}.toml").read_text()
+        source, base = f"built-in {what} '{spec}'", None
+    elif path.suffix or path.exists():
+        if not path.is_file():
+            raise error(f"{what} file {path} does not exist.")
+        text, source, base = path.read_text(), str(path), path.parent
+    else:
+        raise error(f"unknown {what} '{spec}': give a TOML file or one of {', '.join(names)}.")
+    try:
+        return tomllib.loads(text), source, base
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{source} is not valid TOML: {exc}.") from None
 
 
 def _format_location(loc: tuple) -> str:
@@ -463,25 +490,9 @@ def scenario_from_dict(data: dict, source: str) -> Scenario:
 
 def load_scenario(spec: str | Path | None = None) -> Scenario:
     """Load a built-in scenario by name, or a TOML file by path (default: ``mcity``)."""
-    spec = "mcity" if spec is None else spec
-    path = Path(spec)
-    names = builtin_scenarios()
-    if not path.suffix and str(spec) in names:
-        text = (resources.files("cavcoord") / "scenarios" / f"{spec}.toml").read_text()
-        source = f"built-in scenario '{spec}'"
-    elif path.suffix or path.exists():
-        if not path.is_file():
-            raise ScenarioError(f"scenario file {path} does not exist.")
-        text = path.read_text()
-        source = str(path)
-    else:
-        raise ScenarioError(
-            f"unknown scenario '{spec}': give a TOML file or one of {', '.join(names)}."
-        )
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{source} is not valid TOML: {exc}.") from None
+    data, source, _ = read_toml_spec(
+        "mcity" if spec is None else spec, "scenarios", "scenario", ScenarioError
+    )
     return scenario_from_dict(data, source)
 
 

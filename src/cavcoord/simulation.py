@@ -347,31 +347,29 @@ def simulate(
                 odometer = np.fromiter(map(get_distance, ids), dtype=np.float64, count=count_now)
                 speed = np.fromiter(map(get_speed, ids), dtype=np.float64, count=count_now)
                 position = odometer + offset[index]
-                start_speed = last_speed[index]
-                # A vehicle inserted in this step has not moved yet: its step counts as one at
-                # its insertion speed, so fuel covers exactly its travel time (the step in
-                # which it leaves the network is the one not seen).
-                for vid in departed:
-                    slot = slot_of(vid)
-                    start_speed[slot] = speed[slot]
+                previous = last_speed[index]  # 0 for a vehicle inserted in this step
+                start_speed = previous
+                if departed:
+                    # A vehicle inserted in this step has not moved yet: its step counts as one
+                    # at its insertion speed, so fuel covers exactly its travel time (the step
+                    # in which it leaves the network is the one not seen).
+                    new = [slot_of(vid) for vid in departed]
+                    start_speed = previous.copy()
+                    start_speed[new] = speed[new]
                 fuel.add(index, start_speed, speed)
                 if step % record_every == 0:
                     # SUMO's acceleration is the last step's speed change over the step, so it
                     # is derived from the speeds read anyway; a vehicle inserted in this step
                     # has no previous speed and is asked.
                     accel = (speed - start_speed) / step_s
-                    for vid in departed:
-                        accel[slot_of(vid)] = get_accel(vid)
+                    if departed:
+                        accel[new] = [get_accel(vid) for vid in departed]
                     buffer.append(index, now, position, speed, accel)
                 last_speed[index] = speed
                 control_started = perf_counter()
-                guard_start = start_speed
-                if departed:
-                    # a vehicle inserted this step has shown no creep at constant speed yet
-                    guard_start = start_speed.copy()
-                    for vid in departed:
-                        guard_start[slot_of(vid)] = math.nan
-                commands = layer.step(now, index, position, speed, leader, guard_start)
+                # the creep guard compares with the raw previous speeds: an inserted vehicle
+                # (previous 0, speed > 0) never looks like a constant-speed creeper
+                commands = layer.step(now, index, position, speed, leader, previous)
                 for vid, command, mode in commands:
                     if mode == MODE_RELEASE:
                         set_speed(vid, -1.0)
@@ -537,6 +535,18 @@ def _collision_table(rows: list[dict]) -> pa.Table:
 
 
 # ------------------------------------------------------------------------- run directory
+
+
+def holds_run(out: Path, config: RunConfig) -> bool:
+    """Whether ``out`` holds this very run, complete and in the current output format."""
+    try:
+        meta = json.loads((Path(out) / "run.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    mine = config.identity()
+    return meta.get("format_version") == OUTPUT_FORMAT_VERSION and all(
+        meta.get(k) == v for k, v in mine.items()
+    )
 
 
 def check_output_dir(out: Path, config: RunConfig) -> None:

@@ -13,17 +13,16 @@ from __future__ import annotations
 import concurrent.futures as cf
 import json
 import logging
+import math
 import multiprocessing
 import os
 import resource
 import shutil
 import time
-import tomllib
 import traceback
 from collections.abc import Callable, Iterable
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +32,14 @@ import pyarrow.parquet as pq
 from pydantic import Field, field_validator, model_validator
 
 from cavcoord.errors import UserError
-from cavcoord.scenario import Scenario, _Frozen, load_scenario, validate_model
-from cavcoord.simulation import OUTPUT_FORMAT_VERSION
+from cavcoord.scenario import (
+    Scenario,
+    _Frozen,
+    builtin_names,
+    load_scenario,
+    read_toml_spec,
+    validate_model,
+)
 
 log = logging.getLogger(__name__)
 
@@ -150,6 +155,11 @@ class ResolvedStudy:
             for seed in range(s.first_seed, s.first_seed + s.seeds)
         ]
 
+    def task(self, point: GridPoint, run_dir: str) -> RunTask:
+        """What a worker needs to run one grid point into ``run_dir``."""
+        s = self.study
+        return RunTask(self.scenario, point, s.duration_s, s.record_interval_s, run_dir)
+
     def identity(self) -> dict:
         """What a resumed study must share with the stored one."""
         data = self.study.model_dump(mode="json")
@@ -161,33 +171,14 @@ class ResolvedStudy:
 
 def builtin_studies() -> list[str]:
     """Names of the studies shipped with the package."""
-    folder = resources.files("cavcoord") / "studies"
-    return sorted(
-        p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
-    )
+    return builtin_names("studies")
 
 
 def load_study(spec: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Study:
     """Load a built-in study by name or a TOML file, with command-line ``overrides`` applied."""
-    spec = "paper" if spec is None else spec
-    path = Path(spec)
-    names = builtin_studies()
-    if not path.suffix and str(spec) in names:
-        text = (resources.files("cavcoord") / "studies" / f"{spec}.toml").read_text()
-        source = f"built-in study '{spec}'"
-        base = None
-    elif path.suffix or path.exists():
-        if not path.is_file():
-            raise StudyError(f"study file {path} does not exist.")
-        text = path.read_text()
-        source = str(path)
-        base = path.parent
-    else:
-        raise StudyError(f"unknown study '{spec}': give a TOML file or one of {', '.join(names)}.")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise StudyError(f"{source} is not valid TOML: {exc}.") from None
+    data, source, base = read_toml_spec(
+        "paper" if spec is None else spec, "studies", "study", StudyError
+    )
     scenario = data.get("scenario")
     if base is not None and isinstance(scenario, str) and Path(scenario).suffix:
         data["scenario"] = str(base / scenario)
@@ -232,6 +223,45 @@ class RunTask:
     record_interval_s: float
     run_dir: str  # absolute; a cluster needs a file system that every worker shares
 
+    def config(self):
+        """The run's `cavcoord.simulation.RunConfig`."""
+        from cavcoord.simulation import RunConfig
+
+        return RunConfig(
+            scenario=self.scenario,
+            volume=self.point.volume,
+            penetration_pct=self.point.penetration,
+            seed=self.point.seed,
+            duration_s=self.duration_s,
+            record_interval_s=self.record_interval_s,
+        )
+
+
+def manifest_row(
+    point: GridPoint,
+    run_dir: str,
+    status: str,
+    wall_s: float = math.nan,
+    error: str = "",
+    worker_peak_rss_mb: float = math.nan,
+) -> dict:
+    """One row of manifest.parquet."""
+    return {
+        "volume": point.volume,
+        "penetration": float(point.penetration),
+        "seed": int(point.seed),
+        "status": status,
+        "run_dir": run_dir,
+        "wall_s": wall_s,
+        "error": error,
+        "worker_peak_rss_mb": worker_peak_rss_mb,
+    }
+
+
+def _error_text(exc: BaseException) -> str:
+    """An exception as one line for the manifest."""
+    return (" ".join(f"{type(exc).__name__}: {exc}".split()) or type(exc).__name__)[:1000]
+
 
 Runner = Callable[[RunTask], dict]
 
@@ -242,47 +272,23 @@ def _peak_rss_mb() -> float:
 
 def run_task(task: RunTask) -> dict:
     """Run one grid point into its directory; return its manifest row (never raises)."""
-    from cavcoord.simulation import RunConfig, run_to_directory
+    from cavcoord.simulation import run_to_directory
 
     started = time.perf_counter()
-    row = {
-        "volume": task.point.volume,
-        "penetration": float(task.point.penetration),
-        "seed": int(task.point.seed),
-        "run_dir": task.run_dir,
-    }
     try:
-        config = RunConfig(
-            scenario=task.scenario,
-            volume=task.point.volume,
-            penetration_pct=task.point.penetration,
-            seed=task.point.seed,
-            duration_s=task.duration_s,
-            record_interval_s=task.record_interval_s,
-        )
-        run_to_directory(config, Path(task.run_dir))
+        run_to_directory(task.config(), Path(task.run_dir))
     except Exception as exc:  # a failed run is recorded, and must not stop the others
-        message = " ".join(f"{type(exc).__name__}: {exc}".split())
         log_file = Path(task.run_dir).parent.parent / "logs" / f"{task.point.name}.txt"
         try:
             log_file.parent.mkdir(parents=True, exist_ok=True)
             log_file.write_text(traceback.format_exc())
         except OSError:
             pass
-        return {
-            **row,
-            "status": "failed",
-            "wall_s": time.perf_counter() - started,
-            "error": message[:1000],
-            "worker_peak_rss_mb": _peak_rss_mb(),
-        }
-    return {
-        **row,
-        "status": "ok",
-        "wall_s": time.perf_counter() - started,
-        "error": "",
-        "worker_peak_rss_mb": _peak_rss_mb(),
-    }
+        status, error = "failed", _error_text(exc)
+    else:
+        status, error = "ok", ""
+    wall_s = time.perf_counter() - started
+    return manifest_row(task.point, task.run_dir, status, wall_s, error, _peak_rss_mb())
 
 
 # ------------------------------------------------------------------------------ the store
@@ -347,37 +353,13 @@ class StudyStore:
 
     def finished_run(self, point: GridPoint, resolved: ResolvedStudy) -> dict | None:
         """The manifest row of a run directory that already holds this grid point's run."""
-        meta_path = self.run_dir(point) / "run.json"
-        if not meta_path.is_file():
+        from cavcoord.simulation import holds_run
+
+        run_dir = self.run_dir(point)
+        if not holds_run(run_dir, resolved.task(point, str(run_dir)).config()):
             return None
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, json.JSONDecodeError):
-            return None
-        s = resolved.study
-        expected = {
-            "scenario_hash": resolved.scenario.content_hash(),
-            "volume": point.volume,
-            "penetration_pct": float(point.penetration),
-            "seed": point.seed,
-            "duration_s": float(s.duration_s),
-        }
-        if meta.get("format_version") != OUTPUT_FORMAT_VERSION:
-            return None
-        if any(meta.get(k) != v for k, v in expected.items()):
-            return None
-        if abs(meta.get("record_interval_s", -1) - s.record_interval_s) > 1e-9:
-            return None
-        return {
-            "volume": point.volume,
-            "penetration": float(point.penetration),
-            "seed": point.seed,
-            "status": "ok",
-            "run_dir": self.relative_run_dir(point),
-            "wall_s": float(meta.get("wall_s", float("nan"))),
-            "error": "",
-            "worker_peak_rss_mb": float("nan"),
-        }
+        wall_s = float(json.loads((run_dir / "run.json").read_text()).get("wall_s", math.nan))
+        return manifest_row(point, self.relative_run_dir(point), "ok", wall_s)
 
     def remove_stale_staging(self) -> None:
         """Half-written runs of an interrupted study (hidden staging folders)."""
@@ -499,17 +481,7 @@ def _execute(store, resolved, workers, dask_address, runner, on_result, on_start
         on_start(len(grid) - len(todo), len(grid))
     if not todo:
         return store.read_manifest()
-    study = resolved.study
-    tasks = {
-        point: RunTask(
-            resolved.scenario,
-            point,
-            study.duration_s,
-            study.record_interval_s,
-            str(store.run_dir(point)),
-        )
-        for point in todo
-    }
+    tasks = {point: resolved.task(point, str(store.run_dir(point))) for point in todo}
     _run_grid(store, grid, rows, todo, tasks, workers, dask_address, runner, on_result)
     return store.read_manifest()
 
@@ -687,13 +659,4 @@ def _row_of(future: cf.Future, task: RunTask) -> dict:
     try:
         return future.result()
     except BaseException as exc:  # the worker died, was interrupted, or the cluster lost it
-        return {
-            "volume": task.point.volume,
-            "penetration": float(task.point.penetration),
-            "seed": int(task.point.seed),
-            "status": "failed",
-            "run_dir": task.run_dir,
-            "wall_s": float("nan"),
-            "error": " ".join(f"{type(exc).__name__}: {exc}".split())[:1000] or type(exc).__name__,
-            "worker_peak_rss_mb": float("nan"),
-        }
+        return manifest_row(task.point, task.run_dir, "failed", error=_error_text(exc))
