@@ -2,8 +2,9 @@
 
 For each repetition, `cavcoord study --seeds 1 --no-report` runs with 1 worker and then with
 2 workers (alternating, on the same network cache), then `cavcoord report` on the result.
-Prints medians: total wall time, runs per minute, parallel efficiency T1 / (2 T2), the
-workers' peak memory, the report's time, and the disk used per run. Targets: under 3 minutes
+Prints medians of the total wall time, runs per minute, parallel efficiency T1 / (2 T2) and
+the report's time; the largest peak memory of any worker over all repetitions; and the disk
+used per run. Targets: under 3 minutes
 on 2 cores, efficiency at 2 workers of at least 85 %.
 
     python benchmarks/bench_study.py [--repeats 3] [--duration 3600] [--seeds 1]

@@ -55,14 +55,13 @@ def high_run(scenario, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def plain_w99_run(scenario, tmp_path_factory):
-    """The 1 h high-volume baseline without the HDV creep guard: SUMO's W99 untouched, so
-    that bare SUMO on the replay files reproduces it exactly."""
-    from cavcoord.scenario import scenario_from_dict
+    """The 1 h high-volume baseline of seed 2 without the HDV creep guard: SUMO's W99
+    untouched, so that bare SUMO on the replay files reproduces it exactly; it has W99's
+    standstill contacts, which the guard removes."""
+    from helpers import with_vehicles
 
-    data = scenario.model_dump(mode="json")
-    data["vehicles"]["hdv_creep_guard"] = False
     out = tmp_path_factory.mktemp("runs") / "high-plain"
-    return out, _run(scenario_from_dict(data, "test"), "high", 3600.0, out)
+    return out, _run(with_vehicles(scenario, hdv_creep_guard=False), "high", 3600.0, out, seed=2)
 
 
 @pytest.fixture(scope="session")

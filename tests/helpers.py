@@ -8,11 +8,16 @@ from cavcoord.network import ROUTE_MAIN
 from cavcoord.scenario import scenario_from_dict
 
 
+def with_vehicles(scenario, **fields):
+    """The scenario with some fields of its [vehicles] section changed."""
+    data = scenario.model_dump(mode="json")
+    data["vehicles"].update(fields)
+    return scenario_from_dict(data, "test")
+
+
 def deterministic_drivers(scenario):
     """The scenario with every driver at exactly the speed limit (no desired-speed spread)."""
-    data = scenario.model_dump(mode="json")
-    data["vehicles"]["speed_factor_sd"] = 0.0
-    return scenario_from_dict(data, "test")
+    return with_vehicles(scenario, speed_factor_sd=0.0)
 
 
 def lone_vehicle(kind: str = "hdv", route: str = ROUTE_MAIN) -> pd.DataFrame:

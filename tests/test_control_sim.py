@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from helpers import deterministic_drivers, lone_vehicle  # noqa: E402
+from helpers import deterministic_drivers, lone_vehicle
 
 from cavcoord.control.layer import approach_of
 from cavcoord.network import build_network, load_corridor

@@ -11,7 +11,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 import sumolib
-from helpers import deterministic_drivers, lone_vehicle  # noqa: E402
+from helpers import deterministic_drivers, lone_vehicle
 
 from cavcoord.network import ROUTE_MAIN, build_network, load_corridor, sumo_binary
 from cavcoord.scenario import scenario_from_dict
@@ -330,17 +330,13 @@ def test_cli_run_end_to_end_and_bad_input(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
-@pytest.mark.sumo
-def test_creep_guard_removes_w99_standstill_contacts(scenario, tmp_path):
+def test_creep_guard_removes_w99_standstill_contacts(scenario, plain_w99_run, tmp_path):
     """SUMO's W99 lets a driver within CC0 of a stopped leader creep into it at constant speed.
 
     The HDV baseline of seed 2 at the high volume has such contacts without the guard and none
     with it (the default)."""
-    data = scenario.model_dump(mode="json")
-    data["vehicles"]["hdv_creep_guard"] = False
-    unguarded = scenario_from_dict(data, "test")
+    _, without = plain_w99_run
     with_guard = simulate(RunConfig(scenario, "high", 0.0, 2, 3600.0, 1.0), tmp_path / "a")
-    without = simulate(RunConfig(unguarded, "high", 0.0, 2, 3600.0, 1.0), tmp_path / "b")
     assert len(without.collisions) > 0
     assert len(with_guard.collisions) == 0
 
@@ -350,3 +346,23 @@ def test_creep_guard_removes_w99_standstill_contacts(scenario, tmp_path):
         return v.loc[(v.route == "main") & (v.status == "arrived"), "travel_time_s"].mean()
 
     assert mean_time(with_guard) == pytest.approx(mean_time(without), rel=0.05)
+
+
+def test_collision_rows_name_the_kinds_of_the_demand_not_sumo_types():
+    """A CAV whose decel the loop changed has SUMO type "cav@<id>"; it is still a CAV."""
+    from types import SimpleNamespace
+
+    from cavcoord.simulation import collision_row
+
+    sumo_record = SimpleNamespace(
+        collider="main.7",
+        victim="main.6",
+        colliderType="cav@main.7",
+        victimType="hdv",
+        type="collision",
+        lane="main_mid_0",
+        pos=55.0,
+    )
+    row = collision_row(sumo_record, 12.5, {"main.7": "cav", "main.6": "hdv"})
+    assert row["collider_kind"] == "cav" and row["victim_kind"] == "hdv"
+    assert (row["time_s"], row["lane"], row["position_m"]) == (12.5, "main_mid_0", 55.0)

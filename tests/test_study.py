@@ -92,8 +92,10 @@ def test_paper_study_is_the_original_grid():
     study = resolved.study
     assert study.volumes == ["high", "medium", "low"]
     assert study.penetrations_pct == [float(p) for p in range(0, 101, 10)]
-    assert len(resolved.grid()) == 3 * 11 * study.seeds
-    assert len({p.name for p in resolved.grid()}) == len(resolved.grid())
+    assert (study.seeds, study.first_seed, study.duration_s) == (5, 1, 3600.0)
+    grid = resolved.grid()
+    assert len(grid) == 165 and len({p.name for p in grid}) == 165
+    assert grid[0].name == "high-p000-s1" and grid[-1].name == "low-p100-s5"
 
 
 def test_overrides_replace_fields_and_the_baseline_is_always_run():
@@ -277,8 +279,9 @@ def _default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def _interrupted_study(out: Path, sig: int) -> int:
-    """Start the CLI study, stop it with ``sig`` after two finished runs; return finished."""
+def _interrupted_study(out: Path, sig: int) -> None:
+    """Start the CLI study, stop it with ``sig`` after two finished runs, and check that no
+    worker outlives it."""
     command = [sys.executable, "-m", "cavcoord.cli", "study", "--out", str(out), "--workers", "1"]
     process = subprocess.Popen(
         [*command, *TINY_CLI, "--quiet", "--no-report"],
@@ -303,19 +306,40 @@ def _interrupted_study(out: Path, sig: int) -> int:
                 break
         time.sleep(0.02)
     assert process.poll() is None, process.communicate()
-    os.killpg(process.pid, sig)  # the whole group, as Ctrl-C in a terminal or a kill would
+    if sig == signal.SIGINT:
+        os.killpg(process.pid, sig)  # Ctrl-C in a terminal reaches the whole group
+    else:
+        os.kill(process.pid, sig)  # the study process alone: its workers must die with it
     _, stderr = process.communicate(timeout=120)
     if sig == signal.SIGINT:
         assert process.returncode == 130, stderr.decode()
         assert b"--resume" in stderr
-    return finished
+    deadline = time.monotonic() + 30
+    while _live_members(process.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _live_members(process.pid), "a worker outlived the study process"
+
+
+def _live_members(group: int) -> list[int]:
+    """The processes of a process group that are still running (zombies excluded)."""
+    members = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == group and fields[0] != "Z":
+            members.append(int(entry.name))
+    return members
 
 
 @pytest.mark.sumo
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["ctrl-c", "killed"])
 def test_interrupted_study_resumes_to_the_same_results(tiny_study, tmp_path, sig):
     out = tmp_path / "stopped"
-    finished = _interrupted_study(out, sig)
+    _interrupted_study(out, sig)
     stopped = pq.read_table(out / "manifest.parquet").to_pandas()
     assert 2 <= (stopped["status"] == "ok").sum() < 6
     kept = {Path(r).name for r in stopped.loc[stopped["status"] == "ok", "run_dir"]}
@@ -329,7 +353,6 @@ def test_interrupted_study_resumes_to_the_same_results(tiny_study, tmp_path, sig
     for name, mtime in mtimes.items():  # finished runs were kept, not rerun
         assert (out / "runs" / name / "run.json").stat().st_mtime_ns == mtime
     assert not [p for p in (out / "runs").iterdir() if p.name.startswith(".")]
-    assert finished >= 2
     _assert_same_results(out, tiny_study[0])
 
 
@@ -353,13 +376,22 @@ def test_a_failing_run_is_recorded_and_the_others_finish(tiny_study, tmp_path):
 
 
 @pytest.mark.sumo
-def test_a_crashing_worker_fails_only_its_run(tmp_path):
-    from study_runners import crashing_runner
+@pytest.mark.parametrize(
+    "runner, error",
+    [("crashing_runner", "BrokenProcessPool"), ("raising_runner", "injected failure")],
+    ids=["worker-dies", "worker-raises"],
+)
+def test_a_crashing_worker_fails_only_its_run(tmp_path, runner, error):
+    """A worker that dies, or a runner that raises in the worker outside the run itself:
+    that run is failed, with the error in the manifest and in its log; the others finish."""
+    import study_runners
 
-    manifest = _run_study(tmp_path / "crash", runner=crashing_runner)
+    out = tmp_path / "crash"
+    manifest = _run_study(out, runner=getattr(study_runners, runner))
     manifest = manifest.set_index(["volume", "penetration"])
     crashed = manifest.loc[("low", 50.0)]
-    assert crashed["status"] == "failed" and "BrokenProcessPool" in crashed["error"]
+    assert crashed["status"] == "failed" and error in crashed["error"]
+    assert error in (out / "logs" / "low-p050-s1.txt").read_text()
     assert (manifest.drop(index=("low", 50.0))["status"] == "ok").all()
 
 

@@ -1,4 +1,4 @@
-"""Command line: ``cavcoord run | scenario show | scenario plot``.
+"""Command line: ``cavcoord run | study | report | scenario show | scenario plot``.
 
 Errors the user can fix (a bad scenario file, an out-of-range option, an occupied output
 directory) are printed as one sentence on stderr with exit code 2, never as a traceback.
@@ -30,6 +30,19 @@ app.add_typer(scenario_app, name="scenario")
 err = Console(stderr=True)
 
 USER_ERRORS: tuple[type[Exception], ...] = (UserError,)
+
+
+def _progress_bar(label: str, counter: str, quiet: bool = False) -> Progress:
+    """A progress bar on stderr: label, bar, counter, time remaining."""
+    return Progress(
+        TextColumn(f"[bold]{label}"),
+        BarColumn(),
+        TextColumn(counter),
+        TimeRemainingColumn(),
+        console=err,
+        transient=True,
+        disable=quiet,
+    )
 
 
 def _fail(message: str) -> None:
@@ -106,14 +119,7 @@ def run(
         if quiet:
             result = run_to_directory(config, out)
         else:
-            with Progress(
-                TextColumn("[bold]simulating"),
-                BarColumn(),
-                TextColumn("{task.completed:.0f}/{task.total:.0f} s"),
-                TimeRemainingColumn(),
-                console=err,
-                transient=True,
-            ) as bar:
+            with _progress_bar("simulating", "{task.completed:.0f}/{task.total:.0f} s") as bar:
                 task = bar.add_task("run", total=duration)
 
                 def progress(now: float, total: float) -> None:
@@ -166,7 +172,10 @@ def study(
         float | None, typer.Option(help="trajectory sampling interval kept on disk [s]")
     ] = None,
     workers: Annotated[
-        int | None, typer.Option(min=1, help="local worker processes [default: CPU count]")
+        int | None,
+        typer.Option(
+            min=1, help="local worker processes [default: CPU count, at most one per run]"
+        ),
     ] = None,
     dask: Annotated[
         str | None, typer.Option("--dask", help="address of a Dask scheduler to run on")
@@ -178,14 +187,7 @@ def study(
     """Run a penetration study (every volume, rate and seed) and write its report."""
     import os
 
-    from cavcoord.study import (
-        StudyStore,
-        execute_study,
-        load_study,
-        open_study,
-        resolve_study,
-        with_overrides,
-    )
+    from cavcoord.study import execute_study, prepare_study
 
     overrides = {
         "scenario": scenario,
@@ -197,25 +199,10 @@ def study(
         "warmup_s": warmup,
         "record_interval_s": record_interval,
     }
-    changed = any(v is not None for v in overrides.values())
+    if workers is not None and dask is not None:
+        _fail("--workers sets the local pool; with --dask the cluster's workers run the study.")
     try:
-        resolved = None
-        exists = StudyStore(out).exists()
-        if resume and study_spec is None and exists:
-            # Resuming: options apply to the stored study, so that only real changes differ.
-            if changed:
-                resolved = with_overrides(StudyStore(out).load_definition(), overrides)
-        elif resume and not exists:
-            pass  # open_study says there is nothing to resume
-        else:
-            resolved = resolve_study(load_study(study_spec, overrides))
-        store, resolved = open_study(out, resolved, resume)
-        from cavcoord.simulation import RunConfig
-
-        s = resolved.study
-        RunConfig(
-            resolved.scenario, s.volumes[0], 0.0, s.first_seed, s.duration_s, s.record_interval_s
-        )  # the run settings are valid before any run starts
+        store, resolved = prepare_study(out, study_spec, overrides, resume)
     except USER_ERRORS as exc:
         _fail(str(exc))
     total = len(resolved.grid())
@@ -224,14 +211,7 @@ def study(
     where = f"the Dask scheduler at {dask}" if dask else f"{workers} local worker(s)"
     err.print(f"study '{resolved.study.name}': {total} runs on {where}; writing {out}")
     failures: list[str] = []
-    with Progress(
-        TextColumn("[bold]runs"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total}"),
-        TimeRemainingColumn(),
-        console=err,
-        disable=quiet,
-    ) as bar:
+    with _progress_bar("runs", "{task.completed}/{task.total}", quiet) as bar:
         task = bar.add_task("runs", total=total)
 
         def started(done: int, total: int) -> None:

@@ -6,7 +6,8 @@ default). With SUMO's ballistic update a vehicle's speed is linear within a step
 so f is a cubic in time there and Simpson's rule over the step is its exact integral.
 
 Pure functions on arrays; `FuelMeter` batches the per-step work so the simulation loop only
-copies three small arrays each step.
+copies three small arrays each step (see `FuelMeter` for the one step per stop where the
+speed is not linear).
 """
 
 from __future__ import annotations
@@ -59,8 +60,14 @@ def km_per_l_to_mpg(km_per_l) -> np.ndarray:
 class FuelMeter:
     """Per-vehicle fuel totals, integrated step by step in batches.
 
-    Each step the loop hands over the vehicles' slot indices and their speeds at the start and
-    end of the step; every ``batch_steps`` steps the batch is integrated at once.
+    Each step the loop hands over the vehicles' indices (rows of the demand table) and their
+    speeds at the start and end of the step; whenever ``batch_rows`` rows have gathered, and
+    at the end, the batch is integrated at once.
+
+    Exactness assumes the speed is linear over each step, as SUMO's ballistic update makes
+    it, except in a step where a vehicle comes to a stop part-way: SUMO then stops it
+    within the step, and the linear model spreads that over the whole step (a small error
+    at stops, on the order of the idle rate times a fraction of a step).
     """
 
     def __init__(self, vehicles: int, step_s: float, model: Fuel, batch_rows: int = 1 << 16):

@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from cavcoord.fuel import km_per_l_to_mpg
+from cavcoord.fuel import fuel_economy_km_per_l, km_per_l_to_mpg
 from cavcoord.network import ROUTE_MAIN
 
 KINDS = ("all", "hdv", "cav")
@@ -67,7 +67,7 @@ def run_metrics(
         fuel = float(done["fuel_ml"].sum())
         time_total = float(done["travel_time_s"].sum())
         times = done["travel_time_s"].to_numpy(dtype=float)
-        economy = distance / fuel if fuel > 0 else np.nan
+        economy = float(fuel_economy_km_per_l(distance, fuel))
 
         def pct(q: float, times=times) -> float:
             return float(np.percentile(times, q)) if len(times) else np.nan

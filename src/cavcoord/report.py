@@ -10,9 +10,10 @@ functions of `cavcoord.metrics`; the report can be rebuilt at any time with
   volume (mean and sd over seeds) and, as the original's single-run table did, the mean and sd
   over the three volumes of the per-volume means.
 - F4-F6 use the high volume (or the study's first volume when it has no "high").
-- The "critical" penetration of F5 is the lowest rate from which the mean fuel-economy
-  improvement at that volume stays positive at every higher rate; if there is none, the rate
-  with the lowest mean improvement. The report says which rule chose it.
+- The "critical" penetration of F5 is the lowest rate below 100 % from which the mean
+  fuel-economy improvement at that volume stays positive at every higher rate, 100 %
+  included; if there is none, the rate below 100 % with the lowest mean improvement. The
+  report says which rule chose it.
 - F5 draws the first seed's test-route vehicles.
 """
 
@@ -21,7 +22,6 @@ from __future__ import annotations
 import base64
 import html
 import json
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,10 +41,9 @@ from cavcoord.metrics import (  # noqa: E402
     selected_vehicles,
     speed_profile,
     summarise,
+    t_interval,
 )
 from cavcoord.study import ResolvedStudy, StudyError, StudyStore  # noqa: E402
-
-log = logging.getLogger(__name__)
 
 PROFILE_BIN_M = 10.0
 CHANGE_LABELS = {
@@ -82,18 +81,15 @@ def gather(folder: Path) -> StudyResults:
         try:
             vehicles = pq.read_table(run_dir / "vehicles.parquet").to_pandas()
             events = pq.read_table(run_dir / "events.parquet").to_pandas()
+            collisions = pq.read_metadata(run_dir / "collisions.parquet").num_rows
         except OSError:
             raise StudyError(
                 f"run directory {run_dir} of the manifest is missing or damaged: remove it "
                 "and finish the study with --resume."
             ) from None
         metrics = run_metrics(vehicles, events, warmup)
-        runs.append(metrics.assign(**key))
-        trajectories = pq.read_table(
-            run_dir / "trajectories.parquet",
-            columns=["vehicle_id", "time_s", "position_m", "speed_mps"],
-        ).to_pandas()
-        trajectories["vehicle_id"] = trajectories["vehicle_id"].astype(str)
+        runs.append(metrics.assign(**key, collisions=collisions))
+        trajectories = _read_trajectories(run_dir)
         profiles.append(speed_profile(trajectories, vehicles, warmup, PROFILE_BIN_M).assign(**key))
         done = selected_vehicles(vehicles, warmup)
         done = done[done["status"] == "arrived"]
@@ -112,11 +108,21 @@ def gather(folder: Path) -> StudyResults:
     )
 
 
+def _read_trajectories(run_dir: Path) -> pd.DataFrame:
+    """The columns of a run's trajectories the report uses, with string vehicle ids."""
+    trajectories = pq.read_table(
+        run_dir / "trajectories.parquet",
+        columns=["vehicle_id", "time_s", "position_m", "speed_mps"],
+    ).to_pandas()
+    trajectories["vehicle_id"] = trajectories["vehicle_id"].astype(str)
+    return trajectories
+
+
 # --------------------------------------------------------------------------------- tables
 
 
 def _fmt(value: float, digits: int = 2) -> str:
-    return "" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
+    return f"{value:.{digits}f}" if np.isfinite(value) else ""
 
 
 def _interval(mean: float, low: float, high: float) -> str:
@@ -141,7 +147,8 @@ def _volumes(results: StudyResults) -> list[str]:
 
 
 def change_table(results: StudyResults, column: str, kind: str = "all") -> pd.DataFrame:
-    """Volume x penetration: mean [95 % interval] of a change column, plus a long CSV form."""
+    """A change column summarised per volume and penetration (mean, sd, 95 % interval, seeds),
+    in long form; the baseline's own row is left out."""
     summary = summarise(results.changes[results.changes["kind"] == kind], column)
     summary = summary[summary["penetration"] > 0]
     return summary.drop(columns="kind").reset_index(drop=True)
@@ -180,11 +187,11 @@ def table_t1(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
             sd = float(hit["sd"].iloc[0]) if len(hit) else np.nan
             row[f"{volume} mean"] = _fmt(mean) or "n/a"
             row[f"{volume} sd"] = _fmt(sd)
-            if np.isfinite(mean):
-                means.append(mean)
-        row["volumes"] = len(means)
-        row["all volumes mean"] = _fmt(float(np.mean(means))) if means else "n/a"
-        row["all volumes sd"] = _fmt(float(np.std(means, ddof=1))) if len(means) > 1 else ""
+            means.append(mean)
+        mean, sd, _, _, count = t_interval(means)
+        row["volumes"] = count
+        row["all volumes mean"] = _fmt(mean) or "n/a"
+        row["all volumes sd"] = _fmt(sd)
         rows.append(row)
     return pd.DataFrame(rows, columns=columns), long
 
@@ -280,18 +287,18 @@ def figure_f4(results: StudyResults, folder: Path) -> list[Path]:
 def critical_penetration(results: StudyResults, volume: str) -> tuple[float | None, str]:
     """The F5 'critical' rate at a volume and the rule that chose it (see the module doc)."""
     s = summarise(results.changes[results.changes["kind"] == "all"], "fuel_economy_change_pct")
-    s = s[(s["volume"] == volume) & (s["penetration"] > 0) & (s["penetration"] < 100)]
-    s = s.sort_values("penetration")
-    if s.empty:
-        return None, "no penetration rate between 0 and 100 % in the study"
+    s = s[(s["volume"] == volume) & (s["penetration"] > 0)].sort_values("penetration")
     means = s["mean"].to_numpy(dtype=float)
     rates = s["penetration"].to_numpy()
-    if not np.isfinite(means).any():
+    candidates = np.flatnonzero(rates < 100)  # 100 % is a panel of F5 anyway
+    if not len(candidates):
+        return None, "no penetration rate between 0 and 100 % in the study"
+    if not np.isfinite(means[candidates]).any():
         return None, "no change against a baseline could be computed at this volume"
-    for k in range(len(rates)):
-        if np.all(means[k:] > 0):
+    for k in candidates:
+        if np.all(means[k:] > 0):  # every higher rate, 100 % included
             return float(rates[k]), "lowest rate from which the mean improvement stays positive"
-    k = int(np.nanargmin(means))
+    k = candidates[int(np.nanargmin(means[candidates]))]
     return float(rates[k]), "no rate with lasting improvement: the rate with the lowest mean"
 
 
@@ -308,11 +315,7 @@ def _speed_traces(ax, results: StudyResults, volume: str, penetration: float) ->
     vehicles = pq.read_table(run_dir / "vehicles.parquet").to_pandas()
     chosen = selected_vehicles(vehicles, results.resolved.study.warmup_s)
     kind_of = dict(zip(chosen["vehicle_id"], chosen["kind"], strict=True))
-    trace = pq.read_table(
-        run_dir / "trajectories.parquet",
-        columns=["vehicle_id", "time_s", "position_m", "speed_mps"],
-    ).to_pandas()
-    trace["vehicle_id"] = trace["vehicle_id"].astype(str)
+    trace = _read_trajectories(run_dir)
     trace = trace[trace["vehicle_id"].isin(kind_of.keys())].sort_values(["vehicle_id", "time_s"])
     colours = {"hdv": "#1f77b4", "cav": "#d62728"}
     for kind in ("hdv", "cav"):
@@ -412,6 +415,52 @@ def figure_f1(results: StudyResults, folder: Path) -> list[Path]:
     return paths
 
 
+def absolute_table(per_run: pd.DataFrame) -> pd.DataFrame:
+    """Per volume, penetration and kind: the run figures' means over seeds, and the total
+    number of collisions over seeds."""
+    keys = ["volume", "penetration", "kind"]
+    absolute = per_run.groupby(keys, as_index=False).mean(numeric_only=True)
+    absolute = absolute.drop(columns="seed")
+    absolute["collisions"] = per_run.groupby(keys)["collisions"].sum().to_numpy()
+    return absolute
+
+
+def _shown_absolute(absolute: pd.DataFrame) -> pd.DataFrame:
+    """The all-vehicles rows of the absolute table, formatted for Markdown and HTML."""
+    other_roads = sorted(
+        c
+        for c in absolute.columns
+        if c.startswith("unserved_share_") and c != "unserved_share_main"
+    )
+    counts = ("arrived", "running", "switched")
+    figures = ("fuel_economy_km_per_l", "travel_time_mean_s", "travel_time_p90_s")
+    shown = absolute[absolute["kind"] == "all"][
+        [
+            "volume",
+            "penetration",
+            *counts[:2],
+            "unserved_share",
+            *other_roads,
+            counts[2],
+            *figures,
+            "average_speed_mps",
+            "collisions",
+        ]
+    ].copy()
+    for column in ("unserved_share", *other_roads):
+        shown[column] = (100 * shown[column]).map(lambda v: f"{v:.1f} %")
+    for column in (*figures, "average_speed_mps", *counts):
+        shown[column] = shown[column].map(lambda v: _fmt(v, 1))
+    shown["penetration"] = shown["penetration"].map(lambda v: f"{v:g}")
+    shown["collisions"] = shown["collisions"].map(lambda v: f"{int(v)}")
+    return shown.rename(
+        columns={
+            "unserved_share": "unserved (test route)",
+            **{c: f"unserved ({c.removeprefix('unserved_share_')})" for c in other_roads},
+        }
+    )
+
+
 # ---------------------------------------------------------------------------------- report
 
 
@@ -445,62 +494,15 @@ def write_report(folder: Path) -> Path:
             who = {"all": "all vehicles", "hdv": "HDVs", "cav": "CAVs"}[kind]
             title = f"{CHANGE_LABELS[column]}, {who}: mean [95 % interval] over seeds"
             table(name, title, _wide(long, volumes), long)
-    absolute = results.per_run.groupby(["volume", "penetration", "kind"], as_index=False).mean(
-        numeric_only=True
-    )
-    absolute = absolute.drop(columns="seed")
-    absolute.to_csv(tables / "absolute.csv", index=False)
     results.per_run.to_csv(tables / "per_run.csv", index=False)
     results.changes.to_csv(tables / "changes_per_run.csv", index=False)
-    other_roads = sorted(
-        c
-        for c in absolute.columns
-        if c.startswith("unserved_share_") and c != "unserved_share_main"
-    )
-    shown = absolute[absolute["kind"] == "all"][
-        [
-            "volume",
-            "penetration",
-            "arrived",
-            "running",
-            "unserved_share",
-            *other_roads,
-            "switched",
-            "fuel_economy_km_per_l",
-            "travel_time_mean_s",
-            "travel_time_p90_s",
-            "average_speed_mps",
-        ]
-    ].copy()
-    for column in ("unserved_share", *other_roads):
-        shown[column] = (100 * shown[column]).map(lambda v: f"{v:.1f} %")
-    shown = shown.rename(
-        columns={
-            "unserved_share": "unserved (test route)",
-            **{c: f"unserved ({c.removeprefix('unserved_share_')})" for c in other_roads},
-        }
-    )
-    for column in (
-        "fuel_economy_km_per_l",
-        "travel_time_mean_s",
-        "travel_time_p90_s",
-        "average_speed_mps",
-        "arrived",
-        "running",
-        "switched",
-    ):
-        shown[column] = shown[column].map(lambda v: _fmt(v, 1))
-    shown["penetration"] = shown["penetration"].map(lambda v: f"{v:g}")
-    (tables / "absolute.md").write_text(
-        "# Absolute figures (mean over seeds): test-route vehicles, every road's unserved share\n\n"
-        + markdown_table(shown)
-    )
-    sections.append(
-        (
-            "absolute",
-            "Absolute figures (mean over seeds): test-route vehicles, every road's unserved share",
-            shown,
-        )
+    absolute = absolute_table(results.per_run)
+    table(
+        "absolute",
+        "Absolute figures (mean over seeds; collisions: total over seeds): test-route "
+        "vehicles, every road's unserved share",
+        _shown_absolute(absolute),
+        absolute,
     )
 
     figure_list: list[tuple[str, str, list[Path]]] = [

@@ -32,9 +32,9 @@ from cavcoord.control.coordinator import Controller
 from cavcoord.control.layer import LOOKAHEAD_M, MODE_FOLLOW, MODE_RELEASE, build_control_layer
 from cavcoord.demand import generate_demand, write_routes
 from cavcoord.errors import UserError
-from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l, km_per_l_to_mpg
+from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l
+from cavcoord.metrics import run_metrics
 from cavcoord.network import (
-    ROUTE_MAIN,
     Corridor,
     NetworkFiles,
     build_network,
@@ -45,6 +45,7 @@ from cavcoord.recorder import TrajectoryBuffer
 from cavcoord.scenario import Scenario
 
 OUTPUT_FORMAT_VERSION = "2"
+MAX_SEED = 2**31 - 1  # SUMO takes its seed as a 32-bit signed integer
 DEFAULT_SPEED_MODE = 31  # SUMO's default: all safety checks on
 
 COLLISION_COLUMNS = {
@@ -108,8 +109,11 @@ class RunConfig:
                 f"penetration {self.penetration_pct:g} is out of range: give a percentage "
                 "from 0 to 100."
             )
-        if self.seed < 0:
-            raise RunError(f"seed {self.seed} is negative: give a non-negative integer.")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise RunError(
+                f"seed {self.seed} is out of range: give an integer from 0 to {MAX_SEED} "
+                "(SUMO's seed range)."
+            )
         if not self.duration_s > 0:
             raise RunError(f"duration {self.duration_s:g} s must be positive.")
         step = self.scenario.simulation.step_s
@@ -268,6 +272,7 @@ def simulate(
     record_every = config.record_every_steps
 
     index_of = {vid: k for k, vid in enumerate(demand["vehicle_id"])}
+    kind_of = dict(zip(demand["vehicle_id"], demand["kind"], strict=True))
     count = len(demand)
     depart = np.full(count, np.nan)
     arrival = np.full(count, np.nan)
@@ -372,36 +377,23 @@ def simulate(
                 commands = layer.step(now, index, position, speed, leader, previous)
                 for vid, command, mode in commands:
                     if mode == MODE_RELEASE:
-                        set_speed(vid, -1.0)
+                        prior_mode = controlled.pop(vid, None)
                         set_speed_mode(vid, DEFAULT_SPEED_MODE)
-                        if controlled.pop(vid, None) == MODE_FOLLOW:
-                            set_decel(vid, cav_decel)
-                        continue
-                    previous = controlled.get(vid)
-                    if previous != mode:
-                        set_speed_mode(vid, mode)
-                        controlled[vid] = mode
-                        if mode == MODE_FOLLOW:
-                            set_decel(vid, follow_decel)
-                        elif previous == MODE_FOLLOW:
-                            set_decel(vid, cav_decel)
-                    set_speed(vid, command)
+                    else:
+                        prior_mode = controlled.get(vid)
+                        if prior_mode != mode:
+                            set_speed_mode(vid, mode)
+                            controlled[vid] = mode
+                    if (mode == MODE_FOLLOW) != (prior_mode == MODE_FOLLOW):
+                        set_decel(vid, follow_decel if mode == MODE_FOLLOW else cav_decel)
+                    set_speed(vid, command)  # -1 on release: back to the car-following model
                 control_s += perf_counter() - control_started
                 commanded_vehicle_steps += len(commands)
             if simulation.getCollidingVehiclesNumber():
                 for c in simulation.getCollisions():
                     key = (c.collider, c.victim)
                     if key not in collisions:
-                        collisions[key] = {
-                            "time_s": now,
-                            "collider": c.collider,
-                            "victim": c.victim,
-                            "collider_kind": c.colliderType,
-                            "victim_kind": c.victimType,
-                            "type": c.type,
-                            "lane": c.lane,
-                            "position_m": c.pos,
-                        }
+                        collisions[key] = collision_row(c, now, kind_of)
             if progress is not None and step % report_every == 0:
                 progress(step * step_s, config.duration_s)
         if progress is not None:
@@ -528,6 +520,24 @@ def _event_table(rows: list[dict]) -> pa.Table:
     return pa.Table.from_pylist(rows, schema=pa.schema(EVENT_COLUMNS))
 
 
+def collision_row(collision, now: float, kind_of: dict[str, str]) -> dict:
+    """One row of collisions.parquet from a libsumo collision record.
+
+    The kinds come from the demand table, not from SUMO's type ids: a vehicle whose decel
+    the loop changes (a following CAV) gets a type of its own, "cav@<id>".
+    """
+    return {
+        "time_s": now,
+        "collider": collision.collider,
+        "victim": collision.victim,
+        "collider_kind": kind_of[collision.collider],
+        "victim_kind": kind_of[collision.victim],
+        "type": collision.type,
+        "lane": collision.lane,
+        "position_m": collision.pos,
+    }
+
+
 def _collision_table(rows: list[dict]) -> pa.Table:
     if not rows:
         return pa.table({k: pa.array([], type=t) for k, t in COLLISION_COLUMNS.items()})
@@ -537,16 +547,20 @@ def _collision_table(rows: list[dict]) -> pa.Table:
 # ------------------------------------------------------------------------- run directory
 
 
-def holds_run(out: Path, config: RunConfig) -> bool:
-    """Whether ``out`` holds this very run, complete and in the current output format."""
+def finished_run_meta(out: Path, config: RunConfig) -> dict | None:
+    """The run.json of ``out`` if it holds this very run, complete and in the current output
+    format; otherwise None."""
     try:
         meta = json.loads((Path(out) / "run.json").read_text())
     except (OSError, json.JSONDecodeError):
-        return False
-    mine = config.identity()
-    return meta.get("format_version") == OUTPUT_FORMAT_VERSION and all(
-        meta.get(k) == v for k, v in mine.items()
-    )
+        return None
+    same = meta.get("format_version") == OUTPUT_FORMAT_VERSION and not _differing(meta, config)
+    return meta if same else None
+
+
+def _differing(meta: dict, config: RunConfig) -> list[str]:
+    """The identity keys in which a stored run.json differs from ``config``."""
+    return [k for k, v in config.identity().items() if meta.get(k) != v]
 
 
 def check_output_dir(out: Path, config: RunConfig) -> None:
@@ -566,12 +580,11 @@ def check_output_dir(out: Path, config: RunConfig) -> None:
         previous = json.loads(meta_path.read_text())
     except (OSError, json.JSONDecodeError):
         raise RunError(f"output directory {out} holds an unreadable run.json: remove it.") from None
-    mine = config.identity()
-    theirs = {k: previous.get(k) for k in mine}
-    if theirs != mine:
-        differing = ", ".join(k for k in mine if theirs[k] != mine[k])
+    differing = _differing(previous, config)
+    if differing:
         raise RunError(
-            f"output directory {out} already holds a different run ({differing} differ): "
+            f"output directory {out} already holds a different run ({', '.join(differing)} "
+            "differ): "
             "choose another --out or remove it."
         )
 
@@ -626,16 +639,15 @@ def summary_lines(result: RunResult) -> list[str]:
             f"route {route:<10} vehicles {len(group):5d}  served {served:5d}  "
             f"unserved {unserved:4d} ({share:.1%})"
         )
-    arrived = v[(v["route"] == ROUTE_MAIN) & v["arrival_s"].notna()]
-    main = arrived["travel_time_s"]
-    if len(main):
+    main = run_metrics(v).set_index("kind").loc["all"]  # every test-route vehicle, no warm-up
+    if main["arrived"]:
         lines.append(
-            f"test route travel time: mean {main.mean():.1f} s, "
-            f"90th percentile {np.percentile(main, 90):.1f} s ({len(main)} arrived)"
+            f"test route travel time: mean {main['travel_time_mean_s']:.1f} s, "
+            f"90th percentile {main['travel_time_p90_s']:.1f} s ({int(main['arrived'])} arrived)"
         )
-        economy = arrived["distance_m"].sum() / arrived["fuel_ml"].sum()
         lines.append(
-            f"test route fuel economy: {economy:.2f} km/L ({km_per_l_to_mpg(economy):.1f} mpg)"
+            f"test route fuel economy: {main['fuel_economy_km_per_l']:.2f} km/L "
+            f"({main['fuel_economy_mpg']:.1f} mpg)"
         )
     else:
         lines.append("test route travel time: no vehicle arrived")

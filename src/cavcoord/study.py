@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import json
-import logging
 import math
 import multiprocessing
 import os
@@ -40,8 +39,7 @@ from cavcoord.scenario import (
     read_toml_spec,
     validate_model,
 )
-
-log = logging.getLogger(__name__)
+from cavcoord.simulation import MAX_SEED, RunConfig, finished_run_meta
 
 STUDY_FORMAT_VERSION = "1"
 MANIFEST_COLUMNS = {
@@ -54,8 +52,6 @@ MANIFEST_COLUMNS = {
     "error": pa.string(),
     "worker_peak_rss_mb": pa.float64(),
 }
-# SUMO takes its seed as a 32-bit signed integer.
-MAX_SEED = 2**31 - 1
 
 
 class StudyError(UserError):
@@ -100,11 +96,7 @@ class Study(_Frozen):
     @field_validator("volumes")
     @classmethod
     def _volumes(cls, values: list[str]) -> list[str]:
-        seen: list[str] = []
-        for value in values:
-            if value not in seen:
-                seen.append(value)
-        return seen
+        return list(dict.fromkeys(values))  # without repeats, in the given order
 
     @model_validator(mode="after")
     def _consistent(self) -> Study:
@@ -155,10 +147,10 @@ class ResolvedStudy:
             for seed in range(s.first_seed, s.first_seed + s.seeds)
         ]
 
-    def task(self, point: GridPoint, run_dir: str) -> RunTask:
+    def task(self, point: GridPoint, run_dir: str, log_file: str = "") -> RunTask:
         """What a worker needs to run one grid point into ``run_dir``."""
         s = self.study
-        return RunTask(self.scenario, point, s.duration_s, s.record_interval_s, run_dir)
+        return RunTask(self.scenario, point, s.duration_s, s.record_interval_s, run_dir, log_file)
 
     def identity(self) -> dict:
         """What a resumed study must share with the stored one."""
@@ -207,7 +199,11 @@ def resolve_study(study: Study, scenario: Scenario | None = None) -> ResolvedStu
             f"study '{study.name}': volume '{missing[0]}' is not defined by scenario "
             f"'{scenario.name}' (it has {', '.join(scenario.demand.volumes)})."
         )
-    return ResolvedStudy(study, scenario)
+    resolved = ResolvedStudy(study, scenario)
+    # the run settings (e.g. a record interval that is no whole multiple of the step) are
+    # checked before any run starts, by the same test every run makes
+    resolved.task(resolved.grid()[0], "").config()
+    return resolved
 
 
 # --------------------------------------------------------------------------- one grid point
@@ -222,11 +218,10 @@ class RunTask:
     duration_s: float
     record_interval_s: float
     run_dir: str  # absolute; a cluster needs a file system that every worker shares
+    log_file: str = ""  # where a failed run's traceback goes (absolute), if anywhere
 
-    def config(self):
+    def config(self) -> RunConfig:
         """The run's `cavcoord.simulation.RunConfig`."""
-        from cavcoord.simulation import RunConfig
-
         return RunConfig(
             scenario=self.scenario,
             volume=self.point.volume,
@@ -278,17 +273,21 @@ def run_task(task: RunTask) -> dict:
     try:
         run_to_directory(task.config(), Path(task.run_dir))
     except Exception as exc:  # a failed run is recorded, and must not stop the others
-        log_file = Path(task.run_dir).parent.parent / "logs" / f"{task.point.name}.txt"
-        try:
-            log_file.parent.mkdir(parents=True, exist_ok=True)
-            log_file.write_text(traceback.format_exc())
-        except OSError:
-            pass
+        if task.log_file:
+            _write_log(Path(task.log_file), traceback.format_exc())
         status, error = "failed", _error_text(exc)
     else:
         status, error = "ok", ""
     wall_s = time.perf_counter() - started
     return manifest_row(task.point, task.run_dir, status, wall_s, error, _peak_rss_mb())
+
+
+def _write_log(path: Path, text: str) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    except OSError:
+        pass  # the manifest still holds the error
 
 
 # ------------------------------------------------------------------------------ the store
@@ -312,9 +311,16 @@ class StudyStore:
         return f"{self.runs.name}/{point.name}"
 
     def resolve(self, run_dir: str) -> Path:
-        """A manifest's run directory as a path (older manifests may hold absolute ones)."""
-        path = Path(run_dir)
-        return path if path.is_absolute() else self.folder / path
+        """A manifest's run directory (relative to the study directory) as a path."""
+        return self.folder / run_dir
+
+    def log_path(self, point: GridPoint) -> Path:
+        """Where a failed run's traceback (or a crashed worker's error) is kept."""
+        return self.folder / "logs" / f"{point.name}.txt"
+
+    def task(self, resolved: ResolvedStudy, point: GridPoint) -> RunTask:
+        """A grid point's task, with its run directory and log file in this store."""
+        return resolved.task(point, str(self.run_dir(point)), str(self.log_path(point)))
 
     def exists(self) -> bool:
         return self.definition_path.is_file()
@@ -324,13 +330,13 @@ class StudyStore:
             "format_version": STUDY_FORMAT_VERSION,
             "study": resolved.study.model_dump(mode="json"),
             "scenario": resolved.scenario.model_dump(mode="json"),
-            "identity": resolved.identity(),
         }
         _write_atomic(self.definition_path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
     def load_definition(self) -> ResolvedStudy:
         try:
             data = json.loads(self.definition_path.read_text())
+            version = data["format_version"]
             study = Study.model_validate(data["study"])
             scenario = Scenario.model_validate(data["scenario"])
         except (OSError, ValueError, KeyError) as exc:
@@ -338,6 +344,11 @@ class StudyStore:
                 f"{self.definition_path} cannot be read ({type(exc).__name__}): "
                 "the study directory is damaged."
             ) from None
+        if version != STUDY_FORMAT_VERSION:
+            raise StudyError(
+                f"{self.definition_path} is in study format {version}, this cavcoord writes "
+                f"format {STUDY_FORMAT_VERSION}: start the study afresh in another --out."
+            )
         return ResolvedStudy(study, scenario)
 
     def read_manifest(self) -> pd.DataFrame:
@@ -353,13 +364,10 @@ class StudyStore:
 
     def finished_run(self, point: GridPoint, resolved: ResolvedStudy) -> dict | None:
         """The manifest row of a run directory that already holds this grid point's run."""
-        from cavcoord.simulation import holds_run
-
-        run_dir = self.run_dir(point)
-        if not holds_run(run_dir, resolved.task(point, str(run_dir)).config()):
+        meta = finished_run_meta(self.run_dir(point), self.task(resolved, point).config())
+        if meta is None:
             return None
-        wall_s = float(json.loads((run_dir / "run.json").read_text()).get("wall_s", math.nan))
-        return manifest_row(point, self.relative_run_dir(point), "ok", wall_s)
+        return manifest_row(point, self.relative_run_dir(point), "ok", meta.get("wall_s", math.nan))
 
     def remove_stale_staging(self) -> None:
         """Half-written runs of an interrupted study (hidden staging folders)."""
@@ -381,6 +389,22 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 # ---------------------------------------------------------------------------- execution
+
+
+def prepare_study(
+    out: Path, spec: str | Path | None, overrides: dict[str, Any], resume: bool
+) -> tuple[StudyStore, ResolvedStudy]:
+    """What ``cavcoord study`` runs: a new study from ``spec`` (a built-in name or file, with
+    the command-line ``overrides``), or on ``resume`` the stored one. Options given with
+    ``--resume`` apply to the stored study, so only real changes make it a different one."""
+    store = StudyStore(out)
+    resolved = None
+    if resume and spec is None:
+        if store.exists() and any(v is not None for v in overrides.values()):
+            resolved = with_overrides(store.load_definition(), overrides)
+    else:
+        resolved = resolve_study(load_study(spec, overrides))
+    return open_study(out, resolved, resume)
 
 
 def open_study(
@@ -446,112 +470,110 @@ def execute_study(
     cancels what has not started and keeps every finished run.
     """
     with _StudyLock(store):
-        return _execute(store, resolved, workers, dask_address, runner, on_result, on_start)
-
-
-def _execute(store, resolved, workers, dask_address, runner, on_result, on_start) -> pd.DataFrame:
-    grid = resolved.grid()
-    rows: dict[GridPoint, dict] = {}
-    previous = store.read_manifest()
-    by_point = {
-        GridPoint(r.volume, float(r.penetration), int(r.seed)): r._asdict()
-        for r in previous.itertuples(index=False)
-    }
-    for point in grid:
-        # A finished run is one whose directory holds this grid point's run, whether or not
-        # the manifest got to record it before the study stopped.
-        finished = store.finished_run(point, resolved)
-        row = by_point.get(point)
-        if finished is not None:
-            rows[point] = row if row is not None and row["status"] == "ok" else finished
-        elif row is not None and row["status"] == "failed":
-            rows[point] = row  # kept in the manifest until its rerun replaces it
-        else:
-            continue
-        rows[point]["run_dir"] = store.relative_run_dir(point)
-    store.remove_stale_staging()
-    store.runs.mkdir(parents=True, exist_ok=True)
-    todo = _longest_first([p for p in grid if rows.get(p, {}).get("status") != "ok"], resolved)
-
-    def manifest_rows() -> list[dict]:
-        return [rows[p] for p in grid if p in rows]
-
-    store.write_manifest(manifest_rows())
-    if on_start is not None:
-        on_start(len(grid) - len(todo), len(grid))
-    if not todo:
+        sweep = _Sweep(store, resolved)
+        if on_start is not None:
+            on_start(len(sweep.grid) - len(sweep.todo), len(sweep.grid))
+        if sweep.todo:
+            sweep.run(_Pool(workers, dask_address), runner, on_result)
         return store.read_manifest()
-    tasks = {point: resolved.task(point, str(store.run_dir(point))) for point in todo}
-    _run_grid(store, grid, rows, todo, tasks, workers, dask_address, runner, on_result)
-    return store.read_manifest()
 
 
-def _run_grid(store, grid, rows, todo, tasks, workers, dask_address, runner, on_result) -> None:
-    """The scheduling loop of `execute_study`: fill the workers, record each result."""
+class _Sweep:
+    """The rows of one study's manifest while its missing runs execute."""
 
-    def manifest_rows() -> list[dict]:
-        return [rows[p] for p in grid if p in rows]
+    def __init__(self, store: StudyStore, resolved: ResolvedStudy):
+        self.store = store
+        self.grid = resolved.grid()
+        self.rows: dict[GridPoint, dict] = {}
+        previous = store.read_manifest()
+        by_point = {
+            GridPoint(r.volume, float(r.penetration), int(r.seed)): r._asdict()
+            for r in previous.itertuples(index=False)
+        }
+        for point in self.grid:
+            # A finished run is one whose directory holds this grid point's run, whether or
+            # not the manifest got to record it before the study stopped.
+            finished = store.finished_run(point, resolved)
+            row = by_point.get(point)
+            if finished is not None:
+                self.rows[point] = row if row is not None and row["status"] == "ok" else finished
+            elif row is not None and row["status"] == "failed":
+                self.rows[point] = row  # kept in the manifest until its rerun replaces it
+        store.remove_stale_staging()
+        store.runs.mkdir(parents=True, exist_ok=True)
+        self.todo = _longest_first(
+            [p for p in self.grid if self.rows.get(p, {}).get("status") != "ok"], resolved
+        )
+        self.tasks = {point: store.task(resolved, point) for point in self.todo}
+        self.write()
 
-    def record(point: GridPoint, future: cf.Future) -> None:
-        rows[point] = {**_row_of(future, tasks[point]), "run_dir": store.relative_run_dir(point)}
+    def write(self) -> None:
+        self.store.write_manifest([self.rows[p] for p in self.grid if p in self.rows])
 
-    pool = _Pool(workers, dask_address)
-    pending = list(todo)
-    broken: dict[GridPoint, int] = {}
-    in_flight: dict[cf.Future, GridPoint] = {}
-    try:
-        while pending or in_flight:
-            while pending and len(in_flight) < pool.slots:
-                if any(p in broken for p in in_flight.values()):
-                    break  # a crash suspect runs alone
-                if pending[0] in broken and in_flight:
-                    break
-                try:
-                    future = pool.submit(runner, tasks[pending[0]])
-                except BrokenProcessPool:
-                    break  # a worker died just now; the runs in flight report it below
-                in_flight[future] = pending.pop(0)
-            if not in_flight:
-                pool.restart()  # broken before anything could be submitted
-                continue
-            done, _ = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
-            finished_now = []
-            restart = False
-            for future in done:
-                point = in_flight.pop(future)
-                if isinstance(future.exception(), BrokenProcessPool):
-                    # A local worker died (killed, out of memory, a crash in SUMO); the pool
-                    # fails every run in flight with it. Each of them is tried once more,
-                    # alone, so a second crash is its own and only then recorded as failed.
-                    restart = True
-                    broken[point] = broken.get(point, 0) + 1
-                    if broken[point] < 2:
+    def record(self, point: GridPoint, future: cf.Future) -> None:
+        row = _row_of(future, self.tasks[point])
+        if row["status"] != "ok" and not self.store.log_path(point).is_file():
+            _write_log(self.store.log_path(point), row["error"] + "\n")  # e.g. a dead worker
+        self.rows[point] = {**row, "run_dir": self.store.relative_run_dir(point)}
+
+    def run(self, pool: _Pool, runner: Runner, on_result: ProgressHook | None) -> None:
+        """Fill the workers, record each result as it comes."""
+        pending = list(self.todo)
+        broken: dict[GridPoint, int] = {}
+        in_flight: dict[cf.Future, GridPoint] = {}
+        try:
+            while pending or in_flight:
+                while pending and len(in_flight) < pool.slots:
+                    if any(p in broken for p in in_flight.values()):
+                        break  # a crash suspect runs alone
+                    if pending[0] in broken and in_flight:
+                        break
+                    try:
+                        future = pool.submit(runner, self.tasks[pending[0]])
+                    except BrokenProcessPool:
+                        break  # a worker died just now; the runs in flight report it below
+                    in_flight[future] = pending.pop(0)
+                if not in_flight:
+                    pool.restart()  # broken before anything could be submitted
+                    continue
+                done, _ = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
+                finished_now = []
+                restart = False
+                for future in done:
+                    point = in_flight.pop(future)
+                    if isinstance(future.exception(), BrokenProcessPool):
+                        # A local worker died (killed, out of memory, a crash in SUMO); the
+                        # pool fails every run in flight with it. Each of them is tried once
+                        # more, alone, so a second crash is its own and only then recorded.
+                        restart = True
+                        broken[point] = broken.get(point, 0) + 1
+                        if broken[point] < 2:
+                            pending.insert(0, point)
+                            continue
+                    self.record(point, future)
+                    finished_now.append(point)
+                if restart:
+                    for future, point in list(in_flight.items()):
                         pending.insert(0, point)
-                        continue
-                record(point, future)
-                finished_now.append(point)
-            if restart:
-                for future, point in list(in_flight.items()):
-                    pending.insert(0, point)
-                    del in_flight[future]
-                pool.restart()
-            store.write_manifest(manifest_rows())
-            if on_result is not None:
-                finished = len(grid) - len(pending) - len(in_flight)
-                for point in finished_now:
-                    on_result(rows[point], finished, len(grid))
-    except BaseException:
-        for future in in_flight:
-            future.cancel()
-        # Wait for the runs already running (a local pool cannot stop them; on Ctrl-C they
-        # stop themselves), then keep every one that finished.
-        pool.close(cancel=True)
-        for future, point in in_flight.items():
-            if future.done() and not future.cancelled() and future.exception() is None:
-                record(point, future)
-        store.write_manifest(manifest_rows())
-        raise
-    pool.close()
+                        del in_flight[future]
+                    pool.restart()
+                self.write()
+                if on_result is not None:
+                    finished = len(self.grid) - len(pending) - len(in_flight)
+                    for point in finished_now:
+                        on_result(self.rows[point], finished, len(self.grid))
+        except BaseException:
+            for future in in_flight:
+                future.cancel()
+            # Wait for the runs already running (a local pool cannot stop them; on Ctrl-C
+            # they stop themselves), then keep every one that finished.
+            pool.close(cancel=True)
+            for future, point in in_flight.items():
+                if future.done() and not future.cancelled() and future.exception() is None:
+                    self.record(point, future)
+            self.write()
+            raise
+        pool.close()
 
 
 class _StudyLock:
@@ -642,6 +664,8 @@ class _Pool:
         return self._executor.submit(fn, task)
 
     def restart(self) -> None:
+        """A fresh local pool after a worker died (a Dask executor never breaks this way)."""
+        assert self._client is None, "only a local pool is restarted"
         self._executor.shutdown(wait=False, cancel_futures=True)
         self._executor = self._local()
 

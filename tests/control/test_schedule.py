@@ -77,14 +77,14 @@ def test_joined_lanes_and_vehicle_length_in_the_headway():
 def test_coordinator_queue_plans_and_sets():
     coordinator = _coordinator()
     limits = Limits(-3.0, 1.5, V_MIN, V_MAX)
-    h, _, _ = coordinator.enter("h1", "hdv", "main", 0.0, 250.0, 20.0, 400.0, limits)
+    h, _, _, _ = coordinator.enter("h1", "hdv", "main", 0.0, 250.0, 20.0, 400.0, limits)
     assert h.tm == pytest.approx(7.5)
-    c1, plan1, _ = coordinator.enter("c1", "cav", "ramp", 1.0, 83.0, 20.0, 233.0, limits)
+    c1, plan1, _, _ = coordinator.enter("c1", "cav", "ramp", 1.0, 83.0, 20.0, 233.0, limits)
     # conflicting HDV ahead: c1 enters after h1 has crossed S at its entry speed
     assert plan1 is not None and c1.tm == pytest.approx(7.5 + S / 20.0)
     assert plan1.tm == pytest.approx(c1.tm)
     assert plan1.trajectory.terminal_state()[0] == pytest.approx(233.0)
-    c2, plan2, _ = coordinator.enter("c2", "cav", "main", 1.5, 250.0, 22.0, 400.0, limits)
+    c2, plan2, _, _ = coordinator.enter("c2", "cav", "main", 1.5, 250.0, 22.0, 400.0, limits)
     assert c2.tm == pytest.approx(c1.tm + S / c1.v_m)
     assert [c.vehicle_id for c in coordinator.queue] == ["h1", "c1", "c2"]
     coordinator.leave("h1")
@@ -113,9 +113,12 @@ def test_infeasible_cav_is_left_uncontrolled_and_estimated():
     coordinator = _coordinator()
     limits = Limits(-3.0, 1.5, V_MIN, 40.0)
     # 40 -> 5 m/s over 20 m is impossible at u_min = -3
-    crossing, plan, _ = coordinator.enter("c", "cav", "main", 0.0, 380.0, 40.0, 400.0, limits, 5.0)
+    crossing, plan, _, requested = coordinator.enter(
+        "c", "cav", "main", 0.0, 380.0, 40.0, 400.0, limits, 5.0
+    )
     assert plan is None and crossing.kind == "cav"
     assert crossing.tm == pytest.approx(0.5)
+    assert requested == pytest.approx(0.5)  # what the recursion asked, recorded even so
 
 
 def test_resequencing_never_moves_a_same_lane_vehicle_back():
@@ -124,11 +127,11 @@ def test_resequencing_never_moves_a_same_lane_vehicle_back():
     coordinator = _coordinator()
     main = Limits(-3.0, 1.5, V_MIN, 40.0)
     ramp = Limits(-3.0, 1.5, V_MIN, 40.0)
-    _, slow, _ = coordinator.enter("r1", "cav", "ramp", 0.0, 83.0, 15.0, 233.0, ramp)
-    _, ahead, _ = coordinator.enter("m1", "cav", "main", 0.5, 250.0, 40.0, 400.0, main)
+    _, slow, _, _ = coordinator.enter("r1", "cav", "ramp", 0.0, 83.0, 15.0, 233.0, ramp)
+    _, ahead, _, _ = coordinator.enter("m1", "cav", "main", 0.5, 250.0, 40.0, 400.0, main)
     assert slow is not None and ahead is not None
     # m2 right behind m1 at 40 m/s: it can be held back far less than FIFO behind r1 asks
-    _, plan, replans = coordinator.enter("m2", "cav", "main", 1.0, 250.0, 40.0, 400.0, main)
+    _, plan, replans, _ = coordinator.enter("m2", "cav", "main", 1.0, 250.0, 40.0, 400.0, main)
     order = [c.vehicle_id for c in coordinator.queue]
     assert plan is not None and plan.case.startswith("resequenced")
     assert order == ["m1", "m2", "r1"]  # before the ramp CAV, behind the CAV on its lane
@@ -140,7 +143,7 @@ def test_resequencing_never_moves_a_same_lane_vehicle_back():
 def test_a_released_cav_is_scheduled_from_its_measured_state():
     coordinator = _coordinator()
     limits = Limits(-3.0, 1.5, V_MIN, V_MAX)
-    crossing, plan, _ = coordinator.enter("c1", "cav", "main", 0.0, 250.0, 20.0, 400.0, limits)
+    crossing, plan, _, _ = coordinator.enter("c1", "cav", "main", 0.0, 250.0, 20.0, 400.0, limits)
     assert plan is not None and coordinator.queue[0].trajectory is not None
     # it switched at t = 3 s, 100 m before its merging zone, slowed to 5 m/s
     coordinator.release("c1", 3.0, 300.0, 5.0, V_MIN)
@@ -148,3 +151,14 @@ def test_a_released_cav_is_scheduled_from_its_measured_state():
     assert replaced.trajectory is None
     assert replaced.tm == pytest.approx(3.0 + 100.0 / 5.0)
     assert coordinator.last.tm == pytest.approx(replaced.tm)
+
+
+def test_a_cav_released_inside_the_merging_zone_keeps_its_crossing():
+    coordinator = _coordinator()
+    limits = Limits(-3.0, 1.5, V_MIN, V_MAX)
+    crossing, plan, _, _ = coordinator.enter("c1", "cav", "main", 0.0, 250.0, 20.0, 400.0, limits)
+    # it switched 5 m into the merging zone: it entered the zone at its planned time
+    coordinator.release("c1", plan.tm + 0.25, 405.0, 20.0, V_MIN)
+    kept = coordinator.queue[0]
+    assert kept.trajectory is None and kept.tm == pytest.approx(crossing.tm)
+    assert kept.v_m == pytest.approx(crossing.v_m)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -205,6 +205,20 @@ class OptimalCoordination:
         return plan.trajectory.speed_at(t_next)
 
 
+def _crossing(plan_: Plan, approach: str, pz: float) -> Crossing:
+    """A planned CAV's place in a queue."""
+    return Crossing(plan_.vehicle_id, "cav", approach, plan_.tm, plan_.v_m, plan_.trajectory, pz)
+
+
+class Admission(NamedTuple):
+    """What `ZoneCoordinator.enter` decided for an entering vehicle."""
+
+    crossing: Crossing
+    plan: Plan | None
+    replans: dict[str, Plan]
+    requested_tm: float  # the merging time the scheduler asked for [s]; NaN for HDVs
+
+
 @dataclass
 class ZoneCoordinator:
     """The roadside unit of one zone: its FIFO queue and the plans it hands out."""
@@ -217,7 +231,6 @@ class ZoneCoordinator:
     last: Crossing | None = None  # the most recent vehicle to enter (i - 1 for the next one)
     # planned CAVs that may still be re-planned: their plan and the entry it was made from
     _records: dict[str, tuple[Plan, ZoneEntry]] = field(default_factory=dict)
-    last_request: float = float("nan")  # the merging time asked for the last CAV entry [s]
 
     def enter(
         self,
@@ -230,11 +243,12 @@ class ZoneCoordinator:
         pz: float,
         limits: Limits,
         v_terminal_max: float | None = None,
-    ) -> tuple[Crossing, Plan | None, dict[str, Plan]]:
+    ) -> Admission:
         """Register a vehicle entering the control zone; a CAV gets its plan (once).
 
         Returns the vehicle's crossing, its plan (None for HDVs and for CAVs without a
-        feasible plan) and the plans of CAVs that were re-planned because of it.
+        feasible plan), the plans of CAVs that were re-planned because of it, and the merging
+        time the scheduler asked for (NaN for HDVs).
 
         If a CAV cannot wait as long as the FIFO order asks (its requested merging time is
         later than any it can reach without breaking a limit, as for a 40 m/s main-road
@@ -245,63 +259,38 @@ class ZoneCoordinator:
         """
         replans: dict[str, Plan] = {}
         plan_ = None
+        requested = float("nan")
+        resequenced: tuple[int, list[Crossing]] | None = None
         if kind == "cav":
             ahead = tuple(self.queue) if self.queue else ((self.last,) if self.last else ())
             entry = self._entry(vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead)
             plan_ = self.controller.plan(entry)
-            scheduler = getattr(self.controller, "scheduler", None)
-            self.last_request = (
-                plan_.tm_requested
-                if plan_ is not None
-                else (scheduler(entry) if scheduler is not None else float("nan"))
-            )
-            if plan_ is None:
-                plan_, replans = self._insert_earlier(
-                    vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max
-                )
+            if plan_ is not None:
+                requested = plan_.tm_requested
+            else:
+                # what was asked, for the record; a controller without a scheduler has none
+                scheduler = getattr(self.controller, "scheduler", None)
+                requested = scheduler(entry) if scheduler is not None else float("nan")
+                plan_, replans, resequenced = self._insert_earlier(entry)
                 if plan_ is not None:
-                    plan_ = Plan(
-                        plan_.vehicle_id,
-                        plan_.zone,
-                        plan_.tm_requested,
-                        plan_.trajectory,
-                        f"resequenced:{plan_.case}",
-                    )
+                    plan_ = replace(plan_, case=f"resequenced:{plan_.case}")
         if plan_ is not None:
-            crossing = Crossing(
-                vehicle_id, "cav", approach, plan_.tm, plan_.v_m, plan_.trajectory, pz
-            )
-            self._records[vehicle_id] = (
-                plan_,
-                self._entry(vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ()),
-            )
+            crossing = _crossing(plan_, approach, pz)
+            self._records[vehicle_id] = (plan_, replace(entry, queue=()))
         else:
             # HDVs, and CAVs left to car following, are estimated from their entry state.
             crossing = hdv_estimate(
                 vehicle_id, approach, t0, v0, pz - p0, limits.v_min, kind=kind, pz=pz
             )
-        if not replans:
+        if resequenced is None:
             self.queue.append(crossing)
-            self.last = crossing
         else:
-            position = next(i for i, c in enumerate(self.queue) if c.vehicle_id in replans)
-            displaced = [
-                Crossing(
-                    c.vehicle_id,
-                    "cav",
-                    c.approach,
-                    replans[c.vehicle_id].tm,
-                    replans[c.vehicle_id].v_m,
-                    replans[c.vehicle_id].trajectory,
-                    c.pz,
-                )
-                for c in self.queue[position:]
-            ]
+            position, displaced = resequenced
             self.queue = self.queue[:position] + [crossing] + displaced
-            self.last = self.queue[-1]
             for vid, new in replans.items():
                 self._records[vid] = (new, self._records[vid][1])
-        return crossing, plan_, replans
+        self.last = self.queue[-1]
+        return Admission(crossing, plan_, replans, requested)
 
     def _entry(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead):
         return ZoneEntry(
@@ -319,43 +308,39 @@ class ZoneCoordinator:
             tuple(ahead),
         )
 
-    def _insert_earlier(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max):
+    def _insert_earlier(self, entry: ZoneEntry):
+        """The plan of a CAV placed before the queued CAVs it cannot wait for, the re-plans of
+        those, and where the queue changes (position, the crossings from there on)."""
         for k in range(len(self.queue) - 1, -1, -1):
             displaced = self.queue[k:]
             if any(
                 c.vehicle_id not in self._records
-                or c.tm <= t0 + COMMIT_S
-                or not self.spec.conflicting(c.approach, approach)
+                or c.tm <= entry.t0 + COMMIT_S
+                or not self.spec.conflicting(c.approach, entry.approach)
                 for c in displaced
             ):
                 # HDVs, switched and committed CAVs keep their place, and so does any vehicle
                 # on our own lane: it is physically ahead of us.
                 break
             ahead = self.queue[:k]
-            own = self.controller.plan(
-                self._entry(vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead)
-            )
+            own = self.controller.plan(replace(entry, queue=tuple(ahead)))
             if own is None:
                 continue
-            order = list(ahead) + [
-                Crossing(vehicle_id, "cav", approach, own.tm, own.v_m, own.trajectory, pz)
-            ]
+            order = [*ahead, _crossing(own, entry.approach, entry.pz)]
             replans: dict[str, Plan] = {}
             for c in displaced:
                 old, template = self._records[c.vehicle_id]
-                p, v, _ = old.trajectory.state(t0)
+                p, v, _ = old.trajectory.state(entry.t0)
                 new = self.controller.plan(
-                    replace(template, t0=t0, p0=float(p), v0=float(v), queue=tuple(order))
+                    replace(template, t0=entry.t0, p0=float(p), v0=float(v), queue=tuple(order))
                 )
                 if new is None:
                     break
                 replans[c.vehicle_id] = new
-                order.append(
-                    Crossing(c.vehicle_id, "cav", c.approach, new.tm, new.v_m, new.trajectory, c.pz)
-                )
+                order.append(_crossing(new, c.approach, c.pz))
             else:
-                return own, replans
-        return None, {}
+                return own, replans, (k, order[k + 1 :])
+        return None, {}, None
 
     def release(self, vehicle_id: str, t: float, p: float, v: float, v_min: float) -> None:
         """A CAV stopped following its plan (it switched or yields).
@@ -367,8 +352,13 @@ class ZoneCoordinator:
         self._records.pop(vehicle_id, None)
         for i, c in enumerate(self.queue):
             if c.vehicle_id == vehicle_id:
-                self.queue[i] = hdv_estimate(
-                    vehicle_id, c.approach, t, v, max(c.pz - p, 0.0), v_min, kind="cav", pz=c.pz
+                self.queue[i] = (
+                    # in the merging zone already: it entered it at its planned time
+                    replace(c, trajectory=None)
+                    if p >= c.pz
+                    else hdv_estimate(
+                        vehicle_id, c.approach, t, v, c.pz - p, v_min, kind="cav", pz=c.pz
+                    )
                 )
                 if self.last is not None and self.last.vehicle_id == vehicle_id:
                     self.last = self.queue[i]

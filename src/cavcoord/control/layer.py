@@ -63,6 +63,7 @@ ACC_SPEED_GAIN = 0.07  # [1/s]
 CREEP_SPEED_MPS = 1.0  # a vehicle rolling slower than this close to its leader may be creeping
 CREEP_GAP_M = 1.0  # [m] beyond gamma
 CREEP_HDV_MARGIN_M = 0.1  # [m] beyond CC0 for HDVs
+CREEP_RELEASE_M = 0.5  # a held vehicle is let go once its gap exceeds the hold gap by this [m]
 LOOKAHEAD_M = 300.0  # leader search distance [m]
 
 
@@ -108,7 +109,6 @@ class _RouteZone:
     """One zone as seen from one route, with the limits that apply there."""
 
     name: str
-    kind: str
     approach: str
     control_start: float
     merge_start: float
@@ -146,9 +146,8 @@ class ControlLayer:
     u_min: float
     controller: Controller = field(default_factory=OptimalCoordination)
     guard_hdvs: bool = False  # the creep guard for HDVs too (scenario vehicles.hdv_creep_guard)
-    hdv_standstill_m: float = (
-        1.5  # W99 CC0: below it, SUMO's W99 stops braking for a stopped leader
-    )
+    # W99 CC0: below it, SUMO's W99 stops braking for a stopped leader [m]
+    hdv_standstill_m: float = 1.5
     coordinators: dict[str, ZoneCoordinator] = field(init=False)
     next_boundary: np.ndarray = field(init=False)
     _cursor: np.ndarray = field(init=False)
@@ -158,9 +157,13 @@ class ControlLayer:
     _releases: list[str] = field(init=False, default_factory=list)
     # the active vehicles under our commands (modes plan, merging, following)
     _controlled: dict[int, _Active] = field(init=False, default_factory=dict)
-    # per zone, the active vehicles that follow no plan (HDVs, CAVs without a plan or switched)
-    _uncoordinated: dict[str, dict[int, _Active]] = field(init=False, default_factory=dict)
-    _guarded: dict[int, str] = field(init=False, default_factory=dict)
+    # per (zone, approach), the active vehicles that follow no plan (HDVs, CAVs without a plan
+    # or switched), and per (zone, approach) the approaches that conflict with it
+    _uncoordinated: dict[tuple[str, str], dict[int, _Active]] = field(
+        init=False, default_factory=dict
+    )
+    _foes: dict[tuple[str, str], tuple[str, ...]] = field(init=False, default_factory=dict)
+    _guarded: set[int] = field(init=False, default_factory=set)  # held by the creep guard
 
     def __post_init__(self) -> None:
         self.coordinators = {
@@ -188,6 +191,13 @@ class ControlLayer:
         self._creep_gap = np.where(
             self._is_cav, self.gamma + CREEP_GAP_M, self.hdv_standstill_m + CREEP_HDV_MARGIN_M
         )
+        approaches = {rz.approach for zones in self.route_zones.values() for rz in zones}
+        for zones in self.route_zones.values():
+            for rz in zones:
+                spec = self.coordinators[rz.name].spec
+                self._foes[_key(rz)] = tuple(
+                    sorted(a for a in approaches if spec.conflicting(a, rz.approach))
+                )
         self._cursor = np.zeros(count, dtype=np.int64)
         first = {r: (b[0][0] if b else math.inf) for r, b in self._boundaries.items()}
         self.next_boundary = np.array([first[r] for r in self.routes], dtype=float)
@@ -201,12 +211,13 @@ class ControlLayer:
         positions: np.ndarray,
         speeds: np.ndarray,
         leader: Callable[[str], tuple[str, float] | None],
-        start_speeds: np.ndarray | None = None,
+        previous_speeds: np.ndarray,
     ) -> list[tuple[str, float, int]]:
         """Process boundary crossings and return this step's commands.
 
-        ``start_speeds`` are the same vehicles' speeds one step earlier [m/s]; the HDV creep
-        guard needs them (a creeping W99 driver keeps its speed exactly).
+        ``previous_speeds`` are the same vehicles' speeds one step earlier (0 for a vehicle
+        inserted in this step) [m/s]; the HDV creep guard needs them (a creeping W99 driver
+        keeps its speed exactly).
 
         ``index``, ``positions`` and ``speeds`` are the vehicles in the network (index into the
         demand table, distance along their own route [m], speed [m/s]); ``leader(id)`` gives
@@ -221,7 +232,7 @@ class ControlLayer:
             (vid, -1.0, MODE_RELEASE) for vid in self._releases
         ]
         self._releases.clear()
-        commands += self._creep_guard(index, speeds, leader, start_speeds)
+        commands += self._creep_guard(index, speeds, leader, previous_speeds)
         if not self._controlled:
             return commands
         if index is not self._index_seen:
@@ -239,7 +250,7 @@ class ControlLayer:
                 commands.append(command)
         return commands
 
-    def _creep_guard(self, index, speeds, leader, start_speeds) -> list[tuple[str, float, int]]:
+    def _creep_guard(self, index, speeds, leader, previous_speeds) -> list[tuple[str, float, int]]:
         """Stop a vehicle that W99 lets creep into a stopped leader.
 
         SUMO's W99 sets a = 0 when the leader is stopped and the gap is below CC0 (its
@@ -255,27 +266,23 @@ class ControlLayer:
             return commands
         slow = (speeds > 0.0) & (speeds < CREEP_SPEED_MPS)
         candidates = slow & self._is_cav[index]
-        if self.guard_hdvs and start_speeds is not None:
-            candidates |= slow & (speeds == start_speeds)
-        rolling = index[candidates]
-        held = list(self._guarded.items())  # before this step's new ones: one command each
-        for k in rolling.tolist():
+        if self.guard_hdvs:
+            candidates |= slow & (speeds == previous_speeds)
+        # SUMO keeps a commanded speed until it is released, so a held vehicle gets one
+        # command when it is held and one when it is let go; in between only its gap is read.
+        for k in list(self._guarded):
+            vid = self.vehicle_ids[k]
+            found = leader(vid)
+            if found is None or found[1] >= self._creep_gap[k] + CREEP_RELEASE_M:
+                self._guarded.discard(k)
+                commands.append((vid, -1.0, MODE_RELEASE))
+        for k in index[candidates].tolist():
             if k in self._controlled or k in self._guarded:
                 continue
             vid = self.vehicle_ids[k]
             found = leader(vid)
             if found is not None and found[1] < self._creep_gap[k]:
-                self._guarded[k] = vid
-                commands.append((vid, 0.0, MODE_GUARD))
-        for k, vid in held:
-            if k in self._controlled:
-                del self._guarded[k]  # under a plan or following now: its own law keeps the gap
-                continue
-            found = leader(vid)
-            if found is None or found[1] >= self._creep_gap[k] + 0.5:
-                del self._guarded[k]
-                commands.append((vid, -1.0, MODE_RELEASE))
-            else:
+                self._guarded.add(k)
                 commands.append((vid, 0.0, MODE_GUARD))
         return commands
 
@@ -317,7 +324,7 @@ class ControlLayer:
                 act.event["switch_gap_m"] = gap
                 act.event["switch_leader"] = found[0] if found else ""
                 act.event["switch_leader_mode"] = leader_act.mode if leader_act else "outside"
-        if act.mode == "plan" and self._must_yield(now, k, act, positions_of, speed_of):
+        if act.mode == "plan" and self._must_yield(now, act, positions_of, speed_of):
             self._switch(now, act, "yield", positions_of[k], v)
             return vid, -1.0, MODE_RELEASE
         if act.mode in ("plan", "merging"):
@@ -333,7 +340,7 @@ class ControlLayer:
         return (
             vid,
             max(0.0, self._follow(v, gap, v_leader, v_safe, v_limit, rz.limits)),
-            (MODE_FOLLOW),
+            MODE_FOLLOW,
         )
 
     def _switch(self, now: float, act: _Active, reason: str, position: float, v: float) -> None:
@@ -342,7 +349,7 @@ class ControlLayer:
             self.vehicle_ids[act.k], now, position, v, act.route_zone.limits.v_min
         )
         act.mode = "following" if reason == "rear_end" else "yield"
-        self._uncoordinated.setdefault(act.route_zone.name, {})[act.k] = act
+        self._uncoordinated.setdefault(_key(act.route_zone), {})[act.k] = act
         if act.mode == "yield":
             self._controlled.pop(act.k, None)
         act.event["switched"] = True
@@ -385,7 +392,7 @@ class ControlLayer:
         u = min(max(u, limits.u_min), limits.u_max)
         return min(v + u * self.step_s, v_safe)
 
-    def _must_yield(self, now, k, act, positions_of, speed_of) -> bool:
+    def _must_yield(self, now, act, positions_of, speed_of) -> bool:
         """Whether an uncoordinated conflicting vehicle may be in the merging zone with us."""
         rz = act.route_zone
         coordinator = self.coordinators[rz.name]
@@ -393,23 +400,22 @@ class ControlLayer:
         window_end = act.plan.tm + (coordinator.spec.merging_length_m + self.vehicle_length) / max(
             act.plan.v_m, 0.5
         )
-        # coordinated vehicles are kept apart by the schedule; only the others are checked
-        for other_k, other in self._uncoordinated.get(rz.name, {}).items():
-            if not coordinator.spec.conflicting(other.route_zone.approach, rz.approach):
-                continue
-            position = positions_of.get(other_k, None)
-            if position is None:
-                continue
-            v = max(speed_of.get(other_k, 0.0), 0.5)
-            orz = other.route_zone
-            if position >= orz.merge_start:
-                start, end = now, now + (orz.merge_end - position + self.vehicle_length) / v
-            else:
-                start = now + (orz.merge_start - position) / v
-                end = start + (orz.merge_end - orz.merge_start + self.vehicle_length) / v
-            margin = YIELD_MARGIN_S
-            if start < window_end + margin and end > window_start - margin:
-                return True
+        # Coordinated vehicles are kept apart by the schedule; only the others are checked.
+        # A stopped one is predicted at 0.5 m/s: a long occupancy, on the safe side.
+        for foe in self._foes[_key(rz)]:
+            for other_k, other in self._uncoordinated.get((rz.name, foe), {}).items():
+                position = positions_of.get(other_k, None)
+                if position is None:
+                    continue
+                v = max(speed_of.get(other_k, 0.0), 0.5)
+                orz = other.route_zone
+                if position >= orz.merge_start:
+                    start, end = now, now + (orz.merge_end - position + self.vehicle_length) / v
+                else:
+                    start = now + (orz.merge_start - position) / v
+                    end = start + (orz.merge_end - orz.merge_start + self.vehicle_length) / v
+                if start < window_end + YIELD_MARGIN_S and end > window_start - YIELD_MARGIN_S:
+                    return True
         return False
 
     # ------------------------------------------------------------------ boundaries
@@ -435,7 +441,7 @@ class ControlLayer:
         coordinator = self.coordinators[rz.name]
         kind = self.kinds[k]
         vid = self.vehicle_ids[k]
-        crossing, plan, replans = coordinator.enter(
+        crossing, plan, replans, requested = coordinator.enter(
             vid,
             kind,
             rz.approach,
@@ -469,7 +475,7 @@ class ControlLayer:
             "t0_s": now,
             "v0_mps": speed,
             "p0_m": position,
-            "requested_tm_s": coordinator.last_request if kind == "cav" else math.nan,
+            "requested_tm_s": requested,
             "planned_tm_s": crossing.tm,
             "realised_tm_s": math.nan,
             "switched": False,
@@ -487,9 +493,9 @@ class ControlLayer:
         self.active[k] = act
         if plan is not None:
             self._controlled[k] = act
-            self._guarded.pop(k, None)  # the plan takes over from the creep guard
+            self._guarded.discard(k)  # the plan takes over from the creep guard
         else:
-            self._uncoordinated.setdefault(rz.name, {})[k] = act
+            self._uncoordinated.setdefault(_key(rz), {})[k] = act
 
     def _reach_merging(self, now, k, position, speed, merge_start) -> None:
         act = self.active.get(k)
@@ -517,7 +523,7 @@ class ControlLayer:
     def vehicle_left(self, k: int) -> None:
         """A vehicle left the network: drop it from any zone it was in."""
         self._controlled.pop(k, None)
-        self._guarded.pop(k, None)
+        self._guarded.discard(k)
         act = self.active.pop(k, None)
         if act is not None:
             self._forget(act)
@@ -525,7 +531,11 @@ class ControlLayer:
     def _forget(self, act: _Active) -> None:
         """A vehicle left its zone: out of the coordinator's queue and of the foe lists."""
         self.coordinators[act.route_zone.name].leave(self.vehicle_ids[act.k])
-        self._uncoordinated.get(act.route_zone.name, {}).pop(act.k, None)
+        self._uncoordinated.get(_key(act.route_zone), {}).pop(act.k, None)
+
+
+def _key(rz: _RouteZone) -> tuple[str, str]:
+    return rz.name, rz.approach
 
 
 def _limits_between(spans, start_m: float, end_m: float) -> list[float]:
@@ -566,7 +576,6 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
             items.append(
                 _RouteZone(
                     name=zone.name,
-                    kind=zone.kind,
                     approach=approach_of(zone.kind, route),
                     control_start=zone.control_start_m,
                     merge_start=zone.merge_start_m,
