@@ -5,6 +5,11 @@ files (every vehicle a human driver: the same input) alternate; prints medians o
 repetitions, the median of per-pair ratios, peak memory, and the control layer's cost in
 microseconds per commanded vehicle-step. Target: at most 2x bare SUMO at 100 %.
 
+With CAVs the traffic itself differs from the all-human replay (a jam keeps more vehicles in
+the network), so it also prints the traffic factor (vehicle-steps of our run over those of the
+bare run, from its tripinfo), SUMO's own step time per vehicle-step in both, and our whole
+command against bare SUMO scaled by the traffic factor: the overhead on equal traffic.
+
     python benchmarks/bench_control.py [--repeats 3] [--duration 3600] [--penetrations 0,50,100]
 """
 
@@ -17,6 +22,8 @@ import statistics
 import sys
 import tempfile
 from pathlib import Path
+
+import sumolib
 
 from cavcoord.network import sumo_binary
 
@@ -55,10 +62,20 @@ def main() -> None:
                 replay = out / "sumo" / "replay.sumocfg"
                 tripinfo = work / f"bare-p{p:g}-{k}.xml"
                 bare, bare_memory = timed(
-                    [sumo_binary(), "-c", str(replay), "--tripinfo-output", str(tripinfo)]
+                    [
+                        *(sumo_binary(), "-c", str(replay), "--tripinfo-output", str(tripinfo)),
+                        *("--tripinfo-output.write-unfinished", "true"),
+                    ]
                 )
                 runs[p].append(
-                    {"wall": wall, "mem": memory, "bare": bare, "bare_mem": bare_memory, **meta}
+                    {
+                        "wall": wall,
+                        "mem": memory,
+                        "bare": bare,
+                        "bare_mem": bare_memory,
+                        "bare_vehicle_steps": vehicle_steps(tripinfo, meta["step_s"]),
+                        **meta,
+                    }
                 )
                 shutil.rmtree(out)
                 tripinfo.unlink(missing_ok=True)
@@ -75,6 +92,7 @@ def main() -> None:
         f"{'CAV %':>5} {'veh':>6} {'whole s':>8} {'sim s':>7} {'sumo s':>7} {'whole/x':>8} "
         f"{'sim/x':>6} {'peak MB':>8} {'sumo MB':>8} {'us/veh-step':>11} {'ctrl %':>7}"
     )
+    traffic = []
     for p, rows in runs.items():
         whole = [r["wall"] / r["bare"] for r in rows]
         inner = [r["wall_s"] / r["bare"] for r in rows]
@@ -91,10 +109,36 @@ def main() -> None:
             f"{median(whole):8.2f} {median(inner):6.2f} {max(r['mem'] for r in rows):8.0f} "
             f"{max(r['bare_mem'] for r in rows):8.0f} {cost} {share:7.1f}"
         )
+        traffic.append((p, rows))
+    print(
+        f"\n{'CAV %':>5} {'traffic x':>9} {'SUMO us/veh-step ours':>22} {'bare':>6} "
+        f"{'whole / (sumo x traffic)':>25}"
+    )
+    for p, rows in traffic:
+        factor = [r["vehicle_steps"] / r["bare_vehicle_steps"] for r in rows]
+        ours = [r["sumo_step_wall_s"] / r["vehicle_steps"] * 1e6 for r in rows]
+        theirs = [r["bare"] / r["bare_vehicle_steps"] * 1e6 for r in rows]
+        equal = [r["wall"] / (r["bare"] * f) for r, f in zip(rows, factor, strict=True)]
+        print(
+            f"{p:5g} {median(factor):9.2f} {median(ours):22.2f} {median(theirs):6.2f} "
+            f"{median(equal):25.2f}"
+        )
     if 100.0 in runs:
         ratio = median(r["wall"] / r["bare"] for r in runs[100.0])
         verdict = "met" if ratio <= 2.0 else "NOT met"
         print(f"target (whole command at most 2x bare SUMO at 100 %): {ratio:.2f} x, {verdict}")
+
+
+def vehicle_steps(tripinfo: Path, step_s: float) -> int:
+    """Vehicle-steps of a SUMO run from its tripinfo (unfinished trips included)."""
+    return int(
+        round(
+            sum(
+                float(t.duration) / step_s
+                for t in sumolib.xml.parse_fast(str(tripinfo), "tripinfo", ["id", "duration"])
+            )
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -247,6 +247,14 @@ def test_run_directory_follows_the_output_contract(high_run, scenario):
     assert meta["seed"] == 1 and meta["sumo_version"].startswith("1.")
     assert meta["simulated_s"] == pytest.approx(3600.0)
     assert meta["wall_s"] > 0
+    # the cost figures of the benchmarks: SUMO's own share of the wall time, and the traffic
+    # it simulated, which equals the vehicles' time in the network step by step
+    assert 0 < meta["sumo_step_wall_s"] < meta["wall_s"]
+    v = result.vehicles
+    served = v[~v["unserved"]]
+    end = np.where(served["status"] == "arrived", served["arrival_s"], meta["simulated_s"])
+    in_network = np.round((end - served["depart_s"]) / scenario.simulation.step_s)
+    assert meta["vehicle_steps"] == int(in_network.sum()) > 0
     for name in ("replay.sumocfg", "corridor.net.xml", "replay.rou.xml"):
         assert (out / "sumo" / name).is_file()
 

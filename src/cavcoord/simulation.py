@@ -299,6 +299,8 @@ def simulate(
     perf_counter = time.perf_counter
     control_s = 0.0  # wall time in the control layer and its commands [s]
     commanded_vehicle_steps = 0
+    sumo_step_s = 0.0  # wall time inside SUMO's own simulation steps [s]
+    vehicle_steps = 0  # vehicles in the network, summed over the steps
     min_gap = scenario.vehicles.w99.cc0_m
 
     def leader(vid: str) -> tuple[str, float] | None:
@@ -329,7 +331,9 @@ def simulate(
             # SUMO labels a step with the time at its start (tripinfo, FCD): insertions,
             # arrivals and the states after this step's movement all carry that time.
             now = (step - 1) * step_s
+            step_started = perf_counter()
             libsumo.simulationStep()
+            sumo_step_s += perf_counter() - step_started
             departed = simulation.getDepartedIDList()
             arrived = simulation.getArrivedIDList()
             if arrived:
@@ -349,6 +353,7 @@ def simulate(
                     offset[k] = get_lane_position(vid)
             if ids:
                 count_now = len(ids)
+                vehicle_steps += count_now
                 odometer = np.fromiter(map(get_distance, ids), dtype=np.float64, count=count_now)
                 speed = np.fromiter(map(get_speed, ids), dtype=np.float64, count=count_now)
                 position = odometer + offset[index]
@@ -422,6 +427,8 @@ def simulate(
         "collisions": len(collisions),
         "control_wall_s": control_s,
         "commanded_vehicle_steps": commanded_vehicle_steps,
+        "sumo_step_wall_s": sumo_step_s,
+        "vehicle_steps": vehicle_steps,
         "controller": getattr(layer.controller, "name", type(layer.controller).__name__),
     }
     return RunResult(
