@@ -8,7 +8,9 @@ microseconds per commanded vehicle-step. Target: at most 2x bare SUMO at 100 %.
 With CAVs the traffic itself differs from the all-human replay (a jam keeps more vehicles in
 the network), so it also prints the traffic factor (vehicle-steps of our run over those of the
 bare run, from its tripinfo), SUMO's own step time per vehicle-step in both, and our whole
-command against bare SUMO scaled by the traffic factor: the overhead on equal traffic.
+command against bare SUMO scaled by the traffic factor: the overhead on equal traffic. And it
+times `floor_loop.py` on the same replay files: libsumo stepping and reading every vehicle's
+speed and odometer each step, the least any per-step Python controller pays.
 
     python benchmarks/bench_control.py [--repeats 3] [--duration 3600] [--penetrations 0,50,100]
 """
@@ -28,6 +30,7 @@ import sumolib
 from cavcoord.network import sumo_binary
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+FLOOR_LOOP = Path(__file__).resolve().parent / "floor_loop.py"
 from common import timed  # noqa: E402
 
 
@@ -67,9 +70,11 @@ def main() -> None:
                         *("--tripinfo-output.write-unfinished", "true"),
                     ]
                 )
+                floor, _ = timed([sys.executable, str(FLOOR_LOOP), str(replay)])
                 runs[p].append(
                     {
                         "wall": wall,
+                        "floor": floor,
                         "mem": memory,
                         "bare": bare,
                         "bare_mem": bare_memory,
@@ -112,16 +117,17 @@ def main() -> None:
         traffic.append((p, rows))
     print(
         f"\n{'CAV %':>5} {'traffic x':>9} {'SUMO us/veh-step ours':>22} {'bare':>6} "
-        f"{'whole / (sumo x traffic)':>25}"
+        f"{'whole / (sumo x traffic)':>25} {'floor / sumo':>12}"
     )
     for p, rows in traffic:
         factor = [r["vehicle_steps"] / r["bare_vehicle_steps"] for r in rows]
         ours = [r["sumo_step_wall_s"] / r["vehicle_steps"] * 1e6 for r in rows]
         theirs = [r["bare"] / r["bare_vehicle_steps"] * 1e6 for r in rows]
         equal = [r["wall"] / (r["bare"] * f) for r, f in zip(rows, factor, strict=True)]
+        floor = [r["floor"] / r["bare"] for r in rows]
         print(
             f"{p:5g} {median(factor):9.2f} {median(ours):22.2f} {median(theirs):6.2f} "
-            f"{median(equal):25.2f}"
+            f"{median(equal):25.2f} {median(floor):12.2f}"
         )
     if 100.0 in runs:
         ratio = median(r["wall"] / r["bare"] for r in runs[100.0])
