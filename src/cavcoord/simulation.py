@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 
 from cavcoord import __version__, sumo_version
 from cavcoord.control.coordinator import Controller
-from cavcoord.control.layer import LOOKAHEAD_M, MODE_FOLLOW, MODE_RELEASE, build_control_layer
+from cavcoord.control.layer import LOOKAHEAD_M, MODE_DECEL, MODE_RELEASE, build_control_layer
 from cavcoord.demand import generate_demand, write_routes
 from cavcoord.errors import UserError
 from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l
@@ -289,9 +289,6 @@ def simulate(
     set_speed = vehicle.setSpeed
     set_speed_mode = vehicle.setSpeedMode
     set_decel = vehicle.setDecel
-    # A following CAV may brake as hard as an emergency needs, not harder (no instant stops).
-    follow_decel = scenario.vehicles.emergency_decel_mps2
-    cav_decel = scenario.vehicles.cav_decel_mps2
     get_leader = vehicle.getLeader
     simulation = libsumo.simulation
     layer = build_control_layer(scenario, corridor, demand, controller)
@@ -381,16 +378,15 @@ def simulate(
                 # (previous 0, speed > 0) never looks like a constant-speed creeper
                 commands = layer.step(now, index, position, speed, leader, previous)
                 for vid, command, mode in commands:
+                    if mode == MODE_DECEL:
+                        set_decel(vid, command)
+                        continue
                     if mode == MODE_RELEASE:
-                        prior_mode = controlled.pop(vid, None)
+                        controlled.pop(vid, None)
                         set_speed_mode(vid, DEFAULT_SPEED_MODE)
-                    else:
-                        prior_mode = controlled.get(vid)
-                        if prior_mode != mode:
-                            set_speed_mode(vid, mode)
-                            controlled[vid] = mode
-                    if (mode == MODE_FOLLOW) != (prior_mode == MODE_FOLLOW):
-                        set_decel(vid, follow_decel if mode == MODE_FOLLOW else cav_decel)
+                    elif controlled.get(vid) != mode:
+                        set_speed_mode(vid, mode)
+                        controlled[vid] = mode
                     set_speed(vid, command)  # -1 on release: back to the car-following model
                 control_s += perf_counter() - control_started
                 commanded_vehicle_steps += len(commands)
@@ -531,7 +527,7 @@ def collision_row(collision, now: float, kind_of: dict[str, str]) -> dict:
     """One row of collisions.parquet from a libsumo collision record.
 
     The kinds come from the demand table, not from SUMO's type ids: a vehicle whose decel
-    the loop changes (a following CAV) gets a type of its own, "cav@<id>".
+    the loop changes (a switched CAV) gets a type of its own, "cav@<id>".
     """
     return {
         "time_s": now,

@@ -9,11 +9,12 @@ and a way to ask for a vehicle's leader; it returns the commands for the CAVs. W
   measured; CAVs get their plan once, on entry);
 - commands each planned CAV along its trajectory, then at its terminal speed through the
   merging zone, and hands it back to the car-following model after the merging zone;
-- switches a CAV to safe car following (constant time gap, delta = gamma + phi v) for the rest
-  of the zone when the rear-end constraint to the vehicle physically ahead becomes active;
-- makes a CAV yield (hand it to SUMO's right-of-way rules) when a vehicle on a conflicting
-  approach that is not following a coordinated plan (an HDV, or a switched CAV) is predicted in
-  the merging zone during its own crossing;
+- switches a CAV to car following for the rest of the zone when the rear-end constraint to
+  the vehicle physically ahead becomes active: it is handed back to W99, the model it drives
+  between zones (study.md 4.6), with the deceleration |u_min| of its plan;
+- makes a CAV yield (hand it, the same way, to W99 and SUMO's right-of-way rules) when a
+  vehicle on a conflicting approach that is not following a coordinated plan (an HDV, or a
+  switched CAV) is predicted in the merging zone during its own crossing;
 - holds a CAV between zones, and an HDV, at a standstill when SUMO's W99 would let it creep
   into a stopped leader (the creep guard);
 - records one event row per vehicle and zone: entry state, requested, planned and realised
@@ -21,9 +22,10 @@ and a way to ask for a vehicle's leader; it returns the commands for the CAVs. W
   realised control effort.
 
 Speed modes: planned CAVs run with mode 0 (our commands only; foes already inside a junction
-are still regarded), switched ones with 29 (safe speed, deceleration limit, right of way; the
-loop raises their decel to the emergency deceleration while they follow), guarded ones with 7,
-released ones go back to SUMO's default 31.
+are still regarded), guarded ones with 7, released and switched ones go back to SUMO's default
+31. Besides speed commands the layer sends deceleration commands: a switched CAV brakes for
+what W99 anticipates (a lower limit ahead, a yield line) at |u_min|, like its plan and like an
+HDV, and gets the gentler between-zones deceleration back when it leaves the zone.
 """
 
 from __future__ import annotations
@@ -50,16 +52,10 @@ ENTER_CONTROL, ENTER_MERGING, EXIT_MERGING = 0, 1, 2
 # Speed modes (SUMO bit field) the loop applies with each command.
 MODE_PLAN = 0  # no checks of ours to interfere with the plan; foes already inside a junction
 #               are still regarded (bit 32 unset), a last net under the coordination
-# Switched CAVs: safe speed, right of way, and the deceleration limit. While following, the
-# loop sets the CAV's decel to its emergency deceleration: SUMO's safe speed may brake that
-# hard, but a late yield at a junction no longer stops the CAV within one step, which SUMO
-# does without the limit bit and which rear-ends its follower.
-MODE_FOLLOW = 1 + 4 + 8 + 16
 MODE_GUARD = 1 + 2 + 4  # the creep guard: safe speed, within accel/decel, at a standstill
 MODE_RELEASE = -1  # hand back to the car-following model with SUMO's default checks
+MODE_DECEL = -2  # not a speed command: set the vehicle's deceleration to the value [m/s^2]
 
-ACC_GAP_GAIN = 0.23  # [1/s^2]
-ACC_SPEED_GAIN = 0.07  # [1/s]
 CREEP_SPEED_MPS = 1.0  # a vehicle rolling slower than this close to its leader may be creeping
 CREEP_GAP_M = 1.0  # [m] beyond gamma
 CREEP_HDV_MARGIN_M = 0.1  # [m] beyond CC0 for HDVs
@@ -148,17 +144,21 @@ class ControlLayer:
     guard_hdvs: bool = False  # the creep guard for HDVs too (scenario vehicles.hdv_creep_guard)
     # W99 CC0: below it, SUMO's W99 stops braking for a stopped leader [m]
     hdv_standstill_m: float = 1.5
+    # the deceleration of CAVs between zones (vehicles.cav_decel_mps2), restored when a
+    # switched CAV leaves its zone [m/s^2]; None leaves decelerations alone
+    between_decel: float | None = None
     coordinators: dict[str, ZoneCoordinator] = field(init=False)
     next_boundary: np.ndarray = field(init=False)
     _cursor: np.ndarray = field(init=False)
     _boundaries: dict[str, list[tuple[float, int, int]]] = field(init=False)
     active: dict[int, _Active] = field(init=False, default_factory=dict)
     events: list[dict] = field(init=False, default_factory=list)
-    _releases: list[str] = field(init=False, default_factory=list)
-    # the active vehicles under our commands (modes plan, merging, following)
+    _pending: list[tuple[str, float, int]] = field(init=False, default_factory=list)
+    # the active vehicles under our commands (modes plan and merging)
     _controlled: dict[int, _Active] = field(init=False, default_factory=dict)
     # per (zone, approach), the active vehicles that follow no plan (HDVs, CAVs without a plan
-    # or switched), and per (zone, approach) the approaches that conflict with it
+    # or switched: modes free, following, yield), and per (zone, approach) the approaches that
+    # conflict with it
     _uncoordinated: dict[tuple[str, str], dict[int, _Active]] = field(
         init=False, default_factory=dict
     )
@@ -222,16 +222,15 @@ class ControlLayer:
         ``index``, ``positions`` and ``speeds`` are the vehicles in the network (index into the
         demand table, distance along their own route [m], speed [m/s]); ``leader(id)`` gives
         the vehicle physically ahead and the net gap to it [m]. A command is (vehicle id,
-        speed for the end of the next step [m/s], SUMO speed mode); speed -1 with mode -1
-        hands the vehicle back to its car-following model.
+        speed for the end of the next step [m/s], SUMO speed mode); speed -1 with
+        `MODE_RELEASE` hands the vehicle back to its car-following model, and (id, value,
+        `MODE_DECEL`) sets its deceleration.
         """
         crossed = np.flatnonzero(positions >= self.next_boundary[index])
         for j in crossed:
             self._handle_boundaries(now, int(index[j]), float(positions[j]), float(speeds[j]))
-        commands: list[tuple[str, float, int]] = [
-            (vid, -1.0, MODE_RELEASE) for vid in self._releases
-        ]
-        self._releases.clear()
+        commands = self._pending
+        self._pending = []
         commands += self._creep_guard(index, speeds, leader, previous_speeds)
         if not self._controlled:
             return commands
@@ -245,9 +244,9 @@ class ControlLayer:
             v = speed_of.get(k)
             if v is None:
                 continue
-            command = self._command(now, k, act, v, leader, speed_of, positions_of)
-            if command is not None:
-                commands.append(command)
+            commands.append(self._command(now, k, act, v, leader, speed_of, positions_of))
+        commands += self._pending  # the decelerations of this step's switches
+        self._pending = []
         return commands
 
     def _creep_guard(self, index, speeds, leader, previous_speeds) -> list[tuple[str, float, int]]:
@@ -257,8 +256,8 @@ class ControlLayer:
         regime A), so a follower still rolling there creeps into the leader at constant
         speed, which VISSIM's drivers do not. CAVs driving W99 between zones, and HDVs when
         ``guard_hdvs`` is on, get this guard: when rolling slowly within gamma + 1 m of
-        their leader, they are held at a standstill until the gap opens. Vehicles under a
-        plan or following are not concerned (their own laws keep the gap). Regime A keeps the
+        their leader, they are held at a standstill until the gap opens (switched CAVs drive
+        W99 too). Vehicles under a plan are not concerned. Regime A keeps the
         speed exactly, so only HDVs whose speed did not change over the step are looked at.
         """
         commands = []
@@ -287,7 +286,7 @@ class ControlLayer:
         return commands
 
     def _command(self, now, k, act, v, leader, speed_of, positions_of):
-        """One CAV's command for the next step (and its switches)."""
+        """A planned CAV's command for the next step (and its switches)."""
         vid = self.vehicle_ids[k]
         if act.mode == "plan":
             u = (v - act.last_speed) / self.step_s
@@ -299,62 +298,57 @@ class ControlLayer:
         v_leader = speed_of.get(leader_k, 0.0)
         leader_act = self.active.get(leader_k)
         v_safe = self._safe_speed(gap, v_leader)
-        if act.mode in ("plan", "merging"):
-            planned = (
-                self.controller.speed_command(act.plan, now + self.step_s)
-                if act.mode == "plan"
-                else act.plan.v_m
-            )
-            # study.md 4.5: the rear-end constraint is active (gap <= delta); so that a switch
-            # always comes in time, a gap too short to brake to the leader's speed at u_min
-            # counts as active too. Before the merging zone, a coordinated vehicle of the
-            # conflicting approach seen ahead through the junction is not on our lane yet:
-            # the schedule keeps us apart there (the lateral constraint).
-            merging_foe = (
-                act.mode == "plan"
-                and leader_act is not None
-                and leader_act.mode in ("plan", "merging")
-                and leader_act.route_zone.name == act.route_zone.name
-                and leader_act.route_zone.approach != act.route_zone.approach
-            )
-            active = gap <= delta(v, self.gamma, self.phi) or planned > v_safe
-            if active and not merging_foe:
-                act.event["switch_phase"] = act.mode
-                self._switch(now, act, "rear_end", positions_of[k], v)
-                act.event["switch_gap_m"] = gap
-                act.event["switch_leader"] = found[0] if found else ""
-                act.event["switch_leader_mode"] = leader_act.mode if leader_act else "outside"
-        if act.mode == "plan" and self._must_yield(now, act, positions_of, speed_of):
-            self._switch(now, act, "yield", positions_of[k], v)
-            return vid, -1.0, MODE_RELEASE
-        if act.mode in ("plan", "merging"):
-            return vid, max(0.0, planned), MODE_PLAN
-        # A switched CAV keeps the SRZ cap its plan kept: no faster than it can still brake
-        # at u_min to the cap by the merging zone, and the cap inside it.
-        rz = act.route_zone
-        v_limit = rz.limits.v_max
-        if rz.v_terminal_max is not None:
-            room = max(0.0, rz.merge_start - positions_of[k] - v * self.step_s)
-            cap = rz.v_terminal_max
-            v_limit = min(v_limit, math.sqrt(cap * cap + 2.0 * -self.u_min * room))
-        return (
-            vid,
-            max(0.0, self._follow(v, gap, v_leader, v_safe, v_limit, rz.limits)),
-            MODE_FOLLOW,
+        planned = (
+            self.controller.speed_command(act.plan, now + self.step_s)
+            if act.mode == "plan"
+            else act.plan.v_m
         )
+        # study.md 4.5: the rear-end constraint is active (gap <= delta); so that a switch
+        # always comes in time, a gap too short to brake to the leader's speed at u_min
+        # counts as active too. Before the merging zone, a coordinated vehicle of the
+        # conflicting approach seen ahead through the junction is not on our lane yet:
+        # the schedule keeps us apart there (the lateral constraint).
+        merging_foe = (
+            act.mode == "plan"
+            and leader_act is not None
+            and leader_act.mode in ("plan", "merging")
+            and leader_act.route_zone.name == act.route_zone.name
+            and leader_act.route_zone.approach != act.route_zone.approach
+        )
+        active = gap <= delta(v, self.gamma, self.phi) or planned > v_safe
+        if active and not merging_foe:
+            act.event["switch_phase"] = act.mode
+            act.event["switch_gap_m"] = gap
+            act.event["switch_leader"] = found[0] if found else ""
+            act.event["switch_leader_mode"] = leader_act.mode if leader_act else "outside"
+            return self._switch(now, act, "rear_end", positions_of[k], v)
+        if act.mode == "plan" and self._must_yield(now, act, positions_of, speed_of):
+            return self._switch(now, act, "yield", positions_of[k], v)
+        return vid, max(0.0, planned), MODE_PLAN
 
-    def _switch(self, now: float, act: _Active, reason: str, position: float, v: float) -> None:
-        """Leave the plan for the rest of the zone: 'rear_end' follows, 'yield' gives way."""
+    def _switch(
+        self, now: float, act: _Active, reason: str, position: float, v: float
+    ) -> tuple[str, float, int]:
+        """Leave the plan for the rest of the zone ('rear_end': follow the vehicle ahead,
+        'yield': give way) and drive W99 with the plan's |u_min|; returns the release command.
+
+        W99 is the car-following model of study.md 4.6; a string-stable ACC law (constant time
+        gap delta) that switched CAVs followed before discharged queues so slowly that it
+        halved the roundabout entry's capacity at the high volume (README, "Rear-end switch").
+        """
+        vid = self.vehicle_ids[act.k]
         self.coordinators[act.route_zone.name].release(
-            self.vehicle_ids[act.k], now, position, v, act.route_zone.limits.v_min
+            vid, now, position, v, act.route_zone.limits.v_min
         )
         act.mode = "following" if reason == "rear_end" else "yield"
         self._uncoordinated.setdefault(_key(act.route_zone), {})[act.k] = act
-        if act.mode == "yield":
-            self._controlled.pop(act.k, None)
+        self._controlled.pop(act.k, None)
         act.event["switched"] = True
         act.event["switch_time_s"] = now
         act.event["switch_reason"] = reason
+        if self.between_decel is not None:
+            self._pending.append((vid, -self.u_min, MODE_DECEL))
+        return vid, -1.0, MODE_RELEASE
 
     def _safe_speed(self, gap: float, v_leader: float) -> float:
         """Largest speed from which the CAV can brake at u_min to its leader's speed before
@@ -371,26 +365,6 @@ class ControlLayer:
         return v_leader + max(
             0.0, -b * self.step_s + math.sqrt((b * self.step_s) ** 2 + 2 * b * room)
         )
-
-    def _follow(
-        self, v: float, gap: float, v_leader: float, v_safe: float, v_limit: float, limits: Limits
-    ) -> float:
-        """Constant-time-gap following (ACC): u = k_gap (s - delta(v)) + k_speed (v_L - v).
-
-        The gains are the string-stable ACC gains of Milanes & Shladover (2014), so a
-        disturbance does not grow along a platoon of switched CAVs. u is kept within
-        [u_min, u_max] and the speed at most ``v_limit``; the braking-safe speed wins over
-        all of these if it is lower.
-        """
-        to_limit = (v_limit - v) / self.step_s
-        u = to_limit
-        if math.isfinite(gap):
-            u = ACC_GAP_GAIN * (gap - delta(v, self.gamma, self.phi)) + ACC_SPEED_GAIN * (
-                v_leader - v
-            )
-        u = min(u, to_limit)
-        u = min(max(u, limits.u_min), limits.u_max)
-        return min(v + u * self.step_s, v_safe)
 
     def _must_yield(self, now, act, positions_of, speed_of) -> bool:
         """Whether an uncoordinated conflicting vehicle may be in the merging zone with us."""
@@ -517,8 +491,11 @@ class ControlLayer:
         if act is None:
             return
         self._forget(act)
-        if act.mode in ("plan", "merging", "following"):
-            self._releases.append(self.vehicle_ids[k])
+        vid = self.vehicle_ids[k]
+        if act.mode in ("plan", "merging"):
+            self._pending.append((vid, -1.0, MODE_RELEASE))
+        elif act.mode in ("following", "yield") and self.between_decel is not None:
+            self._pending.append((vid, self.between_decel, MODE_DECEL))
 
     def vehicle_left(self, k: int) -> None:
         """A vehicle left the network: drop it from any zone it was in."""
@@ -599,4 +576,5 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
         controller=controller or OptimalCoordination(),
         guard_hdvs=v.hdv_creep_guard,
         hdv_standstill_m=v.w99.cc0_m,
+        between_decel=v.cav_decel_mps2,
     )
