@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import with_vehicles
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from cavcoord.demand import generate_demand, poisson_arrivals, road_rates_vph
+from cavcoord.demand import generate_demand, poisson_arrivals, road_rates_vph, vehicle_types
 
 
 def test_arrival_counts_fit_the_poisson_rate():
@@ -92,3 +93,14 @@ def test_seeds_differ_and_repeat(scenario):
 def test_unknown_volume_is_refused(scenario):
     with pytest.raises(KeyError):
         generate_demand(scenario, "rush", 0, 1, 60)
+
+
+def test_cavs_keep_the_study_headway_phi_between_zones_unless_told_otherwise(scenario):
+    """W99's desired gap CC0 + CC1 v is then the study's delta = gamma + phi v."""
+    v = scenario.vehicles
+    types = vehicle_types(scenario)
+    assert float(types.cav["cc1"]) == v.phi_s
+    assert float(types.hdv["cc1"]) == v.w99.cc1_s
+    assert float(types.cav["minGap"]) == v.gamma_m == v.w99.cc0_m
+    assert float(types.cav["decel"]) == v.cav_decel_mps2
+    assert float(vehicle_types(with_vehicles(scenario, cav_cc1_s=0.9)).cav["cc1"]) == 0.9

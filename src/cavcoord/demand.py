@@ -134,7 +134,7 @@ def vehicle_types(scenario: Scenario) -> VehicleTypes:
     if sd == 0:
         hdv["speedDev"] = "0"
     cav["speedDev"] = "0"
-    cav["cc1"] = f"{v.phi_s + 0.3 if v.cav_cc1_s is None else v.cav_cc1_s:g}"
+    cav["cc1"] = f"{v.phi_s if v.cav_cc1_s is None else v.cav_cc1_s:g}"
     cav["decel"] = f"{v.cav_decel_mps2:g}"
     return VehicleTypes(hdv=hdv, cav=cav)
 
