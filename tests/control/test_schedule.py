@@ -6,11 +6,13 @@ import pytest
 
 from cavcoord.control.coordinator import (
     OptimalCoordination,
+    RearEndCheck,
     ZoneCoordinator,
     ZoneSpec,
+    rear_end_safe,
 )
 from cavcoord.control.schedule import Crossing, delta, hdv_estimate, merging_time
-from cavcoord.control.trajectory import Limits
+from cavcoord.control.trajectory import Limits, solve
 
 L, S, GAMMA, PHI, V_MIN, V_MAX = 150.0, 30.0, 1.5, 1.2, 2.0, 25.0
 
@@ -162,3 +164,34 @@ def test_a_cav_released_inside_the_merging_zone_keeps_its_crossing():
     kept = coordinator.queue[0]
     assert kept.trajectory is None and kept.tm == pytest.approx(crossing.tm)
     assert kept.v_m == pytest.approx(crossing.v_m)
+
+
+def test_the_rear_end_check_reuses_the_leader_samples_without_changing_an_answer():
+    """The planner asks one entry's check about many merging times, in any order; a check
+    reused across them must answer each exactly as a fresh one (and some must fail)."""
+    coordinator = _coordinator()
+    limits = Limits(-3.0, 1.5, V_MIN, V_MAX)
+    coordinator.enter("c1", "cav", "main", 0.0, 250.0, 20.0, 400.0, limits)
+    seen = {}
+
+    class Recording(OptimalCoordination):
+        def plan(self, entry):
+            seen["entry"] = entry
+            return super().plan(entry)
+
+    coordinator.controller = Recording()
+    coordinator.enter("c2", "cav", "main", 2.0, 250.0, 20.0, 400.0, limits)
+    entry = seen["entry"]
+    assert [c.vehicle_id for c in entry.same_lane] == ["c1"]
+    reused = RearEndCheck(entry)
+    answers = []
+    # the first horizon (2 x 7 s) is too short for 17 s: the samples are extended on the way
+    for tm_ in (9.0, 14.0, 11.5, 17.0, 10.2, 8.6, 12.4):
+        candidate = solve(entry.t0, entry.p0, entry.v0, tm_, entry.pz, limits)
+        assert candidate is not None
+        answer = reused(candidate)
+        assert answer == rear_end_safe(entry, candidate)
+        answers.append(answer)
+    # c1 reaches pz at 7.5 s and cruises on at 20 m/s: arriving at 8.6 s, 1.1 s behind it,
+    # breaks delta; 9 s and later keep it
+    assert answers == [True, True, True, True, True, False, True]

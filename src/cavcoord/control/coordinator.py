@@ -148,26 +148,48 @@ def rear_end_safe(entry: ZoneEntry, candidate: Trajectory, step_s: float = 0.1) 
     that crossed last is the one ahead after the merge, so the gap to it must hold at t^m.
     If the entry gap is already below delta, the plan must not let it shrink further.
     """
-    length = entry.zone.vehicle_length_m
-    ahead = next((c for c in reversed(entry.same_lane) if c.trajectory is not None), None)
-    if ahead is not None:
-        t = np.arange(candidate.t0, candidate.tm + step_s / 2, step_s)
-        p_ahead, _, _ = ahead.trajectory.state(t)
-        p_own, v_own, _ = candidate.state(t)
-        gap = (p_ahead - ahead.pz) - (p_own - entry.pz) - length
-        required = entry.gamma + entry.phi * v_own
-        required = np.minimum(required, gap[0]) if gap[0] < required[0] else required
-        if not np.all(gap >= required - 1e-6):
-            return False
-    if entry.zone.joins_lane:
-        crossed = next((c for c in reversed(entry.conflict_lane) if c.trajectory is not None), None)
-        if crossed is not None:
-            p_other, _, _ = crossed.trajectory.state(candidate.tm)
+    return RearEndCheck(entry, step_s)(candidate)
+
+
+class RearEndCheck:
+    """`rear_end_safe` for the candidates of one entry: the planner tries several merging
+    times, so the same-lane CAV ahead is sampled once on the time grid (every candidate
+    starts at the entry time) and each candidate reuses the prefix it needs."""
+
+    def __init__(self, entry: ZoneEntry, step_s: float = 0.1) -> None:
+        self.entry = entry
+        self.step_s = step_s
+        self.ahead = next((c for c in reversed(entry.same_lane) if c.trajectory is not None), None)
+        self.crossed = None
+        if entry.zone.joins_lane:
+            self.crossed = next(
+                (c for c in reversed(entry.conflict_lane) if c.trajectory is not None), None
+            )
+        self._p_ahead = np.empty(0)
+
+    def __call__(self, candidate: Trajectory) -> bool:
+        entry, length = self.entry, self.entry.zone.vehicle_length_m
+        if self.ahead is not None:
+            t = np.arange(candidate.t0, candidate.tm + self.step_s / 2, self.step_s)
+            if len(self._p_ahead) < len(t):
+                # a grid from the same start with the same step: its prefix is t, bit for bit
+                horizon = candidate.t0 + 2.0 * (candidate.tm - candidate.t0)
+                grid = np.arange(candidate.t0, horizon + self.step_s / 2, self.step_s)
+                self._p_ahead = self.ahead.trajectory.state(grid)[0]
+            p_ahead = self._p_ahead[: len(t)]
+            p_own, v_own, _ = candidate.state(t)
+            gap = (p_ahead - self.ahead.pz) - (p_own - entry.pz) - length
+            required = entry.gamma + entry.phi * v_own
+            required = np.minimum(required, gap[0]) if gap[0] < required[0] else required
+            if not np.all(gap >= required - 1e-6):
+                return False
+        if self.crossed is not None:
+            p_other, _, _ = self.crossed.trajectory.state(candidate.tm)
             _, v_own, _ = candidate.state(candidate.tm)
-            gap = float(p_other) - crossed.pz - length
+            gap = float(p_other) - self.crossed.pz - length
             if gap < entry.gamma + entry.phi * float(v_own) - 1e-6:
                 return False
-    return True
+        return True
 
 
 def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
@@ -181,7 +203,7 @@ def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
         entry.pz,
         entry.limits,
         entry.v_terminal_max,
-        accept=lambda candidate: rear_end_safe(entry, candidate),
+        accept=RearEndCheck(entry),
     )
 
 

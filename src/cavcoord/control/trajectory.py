@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -140,13 +141,9 @@ class Trajectory:
         crosses the merging zone at constant speed, study.md 4.4).
         """
         t = np.asarray(t, dtype=float)
-        starts = np.array([arc.t_start for arc in self.arcs])
+        starts, table = self._arc_table
         index = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(self.arcs) - 1)
-        p0 = np.array([a.p0 for a in self.arcs])[index]
-        v0 = np.array([a.v0 for a in self.arcs])[index]
-        u0 = np.array([a.u0 for a in self.arcs])[index]
-        jerk = np.array([a.jerk for a in self.arcs])[index]
-        ends = np.array([a.t_end for a in self.arcs])[index]
+        p0, v0, u0, jerk, ends = table[:, index]
         tau = np.clip(t - starts[index], 0.0, ends - starts[index])
         u = u0 + jerk * tau
         v = v0 + u0 * tau + 0.5 * jerk * tau**2
@@ -161,6 +158,14 @@ class Trajectory:
         if np.any(before):
             u = np.where(before, 0.0, u)
         return p, v, u
+
+    @cached_property
+    def _arc_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """The arcs' start times, and their p0, v0, u0, jerk and end times as rows (built once
+        per trajectory: `state` is called many times on the same plan)."""
+        starts = np.array([a.t_start for a in self.arcs])
+        table = np.array([[a.p0, a.v0, a.u0, a.jerk, a.t_end] for a in self.arcs]).T
+        return starts, table
 
     def violations(self, limits: Limits, v_terminal_max: float | None = None) -> list[str]:
         """Which limits the trajectory breaks (exact, per arc), empty if it is feasible."""
