@@ -8,7 +8,9 @@ microseconds per commanded vehicle-step. Target: at most 2x bare SUMO at 100 %.
 With CAVs the traffic itself differs from the all-human replay (a jam keeps more vehicles in
 the network), so it also prints the traffic factor (vehicle-steps of our run over those of the
 bare run, from its tripinfo), SUMO's own step time per vehicle-step in both, and our whole
-command against bare SUMO scaled by the traffic factor: the overhead on equal traffic. And it
+command against bare SUMO scaled by the traffic factor: the overhead on equal traffic (the
+per-vehicle-step figures are our time inside SUMO's steps, and the bare process's whole wall
+time, start-up and output included, so they compare only roughly). And it
 times `floor_loop.py` on the same replay files: libsumo stepping and reading every vehicle's
 speed and odometer each step, the least any per-step Python controller pays.
 
@@ -116,7 +118,7 @@ def main() -> None:
         )
         traffic.append((p, rows))
     print(
-        f"\n{'CAV %':>5} {'traffic x':>9} {'SUMO us/veh-step ours':>22} {'bare':>6} "
+        f"\n{'CAV %':>5} {'traffic x':>9} {'us/veh-step in our steps':>25} {'bare run':>9} "
         f"{'whole / (sumo x traffic)':>25} {'floor / sumo':>12}"
     )
     for p, rows in traffic:
@@ -126,7 +128,7 @@ def main() -> None:
         equal = [r["wall"] / (r["bare"] * f) for r, f in zip(rows, factor, strict=True)]
         floor = [r["floor"] / r["bare"] for r in rows]
         print(
-            f"{p:5g} {median(factor):9.2f} {median(ours):22.2f} {median(theirs):6.2f} "
+            f"{p:5g} {median(factor):9.2f} {median(ours):25.2f} {median(theirs):9.2f} "
             f"{median(equal):25.2f} {median(floor):12.2f}"
         )
     if 100.0 in runs:

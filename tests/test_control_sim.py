@@ -148,7 +148,7 @@ def test_mixed_traffic_has_no_collision_and_logs_switches(mixed):
     Two mechanisms used to produce contacts here: SUMO's W99 lets a driver within CC0 of a
     stopped leader creep into it (now held by the creep guard), and a switched CAV yielding
     late at a junction was stopped within one step by SUMO and rear-ended (switched CAVs now
-    drive W99 with SUMO's default checks, which bound the braking)."""
+    drive W99, whose braking SUMO bounds by the emergency deceleration, as for HDVs)."""
     for _p, (_, result) in mixed.items():
         collisions = result.collisions.to_pandas()
         assert len(collisions) == 0, collisions

@@ -204,8 +204,9 @@ class Vehicles(_Frozen):
         True,
         description="hold an HDV at a standstill when SUMO's W99 would let it creep into a "
         "stopped leader (rolling at constant speed under 1 m/s with a gap below CC0 + 0.1 m); "
-        "an artefact of SUMO's W99 regime A that VISSIM drivers do not have. CAVs between "
-        "zones always get the guard (within gamma + 1 m)",
+        "an artefact of SUMO's W99 regime A that VISSIM drivers do not have. CAVs driving W99 "
+        "(between zones, and switched ones inside a zone) always get the guard (within "
+        "gamma + 1 m)",
     )
     cav_decel_mps2: float = Field(
         2.4,

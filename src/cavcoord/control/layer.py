@@ -23,9 +23,11 @@ and a way to ask for a vehicle's leader; it returns the commands for the CAVs. W
 
 Speed modes: planned CAVs run with mode 0 (our commands only; foes already inside a junction
 are still regarded), guarded ones with 7, released and switched ones go back to SUMO's default
-31. Besides speed commands the layer sends deceleration commands: a switched CAV brakes for
-what W99 anticipates (a lower limit ahead, a yield line) at |u_min|, like its plan and like an
-HDV, and gets the gentler between-zones deceleration back when it leaves the zone.
+31. Besides speed commands the layer sends deceleration commands: a switched CAV anticipates
+what is ahead (a lower limit, a yield line) with the deceleration |u_min|, like its plan and
+like an HDV, and gets the gentler between-zones deceleration back when it leaves the zone.
+That sets how W99 plans its braking, not a bound on it: like an HDV, a switched CAV may brake
+up to the emergency deceleration when its leader forces it to.
 """
 
 from __future__ import annotations
@@ -332,9 +334,10 @@ class ControlLayer:
         """Leave the plan for the rest of the zone ('rear_end': follow the vehicle ahead,
         'yield': give way) and drive W99 with the plan's |u_min|; returns the release command.
 
-        W99 is the car-following model of study.md 4.6; a string-stable ACC law (constant time
-        gap delta) that switched CAVs followed before discharged queues so slowly that it
-        halved the roundabout entry's capacity at the high volume (README, "Rear-end switch").
+        W99 is the car-following model of study.md 4.6. A string-stable ACC law (constant time
+        gap delta) that switched CAVs followed before discharged the roundabout entry's queue
+        at 3.1 s per vehicle against W99's 2.7 s, and the high volume jammed (README,
+        "Rear-end switch").
         """
         vid = self.vehicle_ids[act.k]
         self.coordinators[act.route_zone.name].release(
