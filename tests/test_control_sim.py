@@ -119,14 +119,22 @@ def test_no_two_coordinated_cavs_from_conflicting_approaches_share_a_merging_zon
 
 
 def test_coordinated_cavs_keep_delta_in_control_zones(full_cav, scenario):
-    """Gaps measured on the trajectories, bumper to bumper, along each lane of the corridor."""
+    """Gaps measured on the trajectories, bumper to bumper, along each lane of the corridor.
+
+    A ramp vehicle joins the main road's lane where its junction lane ends (the start of
+    main_mid), not where the merging zone starts: inside the merging zone the two approaches
+    still run on separate junction lanes, and there the lateral constraint keeps them apart
+    (tested above).
+    """
     _, result = full_cav
     corridor = load_corridor(scenario, build_network(scenario))
     v = scenario.vehicles
     t = _trajectories(result)
     ramp_merge = corridor.route_zones["ramp"][0].merge_start_m
     shift = ramp_merge - scenario.merge.merge_position_m
-    on_ramp = (t.route == "ramp") & (t.position_m < ramp_merge)
+    joint = next(sp.start_m for sp in corridor.route_spans["ramp"] if sp.edge_id == "main_mid")
+    assert ramp_merge < joint < ramp_merge + scenario.merge.merging_zone_length_m
+    on_ramp = (t.route == "ramp") & (t.position_m < joint)
     t["lane"] = np.where(t.route == "roundabout", "adjacent", np.where(on_ramp, "ramp", "main"))
     t["lane_m"] = np.where((t.route == "ramp") & ~on_ramp, t.position_m - shift, t.position_m)
     t = t[t.lane != "adjacent"].sort_values(["time_s", "lane", "lane_m"])

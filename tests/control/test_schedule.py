@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from cavcoord.control.coordinator import (
     OptimalCoordination,
     RearEndCheck,
     ZoneCoordinator,
+    ZoneEntry,
     ZoneSpec,
     rear_end_safe,
 )
@@ -195,3 +197,39 @@ def test_the_rear_end_check_reuses_the_leader_samples_without_changing_an_answer
     # c1 reaches pz at 7.5 s and cruises on at 20 m/s: arriving at 8.6 s, 1.1 s behind it,
     # breaks delta; 9 s and later keep it
     assert answers == [True, True, True, True, True, False, True]
+
+
+def test_the_joined_lane_gap_holds_from_the_predecessors_crossing_to_ours():
+    """A main-road CAV braking at u_min towards t^m = 8.55 s behind a ramp CAV that crossed at
+    7.5 s: the gap at t^m is enough, but before it, on the joined lane, it was below delta."""
+    spec = ZoneSpec(
+        "merge",
+        "merge",
+        S,
+        frozenset({frozenset(("main", "ramp"))}),
+        joins_lane=True,
+        vehicle_length_m=5.0,
+    )
+    limits = Limits(-3.0, 1.5, 5.0, 40.0)
+    candidate = solve(1.0, 250.0, 31.0, 8.55, 400.0, limits)
+    assert candidate is not None and candidate.case == "u_min"
+
+    def case(ramp_tm):
+        """The entry behind a ramp CAV crossing at ramp_tm at 20 m/s, and the slack of the
+        candidate's gap to it (gap - delta) from ramp_tm to 8.55 s."""
+        ramp = solve(ramp_tm - 7.5, 83.0, 20.0, ramp_tm, 233.0, limits)
+        crossed = Crossing("r1", "cav", "ramp", ramp.tm, 20.0, ramp, 233.0)
+        entry = ZoneEntry(
+            "m1", spec, "main", 1.0, 250.0, 31.0, 400.0, limits, None, GAMMA, PHI, (crossed,)
+        )
+        t = np.append(np.arange(ramp_tm, 8.55, 0.1), 8.55)
+        p_own, v_own, _ = candidate.state(t)
+        gap = (ramp.state(t)[0] - 233.0) - (p_own - 400.0) - 5.0
+        return entry, gap - delta(v_own, GAMMA, PHI)
+
+    entry, slack = case(7.5)
+    assert slack[-1] > 0  # a check at t^m alone would accept it
+    assert slack.min() < -0.1
+    assert not rear_end_safe(entry, candidate)
+    entry, slack = case(6.5)  # a second earlier, the gap holds throughout
+    assert slack.min() > 0 and rear_end_safe(entry, candidate)

@@ -145,7 +145,9 @@ def rear_end_safe(entry: ZoneEntry, candidate: Trajectory, step_s: float = 0.1) 
     Gaps are compared in distance-to-merging-zone coordinates, so vehicles from different
     routes on one lane compare correctly. Against the same-lane CAV ahead the gap must hold
     throughout the control zone; where the approaches join one lane, the conflicting CAV
-    that crossed last is the one ahead after the merge, so the gap to it must hold at t^m.
+    that crossed last is the one ahead after the merge, so the gap to it must hold from its
+    merging time (when it may reach the joined lane ahead of us) to ours: checked at t^m
+    only, a CAV still decelerating to its t^m was briefly closer than delta behind it.
     If the entry gap is already below delta, the plan must not let it shrink further.
     """
     return RearEndCheck(entry, step_s)(candidate)
@@ -184,10 +186,12 @@ class RearEndCheck:
             if not np.all(gap >= required - 1e-6):
                 return False
         if self.crossed is not None:
-            p_other, _, _ = self.crossed.trajectory.state(candidate.tm)
-            _, v_own, _ = candidate.state(candidate.tm)
-            gap = float(p_other) - self.crossed.pz - length
-            if gap < entry.gamma + entry.phi * float(v_own) - 1e-6:
+            start = max(self.crossed.tm, candidate.t0)
+            t = np.append(np.arange(start, candidate.tm, self.step_s), candidate.tm)
+            p_other, _, _ = self.crossed.trajectory.state(t)
+            p_own, v_own, _ = candidate.state(t)
+            gap = (p_other - self.crossed.pz) - (p_own - entry.pz) - length
+            if np.any(gap < entry.gamma + entry.phi * v_own - 1e-6):
                 return False
         return True
 
