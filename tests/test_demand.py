@@ -102,5 +102,6 @@ def test_cavs_keep_the_study_headway_phi_between_zones_unless_told_otherwise(sce
     assert float(types.cav["cc1"]) == v.phi_s
     assert float(types.hdv["cc1"]) == v.w99.cc1_s
     assert float(types.cav["minGap"]) == v.gamma_m == v.w99.cc0_m
-    assert float(types.cav["decel"]) == v.cav_decel_mps2
+    # like HDVs, |u_min|; the control layer sets the gentler SRZ approach deceleration
+    assert float(types.cav["decel"]) == float(types.hdv["decel"]) == -v.u_min_mps2
     assert float(vehicle_types(with_vehicles(scenario, cav_cc1_s=0.9)).cav["cc1"]) == 0.9

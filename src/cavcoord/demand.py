@@ -97,9 +97,10 @@ class VehicleTypes:
 def vehicle_types(scenario: Scenario) -> VehicleTypes:
     """vTypes: W99 with the scenario's parameters; CAVs keep the speed limit exactly.
 
-    Between control zones CAVs drive the same W99 model with two differences, both scenario
-    fields: headway CC1 = phi (their safe time headway) and a gentler anticipation
-    deceleration, so that they reach each control zone in a state their plans can keep safe.
+    Between control zones CAVs drive the same W99 model with headway CC1 = phi (their safe time
+    headway, a scenario field), so that they reach each control zone at a gap their plans can
+    keep. Their deceleration is |u_min| like the HDVs'; on the way to the SRZ the control layer
+    sets a gentler one (vehicles.cav_decel_mps2).
 
     SUMO's W99 uses cc8 as its acceleration cap and ignores ``accel``, so the effective cc8 is
     min(cc8, u_max): the study's limit u_max applies to every vehicle.
@@ -135,7 +136,6 @@ def vehicle_types(scenario: Scenario) -> VehicleTypes:
         hdv["speedDev"] = "0"
     cav["speedDev"] = "0"
     cav["cc1"] = f"{v.phi_s if v.cav_cc1_s is None else v.cav_cc1_s:g}"
-    cav["decel"] = f"{v.cav_decel_mps2:g}"
     return VehicleTypes(hdv=hdv, cav=cav)
 
 

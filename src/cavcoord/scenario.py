@@ -211,9 +211,10 @@ class Vehicles(_Frozen):
     cav_decel_mps2: float = Field(
         2.4,
         gt=0,
-        description="deceleration with which CAVs between zones anticipate a lower speed limit "
-        "ahead; below |u_min| so they enter the SRZ control zone in a feasible state "
-        "(feasibility enforcement) [m/s^2]",
+        description="deceleration with which CAVs on their way to the speed reduction zone "
+        "(from the merging zone before it) anticipate its lower limit; below |u_min| so they "
+        "enter the SRZ control zone in a feasible state (feasibility enforcement). Elsewhere "
+        "outside their plans CAVs decelerate at |u_min| like HDVs [m/s^2]",
     )
     hdv_model: Literal["W99"] = Field("W99", description="car-following model of HDVs")
     w99: Wiedemann99 = Field(default_factory=Wiedemann99, description="W99 parameters")

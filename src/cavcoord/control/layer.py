@@ -23,11 +23,13 @@ and a way to ask for a vehicle's leader; it returns the commands for the CAVs. W
 
 Speed modes: planned CAVs run with mode 0 (our commands only; foes already inside a junction
 are still regarded), guarded ones with 7, released and switched ones go back to SUMO's default
-31. Besides speed commands the layer sends deceleration commands: a switched CAV anticipates
-what is ahead (a lower limit, a yield line) with the deceleration |u_min|, like its plan and
-like an HDV, and gets the gentler between-zones deceleration back when it leaves the zone.
-That sets how W99 plans its braking, not a bound on it: like an HDV, a switched CAV may brake
-up to the emergency deceleration when its leader forces it to.
+31. Besides speed commands the layer sends deceleration commands. Outside its plans a CAV
+anticipates what is ahead (a lower limit, a yield line) with the deceleration |u_min|, like
+its plan and like an HDV, except on its way to a speed reduction zone: there it anticipates
+the lower limit more gently (vehicles.cav_decel_mps2), so that it enters the SRZ control zone
+in a state its plan can brake from (feasibility enforcement). A switched CAV gets |u_min|
+back. This sets how W99 plans its braking, not a bound on it: like an HDV, a CAV driving W99
+may brake up to the emergency deceleration when its leader forces it to.
 """
 
 from __future__ import annotations
@@ -146,9 +148,10 @@ class ControlLayer:
     guard_hdvs: bool = False  # the creep guard for HDVs too (scenario vehicles.hdv_creep_guard)
     # W99 CC0: below it, SUMO's W99 stops braking for a stopped leader [m]
     hdv_standstill_m: float = 1.5
-    # the deceleration of CAVs between zones (vehicles.cav_decel_mps2), restored when a
-    # switched CAV leaves its zone [m/s^2]; None leaves decelerations alone
-    between_decel: float | None = None
+    # the deceleration of CAVs on their way to a speed reduction zone (vehicles.cav_decel_mps2)
+    # [m/s^2]; elsewhere, outside their plans, CAVs decelerate at |u_min| like HDVs. None
+    # leaves decelerations alone.
+    srz_approach_decel: float | None = None
     coordinators: dict[str, ZoneCoordinator] = field(init=False)
     next_boundary: np.ndarray = field(init=False)
     _cursor: np.ndarray = field(init=False)
@@ -200,6 +203,23 @@ class ControlLayer:
                 self._foes[_key(rz)] = tuple(
                     sorted(a for a in approaches if spec.conflicting(a, rz.approach))
                 )
+        # the deceleration each vehicle has now (a CAV's vType has |u_min|), and per route the
+        # one for the stretch after each of its zones: gentler if the next zone is an SRZ
+        self._decel = np.full(count, -self.u_min)
+        self._decel_after: dict[str, list[float]] = {}
+        for route, zones in self.route_zones.items():
+            kinds = [self.coordinators[rz.name].spec.kind for rz in zones]
+            self._decel_after[route] = [
+                self.srz_approach_decel
+                if i + 1 < len(kinds)
+                and kinds[i + 1] == "speed_reduction"
+                and self.srz_approach_decel is not None
+                else -self.u_min
+                for i in range(len(kinds))
+            ]
+            # the corridor's order puts the merge or the roundabout first on every route, so
+            # a CAV starts at its vType's |u_min|
+            assert not kinds or kinds[0] != "speed_reduction", route
         self._cursor = np.zeros(count, dtype=np.int64)
         first = {r: (b[0][0] if b else math.inf) for r, b in self._boundaries.items()}
         self.next_boundary = np.array([first[r] for r in self.routes], dtype=float)
@@ -349,9 +369,15 @@ class ControlLayer:
         act.event["switched"] = True
         act.event["switch_time_s"] = now
         act.event["switch_reason"] = reason
-        if self.between_decel is not None:
-            self._pending.append((vid, -self.u_min, MODE_DECEL))
+        self._set_decel(act.k, -self.u_min)
         return vid, -1.0, MODE_RELEASE
+
+    def _set_decel(self, k: int, decel: float) -> None:
+        """Give a CAV this deceleration, with a command if it has another one now."""
+        if self.srz_approach_decel is None or not self._is_cav[k] or self._decel[k] == decel:
+            return
+        self._decel[k] = decel
+        self._pending.append((self.vehicle_ids[k], decel, MODE_DECEL))
 
     def _safe_speed(self, gap: float, v_leader: float) -> float:
         """Largest speed from which the CAV can brake at u_min to its leader's speed before
@@ -408,7 +434,7 @@ class ControlLayer:
             elif kind == ENTER_MERGING:
                 self._reach_merging(now, k, position, speed, at)
             else:
-                self._exit(k)
+                self._exit(k, self._decel_after[route][zone_i])
             self._cursor[k] += 1
         self.next_boundary[k] = (
             points[self._cursor[k]][0] if self._cursor[k] < len(points) else math.inf
@@ -488,17 +514,17 @@ class ControlLayer:
             act.event["realised_cost"] = act.effort
             act.mode = "merging"
 
-    def _exit(self, k: int) -> None:
+    def _exit(self, k: int, decel_after: float) -> None:
+        """A vehicle left its merging zone: released, and with the deceleration of the stretch
+        ahead (the gentler one on the way to an SRZ, where a CAV must arrive in a state its
+        plan can brake from)."""
         self._controlled.pop(k, None)
         act = self.active.pop(k, None)
-        if act is None:
-            return
-        self._forget(act)
-        vid = self.vehicle_ids[k]
-        if act.mode in ("plan", "merging"):
-            self._pending.append((vid, -1.0, MODE_RELEASE))
-        elif act.mode in ("following", "yield") and self.between_decel is not None:
-            self._pending.append((vid, self.between_decel, MODE_DECEL))
+        if act is not None:
+            self._forget(act)
+            if act.mode in ("plan", "merging"):
+                self._pending.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
+        self._set_decel(k, decel_after)
 
     def vehicle_left(self, k: int) -> None:
         """A vehicle left the network: drop it from any zone it was in."""
@@ -579,5 +605,5 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
         controller=controller or OptimalCoordination(),
         guard_hdvs=v.hdv_creep_guard,
         hdv_standstill_m=v.w99.cc0_m,
-        between_decel=v.cav_decel_mps2,
+        srz_approach_decel=v.cav_decel_mps2,
     )
