@@ -99,7 +99,6 @@ def main() -> None:
         f"{'CAV %':>5} {'veh':>6} {'whole s':>8} {'sim s':>7} {'sumo s':>7} {'whole/x':>8} "
         f"{'sim/x':>6} {'peak MB':>8} {'sumo MB':>8} {'us/veh-step':>11} {'ctrl %':>7}"
     )
-    traffic = []
     for p, rows in runs.items():
         whole = [r["wall"] / r["bare"] for r in rows]
         inner = [r["wall_s"] / r["bare"] for r in rows]
@@ -116,19 +115,18 @@ def main() -> None:
             f"{median(whole):8.2f} {median(inner):6.2f} {max(r['mem'] for r in rows):8.0f} "
             f"{max(r['bare_mem'] for r in rows):8.0f} {cost} {share:7.1f}"
         )
-        traffic.append((p, rows))
     print(
-        f"\n{'CAV %':>5} {'traffic x':>9} {'us/veh-step in our steps':>25} {'bare run':>9} "
+        f"\n{'CAV %':>5} {'traffic x':>9} {'us/veh-step in our steps':>25} {'bare whole':>10} "
         f"{'whole / (sumo x traffic)':>25} {'floor / sumo':>12}"
     )
-    for p, rows in traffic:
+    for p, rows in runs.items():
         factor = [r["vehicle_steps"] / r["bare_vehicle_steps"] for r in rows]
         ours = [r["sumo_step_wall_s"] / r["vehicle_steps"] * 1e6 for r in rows]
         theirs = [r["bare"] / r["bare_vehicle_steps"] * 1e6 for r in rows]
         equal = [r["wall"] / (r["bare"] * f) for r, f in zip(rows, factor, strict=True)]
         floor = [r["floor"] / r["bare"] for r in rows]
         print(
-            f"{p:5g} {median(factor):9.2f} {median(ours):25.2f} {median(theirs):9.2f} "
+            f"{p:5g} {median(factor):9.2f} {median(ours):25.2f} {median(theirs):10.2f} "
             f"{median(equal):25.2f} {median(floor):12.2f}"
         )
     if 100.0 in runs:

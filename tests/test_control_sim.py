@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from helpers import deterministic_drivers, lone_vehicle
+from helpers import deterministic_drivers, lone_vehicle, with_vehicles
 
 from cavcoord.control.layer import approach_of
 from cavcoord.network import build_network, load_corridor
@@ -314,3 +314,24 @@ def test_switched_cavs_keep_the_speed_reduction_limit_too(mixed, scenario):
         assert len(switched) > 10
         speeds = _cav_speeds_inside_the_srz(result, scenario)
         assert len(speeds) > 100 and speeds.max() <= limit + 1e-6
+
+
+def test_switch_gaps_are_bumper_to_bumper_also_when_gamma_is_not_cc0(scenario, tmp_path):
+    """SUMO's leader gap leaves out the follower's minGap, which for a CAV is gamma: the gap a
+    switch records must equal the bumper gap on the trajectories (gamma 2.5 m, CC0 1.5 m)."""
+    apart = with_vehicles(scenario, gamma_m=2.5)
+    config = RunConfig(apart, "high", 100, 1, 600.0, record_interval_s=0.1)
+    result = simulate(config, tmp_path / "sumo")
+    events = _events(result)
+    t = _trajectories(result).set_index(["vehicle_id", "time_s"])
+    switched = events[(events.switch_reason == "rear_end") & events.switch_leader.str.len().gt(0)]
+    rows = []
+    for e in switched.itertuples():
+        own = t.loc[(e.vehicle_id, e.switch_time_s)]
+        key = (e.switch_leader, e.switch_time_s)
+        if key in t.index and t.loc[key, "route"] == own.route == "main":
+            measured = t.loc[key, "position_m"] - apart.vehicles.length_m - own.position_m
+            rows.append((e.switch_gap_m, measured))
+    assert len(rows) > 20
+    recorded, measured = np.array(rows).T
+    np.testing.assert_allclose(recorded, measured, atol=1e-6)

@@ -101,7 +101,9 @@ def test_cavs_keep_the_study_headway_phi_between_zones_unless_told_otherwise(sce
     types = vehicle_types(scenario)
     assert float(types.cav["cc1"]) == v.phi_s
     assert float(types.hdv["cc1"]) == v.w99.cc1_s
-    assert float(types.cav["minGap"]) == v.gamma_m == v.w99.cc0_m
+    # CC0 is gamma for CAVs, also where the scenario sets them apart
+    apart = vehicle_types(with_vehicles(scenario, gamma_m=2.5))
+    assert float(apart.cav["minGap"]) == 2.5 and float(apart.hdv["minGap"]) == v.w99.cc0_m
     # like HDVs, |u_min|; the control layer sets the gentler SRZ approach deceleration
     assert float(types.cav["decel"]) == float(types.hdv["decel"]) == -v.u_min_mps2
     assert float(vehicle_types(with_vehicles(scenario, cav_cc1_s=0.9)).cav["cc1"]) == 0.9

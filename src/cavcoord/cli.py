@@ -210,7 +210,6 @@ def study(
         workers = max(1, min(os.cpu_count() or 1, total))
     where = f"the Dask scheduler at {dask}" if dask else f"{workers} local worker(s)"
     err.print(f"study '{resolved.study.name}': {total} runs on {where}; writing {out}")
-    failures: list[str] = []
     with _progress_bar("runs", "{task.completed}/{task.total}", quiet) as bar:
         task = bar.add_task("runs", total=total)
 
@@ -226,7 +225,6 @@ def study(
                     f"run {row['volume']} {row['penetration']:g} % seed {row['seed']} "
                     f"failed: {row['error']}"
                 )
-                failures.append(line)
                 bar.console.print(line, highlight=False, markup=False)
 
         try:

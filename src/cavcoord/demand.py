@@ -135,6 +135,7 @@ def vehicle_types(scenario: Scenario) -> VehicleTypes:
     if sd == 0:
         hdv["speedDev"] = "0"
     cav["speedDev"] = "0"
+    cav["minGap"] = f"{v.gamma_m:g}"  # W99's CC0: its desired gap is then gamma + CC1 v
     cav["cc1"] = f"{v.phi_s if v.cav_cc1_s is None else v.cav_cc1_s:g}"
     return VehicleTypes(hdv=hdv, cav=cav)
 

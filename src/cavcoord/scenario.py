@@ -219,6 +219,15 @@ class Vehicles(_Frozen):
     hdv_model: Literal["W99"] = Field("W99", description="car-following model of HDVs")
     w99: Wiedemann99 = Field(default_factory=Wiedemann99, description="W99 parameters")
 
+    @model_validator(mode="after")
+    def _gentler_srz_approach(self) -> Vehicles:
+        if self.cav_decel_mps2 > -self.u_min_mps2:
+            raise ValueError(
+                f"cav_decel_mps2 = {self.cav_decel_mps2:g} must not exceed |u_min_mps2| = "
+                f"{-self.u_min_mps2:g}: it is the gentler deceleration on the way to the SRZ"
+            )
+        return self
+
 
 class VolumeLevel(_Frozen):
     """Hourly demand of one volume level."""

@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 from cavcoord import __version__, sumo_version
 from cavcoord.control.coordinator import Controller
 from cavcoord.control.layer import LOOKAHEAD_M, MODE_DECEL, MODE_RELEASE, build_control_layer
-from cavcoord.demand import generate_demand, write_routes
+from cavcoord.demand import KIND_CAV, KIND_HDV, generate_demand, write_routes
 from cavcoord.errors import UserError
 from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l
 from cavcoord.metrics import run_metrics
@@ -298,13 +298,15 @@ def simulate(
     commanded_vehicle_steps = 0
     sumo_step_s = 0.0  # wall time inside SUMO's own simulation steps [s]
     vehicle_steps = 0  # vehicles in the network, summed over the steps
-    min_gap = scenario.vehicles.w99.cc0_m
+    # SUMO's leader gap leaves out the follower's own minGap (W99's CC0: gamma for CAVs)
+    standstill = {KIND_CAV: scenario.vehicles.gamma_m, KIND_HDV: scenario.vehicles.w99.cc0_m}
+    min_gap_of = {vid: standstill[kind] for vid, kind in kind_of.items()}
 
     def leader(vid: str) -> tuple[str, float] | None:
         found = get_leader(vid, LOOKAHEAD_M)
         if not found or not found[0]:
             return None
-        return found[0], found[1] + min_gap  # SUMO's gap excludes minGap: net bumper gap
+        return found[0], found[1] + min_gap_of[vid]  # the net bumper gap
 
     libsumo.start(
         [

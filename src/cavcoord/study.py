@@ -34,7 +34,6 @@ from cavcoord.errors import UserError
 from cavcoord.scenario import (
     Scenario,
     _Frozen,
-    builtin_names,
     load_scenario,
     read_toml_spec,
     validate_model,
@@ -159,11 +158,6 @@ class ResolvedStudy:
         data.pop("description")
         data["scenario_hash"] = self.scenario.content_hash()
         return data
-
-
-def builtin_studies() -> list[str]:
-    """Names of the studies shipped with the package."""
-    return builtin_names("studies")
 
 
 def load_study(spec: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Study:

@@ -170,7 +170,6 @@ class RearEndCheck:
         self._p_ahead = np.empty(0)
 
     def __call__(self, candidate: Trajectory) -> bool:
-        entry, length = self.entry, self.entry.zone.vehicle_length_m
         if self.ahead is not None:
             t = np.arange(candidate.t0, candidate.tm + self.step_s / 2, self.step_s)
             if len(self._p_ahead) < len(t):
@@ -178,22 +177,27 @@ class RearEndCheck:
                 horizon = candidate.t0 + 2.0 * (candidate.tm - candidate.t0)
                 grid = np.arange(candidate.t0, horizon + self.step_s / 2, self.step_s)
                 self._p_ahead = self.ahead.trajectory.state(grid)[0]
-            p_ahead = self._p_ahead[: len(t)]
-            p_own, v_own, _ = candidate.state(t)
-            gap = (p_ahead - self.ahead.pz) - (p_own - entry.pz) - length
-            required = entry.gamma + entry.phi * v_own
+            gap, required = self._gap(self.ahead, self._p_ahead[: len(t)], candidate, t)
             required = np.minimum(required, gap[0]) if gap[0] < required[0] else required
             if not np.all(gap >= required - 1e-6):
                 return False
         if self.crossed is not None:
             start = max(self.crossed.tm, candidate.t0)
             t = np.append(np.arange(start, candidate.tm, self.step_s), candidate.tm)
-            p_other, _, _ = self.crossed.trajectory.state(t)
-            p_own, v_own, _ = candidate.state(t)
-            gap = (p_other - self.crossed.pz) - (p_own - entry.pz) - length
-            if np.any(gap < entry.gamma + entry.phi * v_own - 1e-6):
+            gap, required = self._gap(
+                self.crossed, self.crossed.trajectory.state(t)[0], candidate, t
+            )
+            if np.any(gap < required - 1e-6):
                 return False
         return True
+
+    def _gap(self, other: Crossing, p_other, candidate: Trajectory, t):
+        """The bumper gap from the candidate to ``other`` (at positions p_other) at times t,
+        in distance-to-merging-zone coordinates, and delta at the candidate's speed [m]."""
+        entry = self.entry
+        p_own, v_own, _ = candidate.state(t)
+        gap = (p_other - other.pz) - (p_own - entry.pz) - entry.zone.vehicle_length_m
+        return gap, entry.gamma + entry.phi * v_own
 
 
 def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:

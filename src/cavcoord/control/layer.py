@@ -206,20 +206,16 @@ class ControlLayer:
         # the deceleration each vehicle has now (a CAV's vType has |u_min|), and per route the
         # one for the stretch after each of its zones: gentler if the next zone is an SRZ
         self._decel = np.full(count, -self.u_min)
-        self._decel_after: dict[str, list[float]] = {}
+        self._decel_after: dict[str, list[float | None]] = {}
         for route, zones in self.route_zones.items():
             kinds = [self.coordinators[rz.name].spec.kind for rz in zones]
-            self._decel_after[route] = [
-                self.srz_approach_decel
-                if i + 1 < len(kinds)
-                and kinds[i + 1] == "speed_reduction"
-                and self.srz_approach_decel is not None
-                else -self.u_min
-                for i in range(len(kinds))
-            ]
-            # the corridor's order puts the merge or the roundabout first on every route, so
+            # the scenario's order puts the merge or the roundabout first on every route, so
             # a CAV starts at its vType's |u_min|
             assert not kinds or kinds[0] != "speed_reduction", route
+            self._decel_after[route] = [
+                self.srz_approach_decel if after == "speed_reduction" else -self.u_min
+                for after in [*kinds[1:], None]
+            ]
         self._cursor = np.zeros(count, dtype=np.int64)
         first = {r: (b[0][0] if b else math.inf) for r, b in self._boundaries.items()}
         self.next_boundary = np.array([first[r] for r in self.routes], dtype=float)
@@ -372,9 +368,10 @@ class ControlLayer:
         self._set_decel(act.k, -self.u_min)
         return vid, -1.0, MODE_RELEASE
 
-    def _set_decel(self, k: int, decel: float) -> None:
-        """Give a CAV this deceleration, with a command if it has another one now."""
-        if self.srz_approach_decel is None or not self._is_cav[k] or self._decel[k] == decel:
+    def _set_decel(self, k: int, decel: float | None) -> None:
+        """Give a CAV this deceleration, with a command if it has another one now (None,
+        with ``srz_approach_decel`` None: leave it)."""
+        if decel is None or not self._is_cav[k] or self._decel[k] == decel:
             return
         self._decel[k] = decel
         self._pending.append((self.vehicle_ids[k], decel, MODE_DECEL))
@@ -514,7 +511,7 @@ class ControlLayer:
             act.event["realised_cost"] = act.effort
             act.mode = "merging"
 
-    def _exit(self, k: int, decel_after: float) -> None:
+    def _exit(self, k: int, decel_after: float | None) -> None:
         """A vehicle left its merging zone: released, and with the deceleration of the stretch
         ahead (the gentler one on the way to an SRZ, where a CAV must arrive in a state its
         plan can brake from)."""

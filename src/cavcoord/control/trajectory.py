@@ -103,6 +103,12 @@ class Trajectory:
         return self.arcs[-1].t_end
 
     def terminal_state(self) -> tuple[float, float, float]:
+        """Position, speed and control at tm (computed once: the loop asks for the crossing
+        speed every step)."""
+        return self._terminal
+
+    @cached_property
+    def _terminal(self) -> tuple[float, float, float]:
         return self.arcs[-1].end_state()
 
     def cost(self) -> float:
