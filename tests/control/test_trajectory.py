@@ -14,6 +14,7 @@ from cavcoord.control.trajectory import (
     earliest_feasible,
     free_cost,
     free_feasible,
+    min_headway_slack,
     plan,
     solve,
     unconstrained_fixed,
@@ -246,3 +247,36 @@ def test_reported_edge_cases():
     assert earliest_feasible(0, 0, 2.1, 75.0, 150.0, limits) is None
     # the u-bound arc holding exactly to the end (ramp of length 0) must not divide by zero
     assert solve(0, 0, 10, 4, 16, limits) is None
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.tuples(st.floats(3.0, 30.0), st.floats(40.0, 200.0), st.floats(0.4, 4.0)),
+    st.tuples(st.floats(3.0, 30.0), st.floats(40.0, 200.0), st.floats(0.4, 4.0)),
+    st.floats(-3.0, 3.0),  # the follower's entry after the leader's [s]
+    st.floats(-60.0, 60.0),  # distance [m]
+    st.floats(0.0, 2.0),  # phi [s]
+    st.floats(0.0, 1.3),
+    st.floats(0.0, 1.5),  # the window from the follower's entry on, in units of its T
+)
+def test_the_exact_headway_slack_is_the_least_of_a_dense_sampling(
+    lead, follow, offset, distance, phi, a, b
+):
+    """Piecewise cubic in closed form: never above any sample (it is a true minimum), and
+    within one sample step's change of the least sample (it is not below it)."""
+    limits = Limits(-3.0, 1.5, 2.0, 40.0)
+    v0, D, stretch = lead
+    leader = solve(0.0, 0.0, v0, stretch * D / v0, D, limits)
+    v0, D, stretch = follow
+    follower = solve(offset, -10.0, v0, offset + stretch * D / v0, D - 10.0, limits)
+    assume(leader is not None and follower is not None)
+    T = follower.tm - follower.t0
+    start, end = follower.t0 + a * T, follower.t0 + b * T
+    slack = min_headway_slack(follower, leader, start, end, distance, phi)
+    t = np.linspace(start, end, 20001) if end > start else np.array([end])
+    p_f, v_f, _ = follower.state(t)
+    sampled = leader.state(t)[0] - p_f - distance - phi * v_f
+    assert slack <= sampled.min() + 1e-9
+    # between two samples the slack cannot fall below them by more than one step's change
+    step = float(np.abs(np.diff(sampled)).max()) if len(sampled) > 1 else 0.0
+    assert slack >= sampled.min() - step - 1e-9

@@ -23,10 +23,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple, Protocol, runtime_checkable
 
-import numpy as np
-
 from cavcoord.control.schedule import Crossing, hdv_estimate, merging_time
-from cavcoord.control.trajectory import InfeasibleError, Limits, Trajectory, plan
+from cavcoord.control.trajectory import (
+    InfeasibleError,
+    Limits,
+    Trajectory,
+    min_headway_slack,
+    plan,
+)
 
 
 @dataclass(frozen=True)
@@ -139,65 +143,53 @@ def fifo_recursion(entry: ZoneEntry) -> float:
     )
 
 
-def rear_end_safe(entry: ZoneEntry, candidate: Trajectory, step_s: float = 0.1) -> bool:
+def rear_end_safe(entry: ZoneEntry, candidate: Trajectory) -> bool:
     """Whether a candidate keeps the bumper gap to the planned CAVs ahead at delta or more.
 
     Gaps are compared in distance-to-merging-zone coordinates, so vehicles from different
-    routes on one lane compare correctly. Against the same-lane CAV ahead the gap must hold
+    routes on one lane compare correctly, and in continuous time (`min_headway_slack`, exact
+    for the piecewise-cubic positions). Against the same-lane CAV ahead the gap must hold
     throughout the control zone; where the approaches join one lane, the conflicting CAV
     that crossed last is the one ahead after the merge, so the gap to it must hold from its
     merging time (when it may reach the joined lane ahead of us) to ours: checked at t^m
     only, a CAV still decelerating to its t^m was briefly closer than delta behind it.
-    If the entry gap is already below delta, the plan must not let it shrink further.
+    If the entry gap is already short of delta, the plan must not let the shortfall
+    (delta minus the gap) grow.
     """
-    return RearEndCheck(entry, step_s)(candidate)
+    return RearEndCheck(entry)(candidate)
 
 
 class RearEndCheck:
-    """`rear_end_safe` for the candidates of one entry: the planner tries several merging
-    times, so the same-lane CAV ahead is sampled once on the time grid (every candidate
-    starts at the entry time) and each candidate reuses the prefix it needs."""
+    """`rear_end_safe` for the candidates of one entry (the planner tries several merging
+    times): the vehicles ahead are looked up once."""
 
-    def __init__(self, entry: ZoneEntry, step_s: float = 0.1) -> None:
+    def __init__(self, entry: ZoneEntry) -> None:
         self.entry = entry
-        self.step_s = step_s
         self.ahead = next((c for c in reversed(entry.same_lane) if c.trajectory is not None), None)
         self.crossed = None
         if entry.zone.joins_lane:
             self.crossed = next(
                 (c for c in reversed(entry.conflict_lane) if c.trajectory is not None), None
             )
-        self._p_ahead = np.empty(0)
 
     def __call__(self, candidate: Trajectory) -> bool:
         if self.ahead is not None:
-            t = np.arange(candidate.t0, candidate.tm + self.step_s / 2, self.step_s)
-            if len(self._p_ahead) < len(t):
-                # a grid from the same start with the same step: its prefix is t, bit for bit
-                horizon = candidate.t0 + 2.0 * (candidate.tm - candidate.t0)
-                grid = np.arange(candidate.t0, horizon + self.step_s / 2, self.step_s)
-                self._p_ahead = self.ahead.trajectory.state(grid)[0]
-            gap, required = self._gap(self.ahead, self._p_ahead[: len(t)], candidate, t)
-            required = np.minimum(required, gap[0]) if gap[0] < required[0] else required
-            if not np.all(gap >= required - 1e-6):
+            at_entry = self._slack(self.ahead, candidate, candidate.t0, candidate.t0)
+            slack = self._slack(self.ahead, candidate, candidate.t0, candidate.tm)
+            if slack < min(0.0, at_entry) - 1e-6:
                 return False
         if self.crossed is not None:
             start = max(self.crossed.tm, candidate.t0)
-            t = np.append(np.arange(start, candidate.tm, self.step_s), candidate.tm)
-            gap, required = self._gap(
-                self.crossed, self.crossed.trajectory.state(t)[0], candidate, t
-            )
-            if np.any(gap < required - 1e-6):
+            if self._slack(self.crossed, candidate, start, candidate.tm) < -1e-6:
                 return False
         return True
 
-    def _gap(self, other: Crossing, p_other, candidate: Trajectory, t):
-        """The bumper gap from the candidate to ``other`` (at positions p_other) at times t,
-        in distance-to-merging-zone coordinates, and delta at the candidate's speed [m]."""
+    def _slack(self, other: Crossing, candidate: Trajectory, start: float, end: float) -> float:
+        """The least bumper gap from the candidate to ``other`` minus delta at the
+        candidate's speed, over [start, end] [m]."""
         entry = self.entry
-        p_own, v_own, _ = candidate.state(t)
-        gap = (p_other - other.pz) - (p_own - entry.pz) - entry.zone.vehicle_length_m
-        return gap, entry.gamma + entry.phi * v_own
+        distance = other.pz - entry.pz + entry.zone.vehicle_length_m + entry.gamma
+        return min_headway_slack(candidate, other.trajectory, start, end, distance, entry.phi)
 
 
 def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:

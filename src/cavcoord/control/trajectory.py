@@ -166,6 +166,36 @@ class Trajectory:
         return p, v, u
 
     @cached_property
+    def breakpoints(self) -> tuple[float, ...]:
+        """The times where the motion changes its polynomial: arc starts, and tm [s]."""
+        return (*(a.t_start for a in self.arcs), self.tm)
+
+    def taylor(self, t: float, within: float) -> tuple[float, float, float, float]:
+        """Position, speed, control and jerk at ``t`` of the piece that holds on [t, within]
+        (no breakpoint may lie strictly between the two): the motion there is exactly
+        p(t + x) = p + v x + u x^2 / 2 + jerk x^3 / 6. Before t0 the entry position holds
+        (as in `state`), after tm the terminal speed."""
+        middle = 0.5 * (t + within)
+        if middle >= self.tm:
+            pm, vm, _ = self.terminal_state()
+            return pm + vm * (t - self.tm), vm, 0.0, 0.0
+        if middle < self.t0:
+            return self.arcs[0].p0, 0.0, 0.0, 0.0
+        arc = self.arcs[0]
+        for candidate in reversed(self.arcs):
+            if candidate.t_start <= middle:
+                arc = candidate
+                break
+        tau = t - arc.t_start
+        j = arc.jerk
+        return (
+            arc.p0 + arc.v0 * tau + 0.5 * arc.u0 * tau**2 + j * tau**3 / 6.0,
+            arc.v0 + arc.u0 * tau + 0.5 * j * tau**2,
+            arc.u0 + j * tau,
+            j,
+        )
+
+    @cached_property
     def _arc_table(self) -> tuple[np.ndarray, np.ndarray]:
         """The arcs' start times, and their p0, v0, u0, jerk and end times as rows (built once
         per trajectory: `state` is called many times on the same plan)."""
@@ -191,6 +221,53 @@ class Trajectory:
         if v_terminal_max is not None and self.terminal_state()[1] > v_terminal_max + TOL:
             found.append("terminal_speed")
         return found
+
+
+def min_headway_slack(
+    follower: Trajectory,
+    leader: Trajectory,
+    start: float,
+    end: float,
+    distance: float,
+    phi: float,
+) -> float:
+    """The least of p_l(t) - p_f(t) - distance - phi * v_f(t) over t in [start, end] (at
+    ``end`` alone if end <= start), exactly; the window starts at the follower's t0 or later.
+
+    With distance = (pz_l - pz_f) + l + gamma this is the leader's bumper gap minus
+    delta(v_f) in distance-to-merging-zone coordinates. Between consecutive breakpoints of
+    the two trajectories the expression is a cubic in t, so its least value is at a piece's
+    end or where its derivative vanishes (`models.md` 4: u is linear per arc).
+    """
+    if end <= start:
+        start = end
+    cuts = sorted({start, end, *(b for b in (*follower.breakpoints, *leader.breakpoints))})
+    cuts = [c for c in cuts if start <= c <= end]
+    best = math.inf
+    for a, b in zip(cuts, cuts[1:] if len(cuts) > 1 else cuts, strict=False):
+        pf, vf, uf, jf = follower.taylor(a, b)
+        pl, vl, ul, jl = leader.taylor(a, b)
+        c0 = pl - pf - distance - phi * vf
+        c1 = vl - vf - phi * uf
+        c2 = 0.5 * (ul - uf - phi * jf)
+        c3 = (jl - jf) / 6.0
+        length = b - a
+        best = min(best, c0, c0 + length * (c1 + length * (c2 + length * c3)))
+        for x in _quadratic_roots(3.0 * c3, 2.0 * c2, c1):
+            if 0.0 < x < length:
+                best = min(best, c0 + x * (c1 + x * (c2 + x * c3)))
+    return best
+
+
+def _quadratic_roots(a: float, b: float, c: float) -> tuple[float, ...]:
+    """Real roots of a x^2 + b x + c (numerically stable; a linear equation if a = 0)."""
+    if a == 0.0:
+        return (-c / b,) if b != 0.0 else ()
+    disc = b * b - 4.0 * a * c
+    if disc < 0.0:
+        return ()
+    q = -0.5 * (b + math.copysign(math.sqrt(disc), b))
+    return (q / a, c / q) if q != 0.0 else (0.0,)
 
 
 def _chain(t0: float, p0: float, v0: float, pieces: list[tuple[float, float, float]]) -> tuple:
