@@ -11,6 +11,7 @@ from scipy.optimize import minimize
 from cavcoord.control.trajectory import (
     InfeasibleError,
     Limits,
+    _capped_braking,
     earliest_feasible,
     free_cost,
     free_feasible,
@@ -213,6 +214,31 @@ def test_terminal_speed_cap_for_the_speed_reduction_zone():
     assert v[-1] <= 18.6 + 1e-6
     assert u.min() >= limits.u_min - 1e-6
     assert trajectory.tm > D / v0  # it had to slow down, so it arrives later
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(5.0, 40.0), st.floats(20.0, 200.0), st.floats(0.3, 3.0), st.floats(5.0, 25.0))
+def test_braking_to_the_cap_joins_its_cubic_with_a_continuous_control(v0, D, stretch, cap):
+    """The closed-form length of the u_min arc: u is continuous where the fixed-speed cubic
+    takes over, and the trajectory ends at (D, cap); where no such length exists, no sampled
+    split of the braking time gives a continuous control either."""
+    limits = Limits(-3.0, 1.5, 2.0, 40.0)
+    T = stretch * D / v0
+    found = list(_capped_braking(0.0, 0.0, v0, T, D, limits, cap))
+    if found:
+        trajectory = found[0][1]
+        first, cubic = trajectory.arcs[0], trajectory.arcs[-1]
+        assert first.u0 == limits.u_min and first.jerk == 0.0
+        assert cubic.u0 == pytest.approx(limits.u_min, abs=1e-8)
+        p, v, _ = trajectory.terminal_state()
+        assert p == pytest.approx(D, abs=1e-8) and v == pytest.approx(cap, abs=1e-8)
+        return
+    # the cubic's start control minus u_min, on a grid of u_min arc lengths: no sign change
+    high = min(T, (v0 - cap) / 3.0) if v0 > cap else 0.0
+    s = np.linspace(0.0, high, 401)[:-1]
+    p1, v1, rest = v0 * s - 1.5 * s * s, v0 - 3.0 * s, T - s
+    mismatch = 2.0 * (3.0 * (D - p1) - rest * (2.0 * v1 + cap)) / rest**2 + 3.0
+    assert len(s) == 0 or np.all(mismatch > -1e-9) or np.all(mismatch < 1e-9)
 
 
 def test_delayed_when_the_requested_time_is_too_early():

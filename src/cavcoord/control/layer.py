@@ -86,22 +86,22 @@ CONFLICTS = {
 
 
 class _ByVehicle:
-    """Read one of the loop's per-step arrays by vehicle index, without building a dict."""
+    """Read one of the loop's per-step arrays by vehicle index, without building a dict
+    each step: the values as Python floats, and the vehicles' slots in them (rebuilt only
+    when the set of vehicles in the network changes)."""
 
     __slots__ = ("values", "slot")
 
-    def __init__(self, values: np.ndarray, slot: np.ndarray) -> None:
+    def __init__(self, values: list[float], slot: dict[int, int]) -> None:
         self.values = values
         self.slot = slot
 
     def get(self, k: int, default: float | None = None) -> float | None:
-        if k < 0:
-            return default
-        j = self.slot[k]
-        return default if j < 0 else float(self.values[j])
+        j = self.slot.get(k)
+        return default if j is None else self.values[j]
 
     def __getitem__(self, k: int) -> float:
-        return float(self.values[self.slot[k]])
+        return self.values[self.slot[k]]
 
 
 @dataclass
@@ -186,8 +186,8 @@ class ControlLayer:
             self._boundaries[route] = sorted(points)
         count = len(self.vehicle_ids)
         self._index_of = {vid: k for k, vid in enumerate(self.vehicle_ids)}
-        # where each vehicle sits in the loop's current arrays (-1: not in the network)
-        self._slot = np.full(count, -1, dtype=np.int64)
+        # where each vehicle sits in the loop's current arrays (absent: not in the network)
+        self._slot: dict[int, int] = {}
         self._index_seen = np.empty(0, dtype=np.int64)
         self._is_cav = np.asarray(self.kinds) == "cav"
         self._any_guard = self.guard_hdvs or bool(self._is_cav.any())
@@ -252,12 +252,11 @@ class ControlLayer:
         commands += self._creep_guard(index, speeds, leader, previous_speeds)
         if not self._controlled:
             return commands
-        if index is not self._index_seen:
-            self._slot[self._index_seen] = -1
-            self._slot[index] = np.arange(len(index))
+        if index is not self._index_seen:  # the loop builds a new array when the set changes
+            self._slot = dict(zip(index.tolist(), range(len(index)), strict=True))
             self._index_seen = index
-        speed_of = _ByVehicle(speeds, self._slot)
-        positions_of = _ByVehicle(positions, self._slot)
+        speed_of = _ByVehicle(speeds.tolist(), self._slot)
+        positions_of = _ByVehicle(positions.tolist(), self._slot)
         for k, act in list(self._controlled.items()):
             v = speed_of.get(k)
             if v is None:
@@ -281,10 +280,12 @@ class ControlLayer:
         commands = []
         if not self._any_guard:
             return commands
-        slow = (speeds > 0.0) & (speeds < CREEP_SPEED_MPS)
-        candidates = slow & self._is_cav[index]
+        slow = np.flatnonzero((speeds > 0.0) & (speeds < CREEP_SPEED_MPS))
+        if not len(slow) and not self._guarded:
+            return commands
+        keep = self._is_cav[index[slow]]
         if self.guard_hdvs:
-            candidates |= slow & (speeds == previous_speeds)
+            keep |= speeds[slow] == previous_speeds[slow]
         # SUMO keeps a commanded speed until it is released, so a held vehicle gets one
         # command when it is held and one when it is let go; in between only its gap is read.
         for k in list(self._guarded):
@@ -293,7 +294,7 @@ class ControlLayer:
             if found is None or found[1] >= self._creep_gap[k] + CREEP_RELEASE_M:
                 self._guarded.discard(k)
                 commands.append((vid, -1.0, MODE_RELEASE))
-        for k in index[candidates].tolist():
+        for k in index[slow[keep]].tolist():
             if k in self._controlled or k in self._guarded:
                 continue
             vid = self.vehicle_ids[k]
@@ -306,41 +307,41 @@ class ControlLayer:
     def _command(self, now, k, act, v, leader, speed_of, positions_of):
         """A planned CAV's command for the next step (and its switches)."""
         vid = self.vehicle_ids[k]
-        if act.mode == "plan":
+        planning = act.mode == "plan"
+        if planning:
             u = (v - act.last_speed) / self.step_s
             act.effort += 0.5 * u * u * self.step_s
+            planned = self.controller.speed_command(act.plan, now + self.step_s)
+        else:
+            planned = act.plan.v_m
         act.last_speed = v
         found = leader(vid)
-        gap = found[1] if found else math.inf
-        leader_k = self._index_of.get(found[0], -1) if found else -1
-        v_leader = speed_of.get(leader_k, 0.0)
-        leader_act = self.active.get(leader_k)
-        v_safe = self._safe_speed(gap, v_leader)
-        planned = (
-            self.controller.speed_command(act.plan, now + self.step_s)
-            if act.mode == "plan"
-            else act.plan.v_m
-        )
-        # study.md 4.5: the rear-end constraint is active (gap <= delta); so that a switch
-        # always comes in time, a gap too short to brake to the leader's speed at u_min
-        # counts as active too. Before the merging zone, a coordinated vehicle of the
-        # conflicting approach seen ahead through the junction is not on our lane yet:
-        # the schedule keeps us apart there (the lateral constraint).
-        merging_foe = (
-            act.mode == "plan"
-            and leader_act is not None
-            and leader_act.mode in ("plan", "merging")
-            and leader_act.route_zone.name == act.route_zone.name
-            and leader_act.route_zone.approach != act.route_zone.approach
-        )
-        active = gap <= delta(v, self.gamma, self.phi) or planned > v_safe
-        if active and not merging_foe:
-            act.event["switch_phase"] = act.mode
-            act.event["switch_gap_m"] = gap
-            act.event["switch_leader"] = found[0] if found else ""
-            act.event["switch_leader_mode"] = leader_act.mode if leader_act else "outside"
-            return self._switch(now, act, "rear_end", positions_of[k], v)
-        if act.mode == "plan" and self._must_yield(now, act, positions_of, speed_of):
+        if found is not None:
+            gap = found[1]
+            leader_k = self._index_of.get(found[0], -1)
+            leader_act = self.active.get(leader_k)
+            # study.md 4.5: the rear-end constraint is active (gap <= delta); so that a
+            # switch always comes in time, a gap too short to brake to the leader's speed at
+            # u_min counts as active too. Before the merging zone, a coordinated vehicle of
+            # the conflicting approach seen ahead through the junction is not on our lane
+            # yet: the schedule keeps us apart there (the lateral constraint).
+            active = gap <= delta(v, self.gamma, self.phi) or planned > self._safe_speed(
+                gap, speed_of.get(leader_k, 0.0)
+            )
+            merging_foe = (
+                planning
+                and leader_act is not None
+                and leader_act.mode in ("plan", "merging")
+                and leader_act.route_zone.name == act.route_zone.name
+                and leader_act.route_zone.approach != act.route_zone.approach
+            )
+            if active and not merging_foe:
+                act.event["switch_phase"] = act.mode
+                act.event["switch_gap_m"] = gap
+                act.event["switch_leader"] = found[0]
+                act.event["switch_leader_mode"] = leader_act.mode if leader_act else "outside"
+                return self._switch(now, act, "rear_end", positions_of[k], v)
+        if planning and self._must_yield(now, act, positions_of, speed_of):
             return self._switch(now, act, "yield", positions_of[k], v)
         return vid, max(0.0, planned), MODE_PLAN
 
@@ -384,8 +385,6 @@ class ControlLayer:
         assuming it may brake to a standstill at any moment (Krauss) would need about 150 m
         at 40 m/s, far more than delta, and would switch CAVs that are in no danger.
         """
-        if not math.isfinite(gap):
-            return math.inf
         b = -self.u_min
         room = max(0.0, gap - self.gamma - v_leader * self.step_s)
         return v_leader + max(

@@ -206,10 +206,13 @@ class Trajectory:
     def violations(self, limits: Limits, v_terminal_max: float | None = None) -> list[str]:
         """Which limits the trajectory breaks (exact, per arc), empty if it is feasible."""
         found = []
-        v_low = min(a.speed_extremes()[0] for a in self.arcs)
-        v_high = max(a.speed_extremes()[1] for a in self.arcs)
-        u_low = min(a.control_extremes()[0] for a in self.arcs)
-        u_high = max(a.control_extremes()[1] for a in self.arcs)
+        v_low = u_low = math.inf
+        v_high = u_high = -math.inf
+        for arc in self.arcs:  # each arc's extremes once: the planner asks this very often
+            low, high = arc.speed_extremes()
+            v_low, v_high = min(v_low, low), max(v_high, high)
+            low, high = arc.control_extremes()
+            u_low, u_high = min(u_low, low), max(u_high, high)
         if v_low < limits.v_min - TOL:
             found.append("v_min")
         if v_high > limits.v_max + TOL:
@@ -402,29 +405,24 @@ def _terminal_candidates(t0, p0, v0, tm, pz, limits: Limits, v_cap: float):
 
 
 def _capped_braking(t0, p0, v0, T, D, limits, v_cap):
-    """u = u_min for s, then the fixed-terminal-speed cubic from there to (pz, v_cap)."""
+    """u = u_min for s, then the fixed-terminal-speed cubic from there to (pz, v_cap), with u
+    continuous at s [derived].
 
-    # Search the length s of the u_min arc on a bracket where the remaining fixed-speed cubic
-    # starts at u_min (continuity of u); the cubic's start control decreases in s.
-    def start_control(s: float) -> float:
-        p1 = v0 * s + 0.5 * limits.u_min * s * s
-        v1 = v0 + limits.u_min * s
-        rest = T - s
-        if rest <= 0:
-            return math.inf
-        return 2.0 * (3.0 * (D - p1) - rest * (2.0 * v1 + v_cap)) / rest**2 - limits.u_min
-
-    low, high = 0.0, min(T, (v0 - v_cap) / -limits.u_min if v0 > v_cap else 0.0)
-    if high <= 0 or start_control(low) * start_control(high * (1 - 1e-9)) > 0:
+    The cubic over the rest R = T - s from (p1, v1) = (v0 s + u s^2 / 2, v0 + u s) starts at
+    u_start = 2 (3 (D - p1) - R (2 v1 + v_cap)) / R^2 (`models.md` 4.2); u_start = u_min is
+    linear in s: s = (6 D - 2 (2 v0 + v_cap) T - u T^2) / (2 (v0 - v_cap) + 2 u T), which must
+    lie within the time it takes to brake from v0 to v_cap at u_min.
+    """
+    u = limits.u_min
+    if v0 <= v_cap:
         return
-    for _ in range(80):
-        mid = 0.5 * (low + high)
-        if start_control(low) * start_control(mid) <= 0:
-            high = mid
-        else:
-            low = mid
-    s = 0.5 * (low + high)
-    first = _chain(t0, p0, v0, [(s, limits.u_min, 0.0)])
+    denominator = 2.0 * (v0 - v_cap) + 2.0 * u * T
+    if denominator == 0.0:
+        return
+    s = (6.0 * D - 2.0 * (2.0 * v0 + v_cap) * T - u * T * T) / denominator
+    if not 0.0 <= s < T or s > (v0 - v_cap) / -u:
+        return
+    first = _chain(t0, p0, v0, [(s, u, 0.0)])
     p1, v1, _ = first[-1].end_state() if first else (p0, v0, 0.0)
     rest = unconstrained_fixed(t0 + s, p1, v1, t0 + T, p0 + D, v_cap)
     yield "u_min+terminal_speed", Trajectory(first + rest.arcs, "")
