@@ -228,18 +228,28 @@ def write_sumo_files(
 ProgressCallback = Callable[[float, float], None]
 
 
-def _bulk_getters(libsumo):
-    """Speed, acceleration and odometer getters for the per-step bulk read.
+def _per_step_calls(libsumo):
+    """The libsumo calls made per vehicle or per step: speed, acceleration, odometer, leader,
+    set speed, and the step itself.
 
     libsumo's public functions are thin Python wrappers around the SWIG entry points; calling
-    those directly saves a Python frame per vehicle and value (a third of the read cost).
+    those directly saves a Python frame per call (a third of the read cost). The step's
+    wrapper also runs TraCI step listeners, which a run never registers.
     """
     raw = getattr(libsumo, "_libsumo", None)
-    names = ("vehicle_getSpeed", "vehicle_getAcceleration", "vehicle_getDistance")
+    names = (
+        "vehicle_getSpeed",
+        "vehicle_getAcceleration",
+        "vehicle_getDistance",
+        "vehicle_getLeader",
+        "vehicle_setSpeed",
+        "simulation_step",
+    )
     if raw is not None and all(hasattr(raw, n) for n in names):
         return tuple(getattr(raw, n) for n in names)
     v = libsumo.vehicle
-    return v.getSpeed, v.getAcceleration, v.getDistance
+    step = libsumo.simulationStep
+    return v.getSpeed, v.getAcceleration, v.getDistance, v.getLeader, v.setSpeed, step
 
 
 def simulate(
@@ -284,12 +294,10 @@ def simulate(
     collisions: dict[tuple[str, str], dict] = {}
 
     vehicle = libsumo.vehicle
-    get_speed, get_accel, get_distance = _bulk_getters(libsumo)
+    get_speed, get_accel, get_distance, get_leader, set_speed, sumo_step = _per_step_calls(libsumo)
     get_lane_position = vehicle.getLanePosition
-    set_speed = vehicle.setSpeed
     set_speed_mode = vehicle.setSpeedMode
     set_decel = vehicle.setDecel
-    get_leader = vehicle.getLeader
     simulation = libsumo.simulation
     layer = build_control_layer(scenario, corridor, demand, controller)
     controlled: dict[str, int] = {}  # CAVs under our speed commands -> their speed mode
@@ -331,7 +339,7 @@ def simulate(
             # arrivals and the states after this step's movement all carry that time.
             now = (step - 1) * step_s
             step_started = perf_counter()
-            libsumo.simulationStep()
+            sumo_step()
             sumo_step_s += perf_counter() - step_started
             departed = simulation.getDepartedIDList()
             arrived = simulation.getArrivedIDList()
