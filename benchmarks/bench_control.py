@@ -3,7 +3,8 @@
 For each penetration, a 1 h high-volume `cavcoord run` and `sumo -c` on that run's own replay
 files (every vehicle a human driver: the same input) alternate; prints medians over the
 repetitions, the median of per-pair ratios, peak memory, and the control layer's cost in
-microseconds per commanded vehicle-step. Target: at most 2x bare SUMO at 100 %.
+microseconds per controlled vehicle-step (a vehicle under the layer's speed commands in one
+step: planned CAVs, and vehicles the creep guard holds). Target: at most 2x bare SUMO at 100 %.
 
 With CAVs the traffic itself differs from the all-human replay (a jam keeps more vehicles in
 the network), so it also prints the traffic factor (vehicle-steps of our run over those of the
@@ -97,15 +98,15 @@ def main() -> None:
     )
     print(
         f"{'CAV %':>5} {'veh':>6} {'whole s':>8} {'sim s':>7} {'sumo s':>7} {'whole/x':>8} "
-        f"{'sim/x':>6} {'peak MB':>8} {'sumo MB':>8} {'us/veh-step':>11} {'ctrl %':>7}"
+        f"{'sim/x':>6} {'peak MB':>8} {'sumo MB':>8} {'us/ctl-step':>11} {'ctrl %':>7}"
     )
     for p, rows in runs.items():
         whole = [r["wall"] / r["bare"] for r in rows]
         inner = [r["wall_s"] / r["bare"] for r in rows]
         costs = [
-            r["control_wall_s"] / r["commanded_vehicle_steps"] * 1e6
+            r["control_wall_s"] / r["controlled_vehicle_steps"] * 1e6
             for r in rows
-            if r["commanded_vehicle_steps"] > 0
+            if r["controlled_vehicle_steps"] > 0
         ]
         cost = f"{median(costs):11.2f}" if costs else f"{'n/a':>11}"
         share = median(r["control_wall_s"] / r["wall_s"] * 100.0 for r in rows)
@@ -117,7 +118,7 @@ def main() -> None:
         )
     print(
         f"\n{'CAV %':>5} {'traffic x':>9} {'us/veh-step in our steps':>25} {'bare whole':>10} "
-        f"{'whole / (sumo x traffic)':>25} {'floor / sumo':>12}"
+        f"{'whole / (sumo x traffic)':>25} {'floor / sumo':>12} {'whole / floor':>13}"
     )
     for p, rows in runs.items():
         factor = [r["vehicle_steps"] / r["bare_vehicle_steps"] for r in rows]
@@ -125,9 +126,10 @@ def main() -> None:
         theirs = [r["bare"] / r["bare_vehicle_steps"] * 1e6 for r in rows]
         equal = [r["wall"] / (r["bare"] * f) for r, f in zip(rows, factor, strict=True)]
         floor = [r["floor"] / r["bare"] for r in rows]
+        over_floor = [r["wall"] / r["floor"] for r in rows]
         print(
             f"{p:5g} {median(factor):9.2f} {median(ours):25.2f} {median(theirs):10.2f} "
-            f"{median(equal):25.2f} {median(floor):12.2f}"
+            f"{median(equal):25.2f} {median(floor):12.2f} {median(over_floor):13.2f}"
         )
     if 100.0 in runs:
         ratio = median(r["wall"] / r["bare"] for r in runs[100.0])

@@ -75,6 +75,17 @@ def test_unswitched_cavs_reach_the_merging_zone_on_time(full_cav):
     assert set(ok["zone"]) == {"merge", "speed_reduction", "roundabout"}
 
 
+def test_the_controlled_vehicle_steps_cover_every_plan(full_cav):
+    """The benchmark's denominator: vehicles under our speed commands, step by step. Every
+    coordinated CAV is among them from its zone entry to its merging zone at least."""
+    _, result = full_cav
+    ok = _coordinated(_events(result))
+    planned_steps = np.floor((ok["realised_tm_s"] - ok["t0_s"]) / 0.1).sum()
+    meta = result.meta
+    assert planned_steps > 0
+    assert planned_steps <= meta["controlled_vehicle_steps"] < meta["vehicle_steps"]
+
+
 def test_realised_control_effort_matches_the_plan(full_cav):
     _, result = full_cav
     ok = _coordinated(_events(result))

@@ -303,7 +303,8 @@ def simulate(
     controlled: dict[str, int] = {}  # CAVs under our speed commands -> their speed mode
     perf_counter = time.perf_counter
     control_s = 0.0  # wall time in the control layer and its commands [s]
-    commanded_vehicle_steps = 0
+    commanded_vehicle_steps = 0  # commands sent (speed, release, mode, deceleration)
+    controlled_vehicle_steps = 0  # vehicles under our speed commands, summed over the steps
     sumo_step_s = 0.0  # wall time inside SUMO's own simulation steps [s]
     vehicle_steps = 0  # vehicles in the network, summed over the steps
     # SUMO's leader gap leaves out the follower's own minGap (W99's CC0: gamma for CAVs)
@@ -400,6 +401,7 @@ def simulate(
                     set_speed(vid, command)  # -1 on release: back to the car-following model
                 control_s += perf_counter() - control_started
                 commanded_vehicle_steps += len(commands)
+                controlled_vehicle_steps += len(controlled)
             if simulation.getCollidingVehiclesNumber():
                 for c in simulation.getCollisions():
                     key = (c.collider, c.victim)
@@ -433,6 +435,7 @@ def simulate(
         "collisions": len(collisions),
         "control_wall_s": control_s,
         "commanded_vehicle_steps": commanded_vehicle_steps,
+        "controlled_vehicle_steps": controlled_vehicle_steps,
         "sumo_step_wall_s": sumo_step_s,
         "vehicle_steps": vehicle_steps,
         "controller": getattr(layer.controller, "name", type(layer.controller).__name__),
