@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import pandas as pd
 
-from cavcoord.report import critical_penetration, table_t1
+from cavcoord.report import _shown_absolute, absolute_table, critical_penetration, table_t1
 
 
 def _results(changes: dict[tuple[str, float], list[float]], volumes=("high",)):
@@ -61,3 +61,44 @@ def test_t1_gives_per_volume_mean_and_sd_and_their_mean_and_sd_across_volumes():
     assert only_high["low mean"] == "n/a" and only_high["volumes"] == 1
     assert only_high["all volumes sd"] == ""
     assert set(long["penetration"]) == {60.0, 70.0}
+
+
+def test_absolute_table_keeps_collisions_on_the_all_rows_and_lines_up_by_key():
+    # per run (volume, penetration, seed): collisions and arrivals differ, rows shuffled
+    runs = {
+        ("high", 0.0, 1): (2, 10),
+        ("high", 0.0, 2): (1, 20),
+        ("high", 50.0, 1): (0, 30),
+        ("low", 0.0, 1): (5, 40),
+        ("low", 50.0, 1): (3, 50),
+        ("low", 50.0, 2): (4, 70),
+    }
+    rows = []
+    for (volume, rate, seed), (collisions, arrived) in runs.items():
+        for offset, kind in enumerate(("all", "hdv", "cav")):
+            row = {
+                "kind": kind,
+                "arrived": arrived + offset,
+                "running": 0.0,
+                "unserved_share": 0.1,
+                "switched": 0.0,
+                "fuel_economy_km_per_l": 20.0,
+                "travel_time_mean_s": 100.0,
+                "travel_time_p90_s": 120.0,
+                "average_speed_mps": 10.0,
+            }
+            rows.append(row | {"volume": volume, "penetration": rate, "seed": seed})
+            rows[-1]["collisions"] = collisions  # the run's count, on every kind's row
+    per_run = pd.DataFrame(rows).sample(frac=1.0, random_state=3)
+    table = absolute_table(per_run).set_index(["volume", "penetration", "kind"])
+    assert "seed" not in table.columns
+    assert table.loc[("high", 0.0, "all"), "collisions"] == 3
+    assert table.loc[("low", 50.0, "all"), "collisions"] == 7
+    assert table.loc[("low", 0.0, "all"), "collisions"] == 5
+    assert table.xs("all", level="kind")["collisions"].notna().all()
+    assert table.drop(index="all", level="kind")["collisions"].isna().all()
+    assert table.loc[("low", 50.0, "hdv"), "arrived"] == 61  # mean of 51 and 71
+    assert table.loc[("high", 0.0, "cav"), "arrived"] == 17  # mean of 12 and 22
+    shown = _shown_absolute(absolute_table(per_run)).set_index(["volume", "penetration"])
+    assert len(shown) == len({key[:2] for key in runs})  # the all rows only
+    assert shown.loc[("low", "50"), "collisions"] == "7"

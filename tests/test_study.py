@@ -166,6 +166,66 @@ def test_cli_errors_are_one_sentence_and_exit_2(tmp_path):
     assert not (tmp_path / "a").exists()
 
 
+def _one_error_sentence(result) -> str:
+    """The CLI's error line, checked to be a single sentence without a traceback."""
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and lines[0].endswith("."), lines
+    return lines[0]
+
+
+def test_a_study_directory_of_another_format_version_is_refused(tmp_path):
+    import json
+
+    from cavcoord.study import StudyStore
+
+    out = tmp_path / "old"
+    store, _ = open_study(out, _tiny(), resume=False)
+    data = json.loads(store.definition_path.read_text())
+    data["format_version"] = "0"
+    store.definition_path.write_text(json.dumps(data))
+    fragment = "is in study format 0, this cavcoord writes format 1: start the study afresh"
+    with pytest.raises(StudyError, match=fragment):
+        StudyStore(out).load_definition()
+    with pytest.raises(StudyError, match=fragment):
+        open_study(out, None, resume=True)
+    runner = CliRunner()
+    for args in (
+        ["study", "--out", str(out), "--resume"],
+        ["study", "--out", str(out), "--resume", "--seeds", "2"],  # options: read, then changed
+        ["report", str(out)],
+    ):
+        line = _one_error_sentence(runner.invoke(app, args))
+        assert fragment in line and str(store.definition_path) in line, (args, line)
+    assert json.loads(store.definition_path.read_text()) == data  # left as it was
+    assert sorted(p.name for p in out.iterdir()) == ["study.json"]
+
+
+def test_resume_with_options_reads_the_stored_study_once(tmp_path, monkeypatch):
+    from cavcoord.study import StudyStore, prepare_study
+
+    out = tmp_path / "stored"
+    open_study(out, _tiny(), resume=False)
+    reads = []
+    load = StudyStore.load_definition
+    monkeypatch.setattr(StudyStore, "load_definition", lambda self: reads.append(1) or load(self))
+    _, resolved = prepare_study(out, None, {"duration_s": 600.0, "seeds": None}, resume=True)
+    assert resolved.identity() == _tiny().identity()
+    assert len(reads) == 1
+    with pytest.raises(StudyError, match="seeds differ"):
+        prepare_study(out, None, {"seeds": 2}, resume=True)
+    assert len(reads) == 2
+
+
+def test_workers_and_dask_together_are_refused(tmp_path):
+    out = tmp_path / "both"
+    args = ["study", "--out", str(out), "--workers", "2", "--dask", "tcp://127.0.0.1:9"]
+    line = _one_error_sentence(CliRunner().invoke(app, [*args, *TINY_CLI]))
+    assert "--workers (a local pool) and --dask (a cluster) cannot be combined" in line
+    assert not out.exists()  # refused before the study directory or a cluster is touched
+
+
 # ------------------------------------------------------------------------------ execution
 
 
@@ -210,6 +270,19 @@ def test_report_tables_match_the_runs(tiny_study):
     expected = 100 * (economy("high-p100-s1") / economy("high-p000-s1") - 1)
     assert row["mean"] == pytest.approx(expected, rel=1e-9)
     assert row["seeds"] == 1
+
+
+@pytest.mark.sumo
+def test_absolute_table_counts_collisions_on_the_all_rows_only(tiny_study):
+    """Collisions are a run's figure: the "all" row holds the run's count, the kinds none."""
+    out, _ = tiny_study
+    table = pd.read_csv(out / "tables" / "absolute.csv")
+    assert len(table) == 18 and set(table["kind"]) == {"all", "hdv", "cav"}
+    assert table.loc[table["kind"] != "all", "collisions"].isna().all()
+    for row in table[table["kind"] == "all"].itertuples():
+        name = f"{row.volume}-p{row.penetration:03g}-s1"
+        expected = pq.read_metadata(out / "runs" / name / "collisions.parquet").num_rows
+        assert row.collisions == expected, name
 
 
 @pytest.mark.sumo
@@ -373,6 +446,39 @@ def test_a_failing_run_is_recorded_and_the_others_finish(tiny_study, tmp_path):
 
     html = write_report(out).read_text()
     assert "1 failed" in html and "holds no cavcoord run" in html
+
+
+@pytest.mark.sumo
+def test_the_log_of_a_rerun_describes_its_latest_attempt(tmp_path):
+    """A resumed study reruns a failed point: a new failure replaces the old log, even when
+    the worker wrote none; a success removes it."""
+    import study_runners
+
+    out = tmp_path / "rerun"
+    small = {"volumes": ["low"], "penetrations_pct": [50.0], "seeds": 1}
+    resolved = resolve_study(load_study("paper", {**small, "duration_s": 300.0, "warmup_s": 60.0}))
+    store, resolved = open_study(out, resolved, resume=False)
+    point = next(p for p in resolved.grid() if p.name == "low-p050-s1")
+    blocked, log = store.run_dir(point), store.log_path(point)
+    blocked.mkdir(parents=True)
+    (blocked / "notes.txt").write_text("a user's file where a run must go")
+
+    def attempt(runner=None) -> pd.Series:
+        store, resolved = open_study(out, None, resume=True)
+        kwargs = {} if runner is None else {"runner": runner}
+        manifest = execute_study(store, resolved, workers=1, **kwargs)
+        return manifest.set_index(["volume", "penetration"]).loc[("low", 50.0)]
+
+    first = attempt()
+    assert first["status"] == "failed" and "holds no cavcoord run" in log.read_text()
+    second = attempt(study_runners.raising_runner)  # raises in the worker: no log from it
+    assert second["status"] == "failed" and "injected failure" in second["error"]
+    assert "injected failure" in log.read_text()
+    assert "holds no cavcoord run" not in log.read_text()
+    (blocked / "notes.txt").unlink()
+    third = attempt()
+    assert third["status"] == "ok"
+    assert not log.exists()
 
 
 @pytest.mark.sumo

@@ -200,7 +200,9 @@ def study(
         "record_interval_s": record_interval,
     }
     if workers is not None and dask is not None:
-        _fail("--workers sets the local pool; with --dask the cluster's workers run the study.")
+        _fail(
+            "--workers (a local pool) and --dask (a cluster) cannot be combined: give one of them."
+        )
     try:
         store, resolved = prepare_study(out, study_spec, overrides, resume)
     except USER_ERRORS as exc:

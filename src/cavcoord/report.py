@@ -416,13 +416,17 @@ def figure_f1(results: StudyResults, folder: Path) -> list[Path]:
 
 
 def absolute_table(per_run: pd.DataFrame) -> pd.DataFrame:
-    """Per volume, penetration and kind: the run figures' means over seeds, and the total
-    number of collisions over seeds."""
+    """Per volume, penetration and kind: the run figures' means over seeds; on the "all"
+    rows also the total number of collisions over seeds (a run's figure, so it is empty on
+    the per-kind rows)."""
     keys = ["volume", "penetration", "kind"]
-    absolute = per_run.groupby(keys, as_index=False).mean(numeric_only=True)
-    absolute = absolute.drop(columns="seed")
-    absolute["collisions"] = per_run.groupby(keys)["collisions"].sum().to_numpy()
-    return absolute
+    grouped = per_run.drop(columns="seed").groupby(keys)
+    absolute = grouped.mean(numeric_only=True)
+    totals = grouped["collisions"].sum()
+    # assigned by index (the keys), not by position
+    absolute["collisions"] = totals.where(totals.index.get_level_values("kind") == "all")
+    absolute["collisions"] = absolute["collisions"].astype("Int64")  # whole, or empty
+    return absolute.reset_index()
 
 
 def _shown_absolute(absolute: pd.DataFrame) -> pd.DataFrame:

@@ -146,10 +146,16 @@ class ResolvedStudy:
             for seed in range(s.first_seed, s.first_seed + s.seeds)
         ]
 
-    def task(self, point: GridPoint, run_dir: str, log_file: str = "") -> RunTask:
-        """What a worker needs to run one grid point into ``run_dir``."""
-        s = self.study
-        return RunTask(self.scenario, point, s.duration_s, s.record_interval_s, run_dir, log_file)
+    def run_config(self, point: GridPoint) -> RunConfig:
+        """The `cavcoord.simulation.RunConfig` of one grid point."""
+        return RunConfig(
+            scenario=self.scenario,
+            volume=point.volume,
+            penetration_pct=point.penetration,
+            seed=point.seed,
+            duration_s=self.study.duration_s,
+            record_interval_s=self.study.record_interval_s,
+        )
 
     def identity(self) -> dict:
         """What a resumed study must share with the stored one."""
@@ -196,7 +202,7 @@ def resolve_study(study: Study, scenario: Scenario | None = None) -> ResolvedStu
     resolved = ResolvedStudy(study, scenario)
     # the run settings (e.g. a record interval that is no whole multiple of the step) are
     # checked before any run starts, by the same test every run makes
-    resolved.task(resolved.grid()[0], "").config()
+    resolved.run_config(resolved.grid()[0])
     return resolved
 
 
@@ -207,23 +213,14 @@ def resolve_study(study: Study, scenario: Scenario | None = None) -> ResolvedStu
 class RunTask:
     """Everything a worker needs to produce one grid point's run directory."""
 
-    scenario: Scenario
-    point: GridPoint
-    duration_s: float
-    record_interval_s: float
+    config: RunConfig
     run_dir: str  # absolute; a cluster needs a file system that every worker shares
     log_file: str = ""  # where a failed run's traceback goes (absolute), if anywhere
 
-    def config(self) -> RunConfig:
-        """The run's `cavcoord.simulation.RunConfig`."""
-        return RunConfig(
-            scenario=self.scenario,
-            volume=self.point.volume,
-            penetration_pct=self.point.penetration,
-            seed=self.point.seed,
-            duration_s=self.duration_s,
-            record_interval_s=self.record_interval_s,
-        )
+    @property
+    def point(self) -> GridPoint:
+        """The grid point the run stands for."""
+        return GridPoint(self.config.volume, self.config.penetration_pct, self.config.seed)
 
 
 def manifest_row(
@@ -265,7 +262,7 @@ def run_task(task: RunTask) -> dict:
 
     started = time.perf_counter()
     try:
-        run_to_directory(task.config(), Path(task.run_dir))
+        run_to_directory(task.config, Path(task.run_dir))
     except Exception as exc:  # a failed run is recorded, and must not stop the others
         if task.log_file:
             _write_log(Path(task.log_file), traceback.format_exc())
@@ -314,7 +311,9 @@ class StudyStore:
 
     def task(self, resolved: ResolvedStudy, point: GridPoint) -> RunTask:
         """A grid point's task, with its run directory and log file in this store."""
-        return resolved.task(point, str(self.run_dir(point)), str(self.log_path(point)))
+        return RunTask(
+            resolved.run_config(point), str(self.run_dir(point)), str(self.log_path(point))
+        )
 
     def exists(self) -> bool:
         return self.definition_path.is_file()
@@ -358,7 +357,7 @@ class StudyStore:
 
     def finished_run(self, point: GridPoint, resolved: ResolvedStudy) -> dict | None:
         """The manifest row of a run directory that already holds this grid point's run."""
-        meta = finished_run_meta(self.run_dir(point), self.task(resolved, point).config())
+        meta = finished_run_meta(self.run_dir(point), resolved.run_config(point))
         if meta is None:
             return None
         return manifest_row(point, self.relative_run_dir(point), "ok", meta.get("wall_s", math.nan))
@@ -392,26 +391,37 @@ def prepare_study(
     the command-line ``overrides``), or on ``resume`` the stored one. Options given with
     ``--resume`` apply to the stored study, so only real changes make it a different one."""
     store = StudyStore(out)
-    resolved = None
     if resume and spec is None:
-        if store.exists() and any(v is not None for v in overrides.values()):
-            resolved = with_overrides(store.load_definition(), overrides)
-    else:
-        resolved = resolve_study(load_study(spec, overrides))
-    return open_study(out, resolved, resume)
+        stored = store.load_definition() if store.exists() else None
+        resolved = None
+        if stored is not None and any(v is not None for v in overrides.values()):
+            resolved = with_overrides(stored, overrides)
+        return _open_store(store, resolved, resume, stored)
+    return _open_store(store, resolve_study(load_study(spec, overrides)), resume)
 
 
 def open_study(
     out: Path, resolved: ResolvedStudy | None, resume: bool
 ) -> tuple[StudyStore, ResolvedStudy]:
     """Prepare the study directory; on resume, check the study matches the stored one."""
-    store = StudyStore(out)
+    return _open_store(StudyStore(out), resolved, resume)
+
+
+def _open_store(
+    store: StudyStore,
+    resolved: ResolvedStudy | None,
+    resume: bool,
+    stored: ResolvedStudy | None = None,
+) -> tuple[StudyStore, ResolvedStudy]:
+    """`open_study` on a store, with its definition if the caller has read it already."""
+    out = store.folder
     if store.exists():
         if not resume:
             raise StudyError(
                 f"{out} already holds a study: add --resume to finish it, or choose another --out."
             )
-        stored = store.load_definition()
+        if stored is None:
+            stored = store.load_definition()
         if resolved is None:
             return store, stored
         mine, theirs = resolved.identity(), stored.identity()
@@ -427,7 +437,7 @@ def open_study(
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise StudyError(f"{out} exists and is not an empty directory: choose another --out.")
     assert resolved is not None
-    store.folder.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     store.save_definition(resolved)
     return store, resolved
 
@@ -493,6 +503,9 @@ class _Sweep:
                 self.rows[point] = row if row is not None and row["status"] == "ok" else finished
             elif row is not None and row["status"] == "failed":
                 self.rows[point] = row  # kept in the manifest until its rerun replaces it
+            if self.rows.get(point, {}).get("status") == "ok":
+                # an older failure's log: the rerun succeeded, the study stopped before recording it
+                store.log_path(point).unlink(missing_ok=True)
         store.remove_stale_staging()
         store.runs.mkdir(parents=True, exist_ok=True)
         self.todo = _longest_first(
@@ -505,9 +518,19 @@ class _Sweep:
         self.store.write_manifest([self.rows[p] for p in self.grid if p in self.rows])
 
     def record(self, point: GridPoint, future: cf.Future) -> None:
+        """Keep a finished attempt's row, and make logs/ describe that latest attempt.
+
+        A failed attempt's log is the traceback the worker wrote over any older log, or, when
+        the worker could not write one (it died, or the runner raised outside the run), the
+        error, written here over an earlier attempt's log. An attempt that succeeds removes
+        the log of an earlier failure, so logs/ holds a log only for runs that failed last.
+        """
         row = _row_of(future, self.tasks[point])
-        if row["status"] != "ok" and not self.store.log_path(point).is_file():
-            _write_log(self.store.log_path(point), row["error"] + "\n")  # e.g. a dead worker
+        log = self.store.log_path(point)
+        if row["status"] == "ok":
+            log.unlink(missing_ok=True)
+        elif future.cancelled() or future.exception() is not None or not log.is_file():
+            _write_log(log, row["error"] + "\n")
         self.rows[point] = {**row, "run_dir": self.store.relative_run_dir(point)}
 
     def run(self, pool: _Pool, runner: Runner, on_result: ProgressHook | None) -> None:
