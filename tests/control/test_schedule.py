@@ -14,7 +14,7 @@ from cavcoord.control.coordinator import (
     rear_end_safe,
 )
 from cavcoord.control.schedule import Crossing, delta, hdv_estimate, merging_time
-from cavcoord.control.trajectory import Limits, solve
+from cavcoord.control.trajectory import Limits, Trajectory, _chain, solve
 
 L, S, GAMMA, PHI, V_MIN, V_MAX = 150.0, 30.0, 1.5, 1.2, 2.0, 25.0
 
@@ -168,7 +168,7 @@ def test_a_cav_released_inside_the_merging_zone_keeps_its_crossing():
     assert kept.v_m == pytest.approx(crossing.v_m)
 
 
-def test_the_rear_end_check_reuses_the_leader_samples_without_changing_an_answer():
+def test_a_rear_end_check_reused_across_candidates_answers_as_a_fresh_one():
     """The planner asks one entry's check about many merging times, in any order; a check
     reused across them must answer each exactly as a fresh one (and some must fail)."""
     coordinator = _coordinator()
@@ -187,7 +187,6 @@ def test_the_rear_end_check_reuses_the_leader_samples_without_changing_an_answer
     assert [c.vehicle_id for c in entry.same_lane] == ["c1"]
     reused = RearEndCheck(entry)
     answers = []
-    # the first horizon (2 x 7 s) is too short for 17 s: the samples are extended on the way
     for tm_ in (9.0, 14.0, 11.5, 17.0, 10.2, 8.6, 12.4):
         candidate = solve(entry.t0, entry.p0, entry.v0, tm_, entry.pz, limits)
         assert candidate is not None
@@ -233,3 +232,110 @@ def test_the_joined_lane_gap_holds_from_the_predecessors_crossing_to_ours():
     assert not rear_end_safe(entry, candidate)
     entry, slack = case(6.5)  # a second earlier, the gap holds throughout
     assert slack.min() > 0 and rear_end_safe(entry, candidate)
+
+
+def test_an_entry_gap_short_of_delta_may_not_shrink_where_delta_is_above_it():
+    """c2 enters 7 m behind c1 at 15 m/s (delta = 19.5 m). c1 brakes towards a late merging
+    time; c2's candidates are accepted exactly when, on a fine grid, the gap stays at
+    min(delta(v), 7 m) or more. A margin rule (gap - delta never below its entry value)
+    would accept candidates that brake less than c1 and close the gap to below zero."""
+    spec = ZoneSpec("z", "merge", S, frozenset(), joins_lane=True, vehicle_length_m=5.0)
+    limits = Limits(-3.0, 1.5, 5.0, 40.0)
+    lead = solve(0.0, 262.0, 15.0, 17.0, 400.0, limits)
+    ahead = Crossing("c1", "cav", "main", lead.tm, lead.terminal_state()[1], lead, 400.0)
+    entry = ZoneEntry(
+        "c2", spec, "main", 0.0, 250.0, 15.0, 400.0, limits, None, GAMMA, PHI, (ahead,)
+    )
+    g0 = 262.0 - 250.0 - 5.0
+    assert g0 < delta(15.0, GAMMA, PHI)
+    answers = {}
+    for tm_ in np.arange(9.5, 26.0, 0.5):
+        candidate = solve(0.0, 250.0, 15.0, tm_, 400.0, limits)
+        if candidate is None:
+            continue
+        t = np.linspace(0.0, candidate.tm, 20001)
+        p_own, v_own, _ = candidate.state(t)
+        gap = lead.state(t)[0] - p_own - 5.0
+        shortfall = (gap - np.minimum(delta(v_own, GAMMA, PHI), g0)).min()
+        answers[float(tm_)] = rear_end_safe(entry, candidate)
+        if answers[float(tm_)]:
+            assert shortfall >= -1e-6 and gap.min() > 0
+        else:
+            assert shortfall < 1e-3
+        margin = gap - delta(v_own, GAMMA, PHI) - (g0 - delta(15.0, GAMMA, PHI))
+        if float(tm_) == 17.5:  # brakes less than c1: the margin rule passes, the gap closes
+            assert margin.min() >= -1e-9 and gap.min() < -2.0
+    assert not answers[17.5] and True in answers.values() and False in answers.values()
+
+
+def test_the_short_entry_rule_holds_where_delta_falls_below_the_entry_gap_on_the_way():
+    """Entry gaps of 7-19 m behind leaders braking to various merging times: wherever a
+    candidate's delta(v(t)) crosses the entry gap the check changes the bound it applies,
+    and its answers agree with a fine grid of gap - min(delta(v), g0) (to the grid's
+    resolution)."""
+    spec = ZoneSpec("z", "merge", S, frozenset(), joins_lane=True, vehicle_length_m=5.0)
+    limits = Limits(-3.0, 1.5, 5.0, 40.0)
+    crossing_cases = 0
+    for lead_p0 in (262.0, 266.0, 270.0, 274.0):
+        g0 = lead_p0 - 255.0
+        for lead_tm in (11.0, 14.0, 17.0, 20.0):
+            lead = solve(0.0, lead_p0, 15.0, lead_tm, 400.0, limits)
+            if lead is None:
+                continue
+            ahead = Crossing("c1", "cav", "main", lead.tm, lead.terminal_state()[1], lead, 400.0)
+            entry = ZoneEntry(
+                "c2", spec, "main", 0.0, 250.0, 15.0, 400.0, limits, None, GAMMA, PHI, (ahead,)
+            )
+            for tm_ in np.arange(10.0, 28.0, 0.75):
+                candidate = solve(0.0, 250.0, 15.0, tm_, 400.0, limits)
+                if candidate is None:
+                    continue
+                t = np.linspace(0.0, candidate.tm, 20001)
+                p_own, v_own, _ = candidate.state(t)
+                bound = np.minimum(delta(v_own, GAMMA, PHI), g0)
+                shortfall = (lead.state(t)[0] - p_own - 5.0 - bound).min()
+                if rear_end_safe(entry, candidate):
+                    assert shortfall >= -1e-6
+                else:
+                    assert shortfall < 1e-3
+                v_star = (g0 - GAMMA) / PHI
+                crossing_cases += bool(candidate.times_at_speed(v_star, 0.0, candidate.tm))
+    assert crossing_cases > 10
+
+
+def test_times_at_speed_are_where_the_sampled_speed_crosses():
+    limits = Limits(-3.0, 1.5, 5.0, 40.0)
+    for tm_ in (7.5, 9.0, 14.0, 25.0):  # u_max, accelerating, braking, v_min cruise
+        trajectory = solve(0.0, 0.0, 15.0, tm_, 150.0, limits)
+        t = np.linspace(0.0, trajectory.tm, 200001)
+        v = trajectory.state(t)[1]
+        for target in (6.0, 10.0, 14.9, 20.0):
+            found = trajectory.times_at_speed(target, 0.0, trajectory.tm)
+            changes = t[1:][np.diff(np.sign(v - target)) != 0]
+            assert len(found) == len(changes)
+            assert np.allclose(found, changes, atol=2 * trajectory.tm / 200000)
+            for at in found:
+                assert trajectory.speed_at(at) == pytest.approx(target, abs=1e-9)
+
+
+@pytest.mark.parametrize(("dip_s", "safe"), [(0.5, True), (0.8, False)])
+def test_below_the_entry_gap_the_bound_is_delta_once_delta_is_below_it(dip_s, safe):
+    """c2 enters 12 m behind c1, both at 15 m/s (delta 19.5 m): they brake alike to 7.5 m/s
+    (delta 10.5 m, so the bound becomes delta at 8.75 m/s), then c1 dips and recovers.
+    A dip of 0.5 s costs 0.75 m: below the entry gap but above delta, allowed; 0.8 s costs
+    1.92 m: below delta, refused."""
+    spec = ZoneSpec("z", "merge", S, frozenset(), joins_lane=True, vehicle_length_m=5.0)
+    limits = Limits(-3.0, 1.5, 5.0, 40.0)
+    dip = [(2.5, -3.0, 0.0), (dip_s, -3.0, 0.0), (dip_s, 3.0, 0.0), (12.0, 0.0, 0.0)]
+    lead = Trajectory(_chain(0.0, 267.0, 15.0, dip), "hand")
+    own = Trajectory(_chain(0.0, 250.0, 15.0, [(2.5, -3.0, 0.0), (12.0, 0.0, 0.0)]), "hand")
+    ahead = Crossing("c1", "cav", "main", lead.tm, 7.5, lead, 400.0)
+    entry = ZoneEntry(
+        "c2", spec, "main", 0.0, 250.0, 15.0, 400.0, limits, None, GAMMA, PHI, (ahead,)
+    )
+    t = np.linspace(0.0, own.tm, 30001)
+    p_own, v_own, _ = own.state(t)
+    gap = lead.state(t)[0] - p_own - 5.0
+    assert gap.min() < 12.0 - 0.5  # the gap does fall below the entry gap
+    assert rear_end_safe(entry, own) is safe
+    assert bool((gap - np.minimum(delta(v_own, GAMMA, PHI), 12.0)).min() >= -1e-9) is safe

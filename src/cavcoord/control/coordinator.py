@@ -153,8 +153,8 @@ def rear_end_safe(entry: ZoneEntry, candidate: Trajectory) -> bool:
     that crossed last is the one ahead after the merge, so the gap to it must hold from its
     merging time (when it may reach the joined lane ahead of us) to ours: checked at t^m
     only, a CAV still decelerating to its t^m was briefly closer than delta behind it.
-    If the entry gap is already short of delta, the plan must not let the shortfall
-    (delta minus the gap) grow.
+    If the entry gap g0 is already short of delta, the plan must not let the gap shrink
+    where delta is above g0: gap(t) >= min(delta(v(t)), g0).
     """
     return RearEndCheck(entry)(candidate)
 
@@ -173,23 +173,50 @@ class RearEndCheck:
             )
 
     def __call__(self, candidate: Trajectory) -> bool:
-        if self.ahead is not None:
-            at_entry = self._slack(self.ahead, candidate, candidate.t0, candidate.t0)
-            slack = self._slack(self.ahead, candidate, candidate.t0, candidate.tm)
-            if slack < min(0.0, at_entry) - 1e-6:
-                return False
+        if self.ahead is not None and not self._keeps_gap_to_ahead(candidate):
+            return False
         if self.crossed is not None:
             start = max(self.crossed.tm, candidate.t0)
             if self._slack(self.crossed, candidate, start, candidate.tm) < -1e-6:
                 return False
         return True
 
-    def _slack(self, other: Crossing, candidate: Trajectory, start: float, end: float) -> float:
-        """The least bumper gap from the candidate to ``other`` minus delta at the
-        candidate's speed, over [start, end] [m]."""
+    def _keeps_gap_to_ahead(self, candidate: Trajectory) -> bool:
+        """gap(t) >= min(delta(v(t)), g0) on [t0, tm], g0 the gap at entry (delta alone when
+        g0 >= delta(v0)): exact, on the pieces between the times where delta(v(t)) = g0."""
+        entry, t0, tm = self.entry, candidate.t0, candidate.tm
+        g0 = self._slack(self.ahead, candidate, t0, t0, required=0.0)
+        v0 = candidate.arcs[0].v0
+        if g0 >= entry.gamma + entry.phi * v0:
+            return self._slack(self.ahead, candidate, t0, tm) >= -1e-6
+        if entry.phi <= 0.0:  # delta = gamma > g0 throughout
+            return self._slack(self.ahead, candidate, t0, tm, required=g0) >= -1e-6
+        crossings = candidate.times_at_speed((g0 - entry.gamma) / entry.phi, t0, tm)
+        cuts = [t0, *crossings, tm]
+        for a, b in zip(cuts, cuts[1:], strict=False):
+            delta_here = entry.gamma + entry.phi * candidate.speed_at(0.5 * (a + b))
+            required = None if delta_here <= g0 else g0
+            if self._slack(self.ahead, candidate, a, b, required=required) < -1e-6:
+                return False
+        return True
+
+    def _slack(
+        self,
+        other: Crossing,
+        candidate: Trajectory,
+        start: float,
+        end: float,
+        required: float | None = None,
+    ) -> float:
+        """The least bumper gap from the candidate to ``other`` minus what is required (delta
+        at the candidate's speed, or the constant ``required``) over [start, end] [m]."""
         entry = self.entry
-        distance = other.pz - entry.pz + entry.zone.vehicle_length_m + entry.gamma
-        return min_headway_slack(candidate, other.trajectory, start, end, distance, entry.phi)
+        distance = other.pz - entry.pz + entry.zone.vehicle_length_m
+        if required is None:
+            return min_headway_slack(
+                candidate, other.trajectory, start, end, distance + entry.gamma, entry.phi
+            )
+        return min_headway_slack(candidate, other.trajectory, start, end, distance + required, 0.0)
 
 
 def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:

@@ -173,8 +173,9 @@ class Trajectory:
     def taylor(self, t: float, within: float) -> tuple[float, float, float, float]:
         """Position, speed, control and jerk at ``t`` of the piece that holds on [t, within]
         (no breakpoint may lie strictly between the two): the motion there is exactly
-        p(t + x) = p + v x + u x^2 / 2 + jerk x^3 / 6. Before t0 the entry position holds
-        (as in `state`), after tm the terminal speed."""
+        p(t + x) = p + v x + u x^2 / 2 + jerk x^3 / 6. Before t0 the vehicle stands at its
+        entry position (the position `state` gives there; its speed there is v0, this
+        gives 0), after tm it keeps its terminal speed."""
         middle = 0.5 * (t + within)
         if middle >= self.tm:
             pm, vm, _ = self.terminal_state()
@@ -194,6 +195,19 @@ class Trajectory:
             arc.u0 + j * tau,
             j,
         )
+
+    def times_at_speed(self, v: float, start: float, end: float) -> list[float]:
+        """The times strictly inside (start, end), up to tm, at which the speed is v (exact:
+        the speed is quadratic on each arc) [s]."""
+        found = []
+        for arc in self.arcs:
+            low, high = max(arc.t_start, start), min(arc.t_end, end)
+            if low >= high:
+                continue
+            for tau in _quadratic_roots(0.5 * arc.jerk, arc.u0, arc.v0 - v):
+                if low < arc.t_start + tau < high:
+                    found.append(arc.t_start + tau)
+        return sorted(found)
 
     @cached_property
     def _arc_table(self) -> tuple[np.ndarray, np.ndarray]:
@@ -242,6 +256,8 @@ def min_headway_slack(
     the two trajectories the expression is a cubic in t, so its least value is at a piece's
     end or where its derivative vanishes (`models.md` 4: u is linear per arc).
     """
+    if min(start, end) < follower.t0:
+        raise ValueError("the window starts before the follower's entry")
     if end <= start:
         start = end
     cuts = sorted({start, end, *(b for b in (*follower.breakpoints, *leader.breakpoints))})
