@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-from cavcoord.study import RunTask, run_task
+from cavcoord.study import RunTask, manifest_row, run_task
 
 FAIL_POINT = ("low", 50.0)
 
@@ -24,4 +24,11 @@ def crashing_runner(task: RunTask) -> dict:
     """The real run, except that one grid point kills its worker process outright."""
     if _hits(task):
         os._exit(3)
+    return run_task(task)
+
+
+def silently_failing_runner(task: RunTask) -> dict:
+    """A runner of someone else's that reports one grid point failed and writes no log."""
+    if _hits(task):
+        return manifest_row(task.point, task.run_dir, "failed", error="quietly refused")
     return run_task(task)

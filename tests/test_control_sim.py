@@ -86,6 +86,28 @@ def test_the_controlled_vehicle_steps_cover_every_plan(full_cav):
     assert planned_steps <= meta["controlled_vehicle_steps"] < meta["vehicle_steps"]
 
 
+def test_the_controlled_vehicle_steps_count_the_planned_and_the_held(
+    scenario, tmp_path, monkeypatch
+):
+    """The loop's count equals the layer's own sets, step by step: the CAVs under a plan
+    (through their merging zones) and the vehicles the creep guard holds."""
+    from cavcoord.control.layer import ControlLayer
+
+    counted = {"planned": 0, "held": 0}
+    step = ControlLayer.step
+
+    def counting_step(self, *args, **kwargs):
+        commands = step(self, *args, **kwargs)
+        counted["planned"] += len(self._controlled)
+        counted["held"] += len(self._guarded)
+        return commands
+
+    monkeypatch.setattr(ControlLayer, "step", counting_step)
+    result = simulate(RunConfig(scenario, "high", 50, 2, 900, record_interval_s=1.0), tmp_path)
+    assert counted["planned"] > 0 and counted["held"] > 0
+    assert result.meta["controlled_vehicle_steps"] == counted["planned"] + counted["held"]
+
+
 def test_realised_control_effort_matches_the_plan(full_cav):
     _, result = full_cav
     ok = _coordinated(_events(result))

@@ -475,6 +475,9 @@ def test_the_log_of_a_rerun_describes_its_latest_attempt(tmp_path):
     assert second["status"] == "failed" and "injected failure" in second["error"]
     assert "injected failure" in log.read_text()
     assert "holds no cavcoord run" not in log.read_text()
+    # a runner that reports a failure but writes no log: the study writes the error over it
+    assert attempt(study_runners.silently_failing_runner)["error"] == "quietly refused"
+    assert log.read_text() == "quietly refused\n"
     (blocked / "notes.txt").unlink()
     third = attempt()
     assert third["status"] == "ok"

@@ -256,29 +256,37 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+LOG_WRITTEN = "log_written"  # a runner's row says it wrote this attempt's log (not kept)
+
+
 def run_task(task: RunTask) -> dict:
-    """Run one grid point into its directory; return its manifest row (never raises)."""
+    """Run one grid point into its directory; return its manifest row (never raises), with
+    `LOG_WRITTEN` true if it wrote a traceback to the task's log file."""
     from cavcoord.simulation import run_to_directory
 
     started = time.perf_counter()
+    wrote = False
     try:
         run_to_directory(task.config, Path(task.run_dir))
     except Exception as exc:  # a failed run is recorded, and must not stop the others
         if task.log_file:
-            _write_log(Path(task.log_file), traceback.format_exc())
+            wrote = _write_log(Path(task.log_file), traceback.format_exc())
         status, error = "failed", _error_text(exc)
     else:
         status, error = "ok", ""
     wall_s = time.perf_counter() - started
-    return manifest_row(task.point, task.run_dir, status, wall_s, error, _peak_rss_mb())
+    row = manifest_row(task.point, task.run_dir, status, wall_s, error, _peak_rss_mb())
+    return {**row, LOG_WRITTEN: wrote}
 
 
-def _write_log(path: Path, text: str) -> None:
+def _write_log(path: Path, text: str) -> bool:
+    """Write a log; False if it could not be (the manifest still holds the error)."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(text)
     except OSError:
-        pass  # the manifest still holds the error
+        return False
+    return True
 
 
 # ------------------------------------------------------------------------------ the store
@@ -307,7 +315,7 @@ class StudyStore:
 
     def log_path(self, point: GridPoint) -> Path:
         """Where a failed run's traceback (or a crashed worker's error) is kept."""
-        return self.folder / "logs" / f"{point.name}.txt"
+        return (self.folder / "logs" / f"{point.name}.txt").resolve()
 
     def task(self, resolved: ResolvedStudy, point: GridPoint) -> RunTask:
         """A grid point's task, with its run directory and log file in this store."""
@@ -520,16 +528,18 @@ class _Sweep:
     def record(self, point: GridPoint, future: cf.Future) -> None:
         """Keep a finished attempt's row, and make logs/ describe that latest attempt.
 
-        A failed attempt's log is the traceback the worker wrote over any older log, or, when
-        the worker could not write one (it died, or the runner raised outside the run), the
-        error, written here over an earlier attempt's log. An attempt that succeeds removes
-        the log of an earlier failure, so logs/ holds a log only for runs that failed last.
+        A failed attempt's log is the traceback the worker wrote over any older log; when
+        the worker wrote none (it died, the runner raised outside the run or is one that
+        writes no logs, or the write failed), the error, written here over an earlier
+        attempt's log. An attempt that succeeds removes the log of an earlier failure, so
+        logs/ holds a log only for runs that failed last.
         """
-        row = _row_of(future, self.tasks[point])
+        row = dict(_row_of(future, self.tasks[point]))
+        wrote = row.pop(LOG_WRITTEN, False)
         log = self.store.log_path(point)
         if row["status"] == "ok":
             log.unlink(missing_ok=True)
-        elif future.cancelled() or future.exception() is not None or not log.is_file():
+        elif not wrote:
             _write_log(log, row["error"] + "\n")
         self.rows[point] = {**row, "run_dir": self.store.relative_run_dir(point)}
 
