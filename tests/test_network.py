@@ -89,6 +89,23 @@ def test_ramp_zones_end_at_the_merge_junction(corridor, net):
     assert ramp_merge.control_length_m == pytest.approx(150.0)
 
 
+def test_join_offsets_are_the_junction_lanes_into_the_shared_edge(corridor, network, net):
+    """Where the approaches of a zone share a lane after it: at the roundabout the entry and
+    the circulating road reach rb_w_s through junction lanes of different lengths (read
+    from SUMO's connections); at the merge both reach main_mid alike; the SRZ is one lane."""
+    offsets = corridor.join_offsets()
+    for route, edges in network.routes.items():
+        if "rb_w_s" not in edges:
+            continue
+        before = net.getEdge(edges[edges.index("rb_w_s") - 1])
+        (connection,) = before.getConnections(net.getEdge("rb_w_s"))
+        via = net.getLane(connection.getViaLaneID()).getLength()
+        assert offsets[(route, "roundabout")] == pytest.approx(via)
+    assert offsets[("roundabout", "roundabout")] - offsets[("main", "roundabout")] > 1.0
+    assert offsets[("main", "merge")] == pytest.approx(offsets[("ramp", "merge")])
+    assert offsets[("main", "speed_reduction")] == offsets[("ramp", "speed_reduction")] == 0.0
+
+
 def test_corridor_position_mapping(corridor):
     assert corridor.position("main_in_0", 12.5) == 12.5
     assert corridor.position("srz", 0.0) == pytest.approx(700.1, abs=0.01)

@@ -474,6 +474,31 @@ class Corridor:
                 return span
         return self.spans[-1]
 
+    def join_offsets(self) -> dict[tuple[str, str], float]:
+        """Per (route, zone): how far past its merging-zone entry the route reaches the first
+        lane it shares with every other route through the zone [m] (0 for a zone only one
+        route passes). At the roundabout the entry's junction lane is 8.9 m long and the
+        circulating one 10.8 m, so gaps between the two approaches compare positions past
+        this point, not past the merging-zone entries."""
+        routes_of: dict[str, list[str]] = {}
+        for route, zones in self.route_zones.items():
+            for zone in zones:
+                routes_of.setdefault(zone.name, []).append(route)
+        offsets: dict[tuple[str, str], float] = {}
+        for name, routes in routes_of.items():
+            after: dict[str, dict[str, float]] = {}
+            for route in routes:
+                start = next(z for z in self.route_zones[route] if z.name == name).merge_start_m
+                after[route] = {}
+                for span in self.route_spans[route]:
+                    if span.start_m >= start - 1e-6:
+                        after[route].setdefault(span.edge_id, span.start_m - start)
+            first = after[routes[0]]
+            common = next((e for e in first if all(e in after[r] for r in routes)), None)
+            for route in routes:
+                offsets[(route, name)] = 0.0 if common is None else after[route][common]
+        return offsets
+
     def zone_of(self, position_m: float) -> tuple[Zone, str] | None:
         """(zone, 'control'|'merging') holding a corridor position, or None."""
         for zone in self.zones:

@@ -339,3 +339,53 @@ def test_below_the_entry_gap_the_bound_is_delta_once_delta_is_below_it(dip_s, sa
     assert gap.min() < 12.0 - 0.5  # the gap does fall below the entry gap
     assert rear_end_safe(entry, own) is safe
     assert bool((gap - np.minimum(delta(v_own, GAMMA, PHI), 12.0)).min() >= -1e-9) is safe
+
+
+def test_gaps_across_approaches_are_measured_past_the_point_where_the_lanes_join():
+    """At the roundabout the circulating lane reaches the shared lane 10.78 m past its
+    merging-zone entry, the entry lane 8.88 m past its own: an entering CAV behind a
+    circulating CAV that crossed first is 1.9 m closer to it than the two merging-zone
+    entries say. A candidate with 1 m to spare in those coordinates is refused."""
+    spec = ZoneSpec(
+        "roundabout",
+        "roundabout",
+        15.0,
+        frozenset({frozenset(("entry", "circulating"))}),
+        joins_lane=True,
+        vehicle_length_m=5.0,
+    )
+    limits = Limits(-3.0, 1.5, 5.0, 25.0)
+    circulating = solve(0.0, 75.0, 12.0, 12.5, 225.0, limits)
+    candidate = solve(1.0, 850.0, 12.0, 14.4, 1000.0, limits)
+    t = np.linspace(circulating.tm, candidate.tm, 20001)
+    p_own, v_own, _ = candidate.state(t)
+
+    def check(join_circulating, join_entry):
+        crossed = Crossing(
+            "c", "cav", "circulating", circulating.tm, 12.0, circulating, 225.0, join_circulating
+        )
+        entry = ZoneEntry(
+            "e",
+            spec,
+            "entry",
+            1.0,
+            850.0,
+            12.0,
+            1000.0,
+            limits,
+            None,
+            GAMMA,
+            PHI,
+            (crossed,),
+            join_entry,
+        )
+        past_join = (circulating.state(t)[0] - 225.0 - join_circulating) - (
+            p_own - 1000.0 - join_entry
+        )
+        slack = (past_join - 5.0 - delta(v_own, GAMMA, PHI)).min()
+        return rear_end_safe(entry, candidate), slack
+
+    naive, naive_slack = check(0.0, 0.0)
+    joined, joined_slack = check(10.78, 8.88)
+    assert naive and 0.5 < naive_slack < 1.9
+    assert not joined and joined_slack == pytest.approx(naive_slack - 1.9)

@@ -65,6 +65,7 @@ class ZoneEntry:
     gamma: float  # standstill distance of delta [m]
     phi: float  # time headway of delta [s]
     queue: tuple[Crossing, ...]  # vehicles ahead in the zone's FIFO queue, oldest first
+    join_m: float = 0.0  # how far past pz the approach joins the lane it shares [m]
 
     @property
     def predecessor(self) -> Crossing | None:
@@ -146,8 +147,9 @@ def fifo_recursion(entry: ZoneEntry) -> float:
 def rear_end_safe(entry: ZoneEntry, candidate: Trajectory) -> bool:
     """Whether a candidate keeps the bumper gap to the planned CAVs ahead at delta or more.
 
-    Gaps are compared in distance-to-merging-zone coordinates, so vehicles from different
-    routes on one lane compare correctly, and in continuous time (`min_headway_slack`, exact
+    Gaps are compared in coordinates of the distance past the point where the zone's lanes
+    join (`Crossing.join_m` past the merging-zone entry), so vehicles from different routes
+    compare correctly, and in continuous time (`min_headway_slack`, exact
     for the piecewise-cubic positions). Against the same-lane CAV ahead the gap must hold
     throughout the control zone; where the approaches join one lane, the conflicting CAV
     that crossed last is the one ahead after the merge, so the gap to it must hold from its
@@ -211,7 +213,10 @@ class RearEndCheck:
         """The least bumper gap from the candidate to ``other`` minus what is required (delta
         at the candidate's speed, or the constant ``required``) over [start, end] [m]."""
         entry = self.entry
-        distance = other.pz - entry.pz + entry.zone.vehicle_length_m
+        # positions compared past the point where the two lanes join (the same for vehicles
+        # of one approach; at the roundabout the circulating lane reaches it 1.9 m later)
+        ahead_of_us = (other.pz + other.join_m) - (entry.pz + entry.join_m)
+        distance = ahead_of_us + entry.zone.vehicle_length_m
         if required is None:
             return min_headway_slack(
                 candidate, other.trajectory, start, end, distance + entry.gamma, entry.phi
@@ -254,9 +259,11 @@ class OptimalCoordination:
         return plan.trajectory.speed_at(t_next)
 
 
-def _crossing(plan_: Plan, approach: str, pz: float) -> Crossing:
+def _crossing(plan_: Plan, approach: str, pz: float, join_m: float) -> Crossing:
     """A planned CAV's place in a queue."""
-    return Crossing(plan_.vehicle_id, "cav", approach, plan_.tm, plan_.v_m, plan_.trajectory, pz)
+    return Crossing(
+        plan_.vehicle_id, "cav", approach, plan_.tm, plan_.v_m, plan_.trajectory, pz, join_m
+    )
 
 
 class Admission(NamedTuple):
@@ -292,6 +299,7 @@ class ZoneCoordinator:
         pz: float,
         limits: Limits,
         v_terminal_max: float | None = None,
+        join_m: float = 0.0,
     ) -> Admission:
         """Register a vehicle entering the control zone; a CAV gets its plan (once).
 
@@ -312,7 +320,9 @@ class ZoneCoordinator:
         resequenced: tuple[int, list[Crossing]] | None = None
         if kind == "cav":
             ahead = tuple(self.queue) if self.queue else ((self.last,) if self.last else ())
-            entry = self._entry(vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead)
+            entry = self._entry(
+                vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead, join_m
+            )
             plan_ = self.controller.plan(entry)
             if plan_ is not None:
                 requested = plan_.tm_requested
@@ -324,7 +334,7 @@ class ZoneCoordinator:
                 if plan_ is not None:
                     plan_ = replace(plan_, case=f"resequenced:{plan_.case}")
         if plan_ is not None:
-            crossing = _crossing(plan_, approach, pz)
+            crossing = _crossing(plan_, approach, pz, join_m)
             self._records[vehicle_id] = (plan_, replace(entry, queue=()))
         else:
             # HDVs, and CAVs left to car following, are estimated from their entry state.
@@ -341,7 +351,7 @@ class ZoneCoordinator:
         self.last = self.queue[-1]
         return Admission(crossing, plan_, replans, requested)
 
-    def _entry(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead):
+    def _entry(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead, join_m):
         return ZoneEntry(
             vehicle_id,
             self.spec,
@@ -355,6 +365,7 @@ class ZoneCoordinator:
             self.gamma,
             self.phi,
             tuple(ahead),
+            join_m,
         )
 
     def _insert_earlier(self, entry: ZoneEntry):
@@ -375,7 +386,7 @@ class ZoneCoordinator:
             own = self.controller.plan(replace(entry, queue=tuple(ahead)))
             if own is None:
                 continue
-            order = [*ahead, _crossing(own, entry.approach, entry.pz)]
+            order = [*ahead, _crossing(own, entry.approach, entry.pz, entry.join_m)]
             replans: dict[str, Plan] = {}
             for c in displaced:
                 old, template = self._records[c.vehicle_id]
@@ -386,7 +397,7 @@ class ZoneCoordinator:
                 if new is None:
                     break
                 replans[c.vehicle_id] = new
-                order.append(_crossing(new, c.approach, c.pz))
+                order.append(_crossing(new, c.approach, c.pz, c.join_m))
             else:
                 return own, replans, (k, order[k + 1 :])
         return None, {}, None

@@ -115,6 +115,7 @@ class _RouteZone:
     merge_end: float
     limits: Limits
     v_terminal_max: float | None
+    join_m: float = 0.0  # past merge_start, where the route reaches the zone's shared lane
 
 
 @dataclass
@@ -450,6 +451,7 @@ class ControlLayer:
             rz.merge_start,
             rz.limits,
             rz.v_terminal_max,
+            rz.join_m,
         )
         for other_id, new in replans.items():
             other = self.active.get(self._index_of[other_id])
@@ -567,6 +569,7 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
             )
         )
     route_zones: dict[str, list[_RouteZone]] = {}
+    joins = corridor.join_offsets()
     for route, route_zone_list in corridor.route_zones.items():
         spans = corridor.route_spans[route]
         items = []
@@ -584,6 +587,7 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
                     merge_end=zone.merge_end_m,
                     limits=Limits(v.u_min_mps2, v.u_max_mps2, v.v_min_mps, v_max),
                     v_terminal_max=terminal,
+                    join_m=joins[(route, zone.name)],
                 )
             )
         route_zones[route] = items

@@ -37,6 +37,9 @@ class Crossing:
     v_m: float  # speed entering the merging zone [m/s]
     trajectory: object | None = None  # a CAV's planned Trajectory, in its route coordinates
     pz: float = float("nan")  # its merging-zone entry position in those coordinates [m]
+    # how far past pz its route reaches the lane the zone's approaches share (for gaps to
+    # vehicles of another approach after the zone) [m]
+    join_m: float = 0.0
 
 
 def delta(v: float, gamma: float, phi: float) -> float:
