@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import sumolib
@@ -104,6 +105,16 @@ def test_join_offsets_are_the_junction_lanes_into_the_shared_edge(corridor, netw
     assert offsets[("roundabout", "roundabout")] - offsets[("main", "roundabout")] > 1.0
     assert offsets[("main", "merge")] == pytest.approx(offsets[("ramp", "merge")])
     assert offsets[("main", "speed_reduction")] == offsets[("ramp", "speed_reduction")] == 0.0
+
+
+def test_join_offsets_refuse_approaches_that_never_share_a_lane(corridor):
+    """The joined-lane check needs a lane the approaches share after the zone; a geometry
+    without one is an error, not an offset of 0."""
+    spans = corridor.route_spans[ROUTE_ROUNDABOUT]
+    apart = [replace(span, edge_id=f"elsewhere_{span.edge_id}") for span in spans]
+    broken = replace(corridor, route_spans={**corridor.route_spans, ROUTE_ROUNDABOUT: apart})
+    with pytest.raises(ValueError, match="roundabout never share a lane"):
+        broken.join_offsets()
 
 
 def test_corridor_position_mapping(corridor):

@@ -476,10 +476,10 @@ class Corridor:
 
     def join_offsets(self) -> dict[tuple[str, str], float]:
         """Per (route, zone): how far past its merging-zone entry the route reaches the first
-        lane it shares with every other route through the zone [m] (0 for a zone only one
-        route passes). At the roundabout the entry's junction lane is 8.9 m long and the
-        circulating one 10.8 m, so gaps between the two approaches compare positions past
-        this point, not past the merging-zone entries."""
+        lane it shares with every other route through the zone [m]. At the roundabout the
+        entry's junction lane is 8.9 m long and the circulating one 10.8 m, so gaps between
+        the two approaches compare positions past this point, not past the merging-zone
+        entries."""
         routes_of: dict[str, list[str]] = {}
         for route, zones in self.route_zones.items():
             for zone in zones:
@@ -493,10 +493,11 @@ class Corridor:
                 for span in self.route_spans[route]:
                     if span.start_m >= start - 1e-6:
                         after[route].setdefault(span.edge_id, span.start_m - start)
-            first = after[routes[0]]
-            common = next((e for e in first if all(e in after[r] for r in routes)), None)
+            common = next((e for e in after[routes[0]] if all(e in after[r] for r in routes)), None)
+            if common is None:  # the coordination assumes the approaches end on one lane
+                raise ValueError(f"the routes through zone {name} never share a lane after it")
             for route in routes:
-                offsets[(route, name)] = 0.0 if common is None else after[route][common]
+                offsets[(route, name)] = after[route][common]
         return offsets
 
     def zone_of(self, position_m: float) -> tuple[Zone, str] | None:

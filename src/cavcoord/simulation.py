@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 from cavcoord import __version__, sumo_version
 from cavcoord.control.coordinator import Controller
 from cavcoord.control.layer import LOOKAHEAD_M, MODE_DECEL, MODE_RELEASE, build_control_layer
-from cavcoord.demand import KIND_CAV, KIND_HDV, generate_demand, write_routes
+from cavcoord.demand import KIND_CAV, KIND_HDV, generate_demand, vehicle_types, write_routes
 from cavcoord.errors import UserError
 from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l
 from cavcoord.metrics import run_metrics
@@ -308,7 +308,8 @@ def simulate(
     sumo_step_s = 0.0  # wall time inside SUMO's own simulation steps [s]
     vehicle_steps = 0  # vehicles in the network, summed over the steps
     # SUMO's leader gap leaves out the follower's own minGap (W99's CC0: gamma for CAVs)
-    standstill = {KIND_CAV: scenario.vehicles.gamma_m, KIND_HDV: scenario.vehicles.w99.cc0_m}
+    types = vehicle_types(scenario)
+    standstill = {KIND_CAV: float(types.cav["minGap"]), KIND_HDV: float(types.hdv["minGap"])}
     min_gap_of = {vid: standstill[kind] for vid, kind in kind_of.items()}
 
     def leader(vid: str) -> tuple[str, float] | None:

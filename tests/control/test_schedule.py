@@ -234,73 +234,70 @@ def test_the_joined_lane_gap_holds_from_the_predecessors_crossing_to_ours():
     assert slack.min() > 0 and rear_end_safe(entry, candidate)
 
 
-def test_an_entry_gap_short_of_delta_may_not_shrink_where_delta_is_above_it():
-    """c2 enters 7 m behind c1 at 15 m/s (delta = 19.5 m). c1 brakes towards a late merging
-    time; c2's candidates are accepted exactly when, on a fine grid, the gap stays at
-    min(delta(v), 7 m) or more. A margin rule (gap - delta never below its entry value)
-    would accept candidates that brake less than c1 and close the gap to below zero."""
+SHORT_LIMITS = Limits(-3.0, 1.5, 5.0, 40.0)
+
+
+def _behind(lead_p0: float, lead_tm: float):
+    """c2 entering at 250 m and 15 m/s behind c1, planned from lead_p0 at 15 m/s to reach
+    400 m at lead_tm: c1's trajectory, c2's entry and the entry gap (5 m vehicles)."""
     spec = ZoneSpec("z", "merge", S, frozenset(), joins_lane=True, vehicle_length_m=5.0)
-    limits = Limits(-3.0, 1.5, 5.0, 40.0)
-    lead = solve(0.0, 262.0, 15.0, 17.0, 400.0, limits)
+    lead = solve(0.0, lead_p0, 15.0, lead_tm, 400.0, SHORT_LIMITS)
+    if lead is None:
+        return None, None, None
     ahead = Crossing("c1", "cav", "main", lead.tm, lead.terminal_state()[1], lead, 400.0)
     entry = ZoneEntry(
-        "c2", spec, "main", 0.0, 250.0, 15.0, 400.0, limits, None, GAMMA, PHI, (ahead,)
+        "c2", spec, "main", 0.0, 250.0, 15.0, 400.0, SHORT_LIMITS, None, GAMMA, PHI, (ahead,)
     )
-    g0 = 262.0 - 250.0 - 5.0
+    return lead, entry, lead_p0 - 255.0
+
+
+def _sampled(lead, candidate):
+    """c2's gap to c1 and its delta on a fine grid over its control zone."""
+    t = np.linspace(0.0, candidate.tm, 20001)
+    p_own, v_own, _ = candidate.state(t)
+    return lead.state(t)[0] - p_own - 5.0, delta(v_own, GAMMA, PHI)
+
+
+def test_an_entry_gap_short_of_delta_may_not_shrink_where_delta_is_above_it():
+    """c2 enters 7 m behind c1 at 15 m/s (delta = 19.5 m), and c1 brakes towards 17 s. A
+    candidate to 17.5 s brakes less than c1 and closes the gap to below zero; a margin rule
+    (gap - delta never below its entry value) would accept it, the check refuses it."""
+    lead, entry, g0 = _behind(262.0, 17.0)
     assert g0 < delta(15.0, GAMMA, PHI)
-    answers = {}
-    for tm_ in np.arange(9.5, 26.0, 0.5):
-        candidate = solve(0.0, 250.0, 15.0, tm_, 400.0, limits)
-        if candidate is None:
-            continue
-        t = np.linspace(0.0, candidate.tm, 20001)
-        p_own, v_own, _ = candidate.state(t)
-        gap = lead.state(t)[0] - p_own - 5.0
-        shortfall = (gap - np.minimum(delta(v_own, GAMMA, PHI), g0)).min()
-        answers[float(tm_)] = rear_end_safe(entry, candidate)
-        if answers[float(tm_)]:
-            assert shortfall >= -1e-6 and gap.min() > 0
-        else:
-            assert shortfall < 1e-3
-        margin = gap - delta(v_own, GAMMA, PHI) - (g0 - delta(15.0, GAMMA, PHI))
-        if float(tm_) == 17.5:  # brakes less than c1: the margin rule passes, the gap closes
-            assert margin.min() >= -1e-9 and gap.min() < -2.0
-    assert not answers[17.5] and True in answers.values() and False in answers.values()
+    candidate = solve(0.0, 250.0, 15.0, 17.5, 400.0, SHORT_LIMITS)
+    gap, delta_own = _sampled(lead, candidate)
+    assert (gap - delta_own - (g0 - delta(15.0, GAMMA, PHI))).min() >= -1e-9
+    assert gap.min() < -2.0
+    assert not rear_end_safe(entry, candidate)
 
 
 def test_the_short_entry_rule_holds_where_delta_falls_below_the_entry_gap_on_the_way():
     """Entry gaps of 7-19 m behind leaders braking to various merging times: wherever a
     candidate's delta(v(t)) crosses the entry gap the check changes the bound it applies,
     and its answers agree with a fine grid of gap - min(delta(v), g0) (to the grid's
-    resolution)."""
-    spec = ZoneSpec("z", "merge", S, frozenset(), joins_lane=True, vehicle_length_m=5.0)
-    limits = Limits(-3.0, 1.5, 5.0, 40.0)
+    resolution); every accepted candidate keeps a positive gap."""
     crossing_cases = 0
+    answers = set()
     for lead_p0 in (262.0, 266.0, 270.0, 274.0):
-        g0 = lead_p0 - 255.0
         for lead_tm in (11.0, 14.0, 17.0, 20.0):
-            lead = solve(0.0, lead_p0, 15.0, lead_tm, 400.0, limits)
+            lead, entry, g0 = _behind(lead_p0, lead_tm)
             if lead is None:
                 continue
-            ahead = Crossing("c1", "cav", "main", lead.tm, lead.terminal_state()[1], lead, 400.0)
-            entry = ZoneEntry(
-                "c2", spec, "main", 0.0, 250.0, 15.0, 400.0, limits, None, GAMMA, PHI, (ahead,)
-            )
-            for tm_ in np.arange(10.0, 28.0, 0.75):
-                candidate = solve(0.0, 250.0, 15.0, tm_, 400.0, limits)
+            for tm_ in np.arange(9.5, 28.0, 0.5):
+                candidate = solve(0.0, 250.0, 15.0, tm_, 400.0, SHORT_LIMITS)
                 if candidate is None:
                     continue
-                t = np.linspace(0.0, candidate.tm, 20001)
-                p_own, v_own, _ = candidate.state(t)
-                bound = np.minimum(delta(v_own, GAMMA, PHI), g0)
-                shortfall = (lead.state(t)[0] - p_own - 5.0 - bound).min()
-                if rear_end_safe(entry, candidate):
-                    assert shortfall >= -1e-6
+                gap, delta_own = _sampled(lead, candidate)
+                shortfall = (gap - np.minimum(delta_own, g0)).min()
+                safe = rear_end_safe(entry, candidate)
+                answers.add(safe)
+                if safe:
+                    assert shortfall >= -1e-6 and gap.min() > 0
                 else:
                     assert shortfall < 1e-3
-                v_star = (g0 - GAMMA) / PHI
-                crossing_cases += bool(candidate.times_at_speed(v_star, 0.0, candidate.tm))
-    assert crossing_cases > 10
+                v_at_g0 = (g0 - GAMMA) / PHI
+                crossing_cases += bool(candidate.times_at_speed(v_at_g0, 0.0, candidate.tm))
+    assert crossing_cases > 10 and answers == {True, False}
 
 
 def test_times_at_speed_are_where_the_sampled_speed_crosses():

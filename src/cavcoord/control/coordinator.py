@@ -23,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple, Protocol, runtime_checkable
 
-from cavcoord.control.schedule import Crossing, hdv_estimate, merging_time
+from cavcoord.control.schedule import Crossing, delta, hdv_estimate, merging_time
 from cavcoord.control.trajectory import (
     InfeasibleError,
     Limits,
@@ -188,17 +188,13 @@ class RearEndCheck:
         g0 >= delta(v0)): exact, on the pieces between the times where delta(v(t)) = g0."""
         entry, t0, tm = self.entry, candidate.t0, candidate.tm
         g0 = self._slack(self.ahead, candidate, t0, t0, required=0.0)
-        v0 = candidate.arcs[0].v0
-        if g0 >= entry.gamma + entry.phi * v0:
+        if g0 >= delta(candidate.arcs[0].v0, entry.gamma, entry.phi):
             return self._slack(self.ahead, candidate, t0, tm) >= -1e-6
-        if entry.phi <= 0.0:  # delta = gamma > g0 throughout
-            return self._slack(self.ahead, candidate, t0, tm, required=g0) >= -1e-6
-        crossings = candidate.times_at_speed((g0 - entry.gamma) / entry.phi, t0, tm)
-        cuts = [t0, *crossings, tm]
+        v_at_g0 = (g0 - entry.gamma) / entry.phi  # phi > 0 (scenario): delta = g0 there
+        cuts = [t0, *candidate.times_at_speed(v_at_g0, t0, tm), tm]
         for a, b in zip(cuts, cuts[1:], strict=False):
-            delta_here = entry.gamma + entry.phi * candidate.speed_at(0.5 * (a + b))
-            required = None if delta_here <= g0 else g0
-            if self._slack(self.ahead, candidate, a, b, required=required) < -1e-6:
+            below = delta(candidate.speed_at(0.5 * (a + b)), entry.gamma, entry.phi) <= g0
+            if self._slack(self.ahead, candidate, a, b, None if below else g0) < -1e-6:
                 return False
         return True
 
@@ -216,12 +212,9 @@ class RearEndCheck:
         # positions compared past the point where the two lanes join (the same for vehicles
         # of one approach; at the roundabout the circulating lane reaches it 1.9 m later)
         ahead_of_us = (other.pz + other.join_m) - (entry.pz + entry.join_m)
-        distance = ahead_of_us + entry.zone.vehicle_length_m
-        if required is None:
-            return min_headway_slack(
-                candidate, other.trajectory, start, end, distance + entry.gamma, entry.phi
-            )
-        return min_headway_slack(candidate, other.trajectory, start, end, distance + required, 0.0)
+        standstill, phi = (entry.gamma, entry.phi) if required is None else (required, 0.0)
+        distance = ahead_of_us + entry.zone.vehicle_length_m + standstill
+        return min_headway_slack(candidate, other.trajectory, start, end, distance, phi)
 
 
 def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:

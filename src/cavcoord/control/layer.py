@@ -395,11 +395,7 @@ class ControlLayer:
     def _must_yield(self, now, act, positions_of, speed_of) -> bool:
         """Whether an uncoordinated conflicting vehicle may be in the merging zone with us."""
         rz = act.route_zone
-        coordinator = self.coordinators[rz.name]
-        window_start = act.plan.tm
-        window_end = act.plan.tm + (coordinator.spec.merging_length_m + self.vehicle_length) / max(
-            act.plan.v_m, 0.5
-        )
+        window = None  # our occupancy, worked out only when there is a foe to compare with
         # Coordinated vehicles are kept apart by the schedule; only the others are checked.
         # A stopped one is predicted at 0.5 m/s: a long occupancy, on the safe side.
         for foe in self._foes[_key(rz)]:
@@ -407,6 +403,10 @@ class ControlLayer:
                 position = positions_of.get(other_k, None)
                 if position is None:
                     continue
+                if window is None:
+                    length = self.coordinators[rz.name].spec.merging_length_m + self.vehicle_length
+                    window = act.plan.tm, act.plan.tm + length / max(act.plan.v_m, 0.5)
+                window_start, window_end = window
                 v = max(speed_of.get(other_k, 0.0), 0.5)
                 orz = other.route_zone
                 if position >= orz.merge_start:

@@ -61,12 +61,15 @@ class Arc:
     def duration(self) -> float:
         return self.t_end - self.t_start
 
-    def end_state(self) -> tuple[float, float, float]:
-        tau = self.duration
+    def at(self, tau: float) -> tuple[float, float, float]:
+        """Position, speed and control ``tau`` after the arc's start."""
         u = self.u0 + self.jerk * tau
         v = self.v0 + self.u0 * tau + 0.5 * self.jerk * tau**2
         p = self.p0 + self.v0 * tau + 0.5 * self.u0 * tau**2 + self.jerk * tau**3 / 6.0
         return p, v, u
+
+    def end_state(self) -> tuple[float, float, float]:
+        return self.at(self.duration)
 
     def cost(self) -> float:
         """1/2 * integral of u^2 over the arc [m^2/s^3]."""
@@ -128,12 +131,7 @@ class Trajectory:
     def speed_at(self, t: float) -> float:
         """Speed at one time [m/s]: the scalar fast path of `state` (the same arithmetic, so
         the same bits), for the per-step loop."""
-        arcs = self.arcs
-        arc = arcs[0]
-        for candidate in reversed(arcs):
-            if candidate.t_start <= t:
-                arc = candidate
-                break
+        arc = self._arc_at(t)
         if t > self.tm:
             _, v, _ = self.terminal_state()
             return v
@@ -182,19 +180,15 @@ class Trajectory:
             return pm + vm * (t - self.tm), vm, 0.0, 0.0
         if middle < self.t0:
             return self.arcs[0].p0, 0.0, 0.0, 0.0
-        arc = self.arcs[0]
-        for candidate in reversed(self.arcs):
-            if candidate.t_start <= middle:
-                arc = candidate
-                break
-        tau = t - arc.t_start
-        j = arc.jerk
-        return (
-            arc.p0 + arc.v0 * tau + 0.5 * arc.u0 * tau**2 + j * tau**3 / 6.0,
-            arc.v0 + arc.u0 * tau + 0.5 * j * tau**2,
-            arc.u0 + j * tau,
-            j,
-        )
+        arc = self._arc_at(middle)
+        return (*arc.at(t - arc.t_start), arc.jerk)
+
+    def _arc_at(self, t: float) -> Arc:
+        """The last arc starting at or before t (the first one before t0)."""
+        for arc in reversed(self.arcs):
+            if arc.t_start <= t:
+                return arc
+        return self.arcs[0]
 
     def times_at_speed(self, v: float, start: float, end: float) -> list[float]:
         """The times strictly inside (start, end), up to tm, at which the speed is v (exact:
@@ -251,19 +245,20 @@ def min_headway_slack(
     """The least of p_l(t) - p_f(t) - distance - phi * v_f(t) over t in [start, end] (at
     ``end`` alone if end <= start), exactly; the window starts at the follower's t0 or later.
 
-    With distance = (pz_l - pz_f) + l + gamma this is the leader's bumper gap minus
-    delta(v_f) in distance-to-merging-zone coordinates. Between consecutive breakpoints of
-    the two trajectories the expression is a cubic in t, so its least value is at a piece's
-    end or where its derivative vanishes (`models.md` 4: u is linear per arc).
+    With distance = (the leader's reference point - the follower's, each in its own route
+    coordinates: `rear_end_safe`) + l + gamma this is the leader's bumper gap minus
+    delta(v_f). Between consecutive breakpoints of the two trajectories the expression is a
+    cubic in t, so its least value is at a piece's end or where its derivative vanishes
+    (`models.md` 4: u is linear per arc).
     """
     if min(start, end) < follower.t0:
         raise ValueError("the window starts before the follower's entry")
     if end <= start:
         start = end
-    cuts = sorted({start, end, *(b for b in (*follower.breakpoints, *leader.breakpoints))})
+    cuts = sorted({start, end, *follower.breakpoints, *leader.breakpoints})
     cuts = [c for c in cuts if start <= c <= end]
     best = math.inf
-    for a, b in zip(cuts, cuts[1:] if len(cuts) > 1 else cuts, strict=False):
+    for a, b in list(zip(cuts, cuts[1:], strict=False)) or [(end, end)]:
         pf, vf, uf, jf = follower.taylor(a, b)
         pl, vl, ul, jl = leader.taylor(a, b)
         c0 = pl - pf - distance - phi * vf
