@@ -208,3 +208,41 @@ def summarise(
             }
         )
     return pd.DataFrame(rows, columns=[*by, "mean", "sd", "ci_low", "ci_high", "seeds"])
+
+
+COVERAGE_EXCLUDED = ("unfinished", "hdv")
+"""Event rows that do not count in the coordination coverage: HDV passages, and CAV passages
+that had not crossed their merging zone when the run ended."""
+
+
+def coverage(events: pd.DataFrame) -> pd.DataFrame:
+    """The coordination coverage of a run: per zone (and "all"), the CAV zone passages that
+    count, the share of them that were coordinated (crossed the merging zone on a plan within
+    0.2 s of its t^m), and how many were lost to each reason (``lost_reason`` of
+    `cavcoord.control.layer.LOST_REASONS`), one column ``lost_<reason>`` each.
+
+    Every passage counts, from the first vehicle on (no warm-up): the coordination must work
+    from an empty corridor too.
+    """
+    columns = ["zone", "passages", "coordinated", "coordinated_share"]
+    if events is None or not len(events) or "lost_reason" not in events:
+        return pd.DataFrame(columns=columns)
+    counted = events[(events["kind"] == "cav") & ~events["lost_reason"].isin(COVERAGE_EXCLUDED)]
+    rows = []
+    zones = list(dict.fromkeys(counted["zone"]))
+    for zone in [*zones, "all"]:
+        part = counted if zone == "all" else counted[counted["zone"] == zone]
+        row = {
+            "zone": zone,
+            "passages": len(part),
+            "coordinated": int(part["coordinated"].sum()),
+            "coordinated_share": float(part["coordinated"].mean()) if len(part) else np.nan,
+        }
+        lost = part.loc[~part["coordinated"], "lost_reason"].value_counts()
+        for reason, count in lost.items():
+            row[f"lost_{reason}"] = int(count)
+        rows.append(row)
+    table = pd.DataFrame(rows)
+    lost_columns = sorted(c for c in table.columns if c.startswith("lost_"))
+    table[lost_columns] = table[lost_columns].fillna(0).astype(int)
+    return table[columns + lost_columns]

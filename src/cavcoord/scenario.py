@@ -293,6 +293,25 @@ class Fuel(_Frozen):
     c2_ml_s3_per_m3: float = Field(1.075e-3, description="c2 [mL s^3/m^3]")
 
 
+class Coordination(_Frozen):
+    """How CAVs are coordinated in their control zones (README, "Coordination")."""
+
+    policy: Literal["full", "legacy"] = Field(
+        "full",
+        description="'full': a planned CAV behind a CAV on a compatible plan keeps its plan, "
+        "CAVs that left a plan plan again when they can, the crossing order changes instead of "
+        "leaving a CAV without a plan, and CAVs arrive at a zone with a gap of delta; 'legacy': "
+        "the rule of cavcoord 0.1, a CAV leaves its plan for the rest of the zone as soon as "
+        "the gap to any vehicle ahead is at most delta",
+    )
+    leader_tolerance_m: float = Field(
+        0.5,
+        gt=0,
+        description="how far a CAV may fall behind the trajectory it announced before the CAV "
+        "behind it stops relying on that trajectory ('full' policy) [m]",
+    )
+
+
 class Scenario(_Frozen):
     """One corridor with its vehicles and demand."""
 
@@ -307,6 +326,9 @@ class Scenario(_Frozen):
     demand: Demand = Field(default_factory=Demand, description="traffic demand")
     simulation: Simulation = Field(default_factory=Simulation, description="time stepping")
     fuel: Fuel = Field(default_factory=Fuel, description="fuel consumption model")
+    coordination: Coordination = Field(
+        default_factory=Coordination, description="the coordination policy of the CAVs"
+    )
 
     @model_validator(mode="after")
     def _ordered_layout(self) -> Scenario:

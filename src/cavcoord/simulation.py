@@ -82,6 +82,11 @@ EVENT_COLUMNS = {
     "planned_cost": pa.float64(),
     "realised_cost": pa.float64(),
     "replanned": pa.int64(),
+    "coordinated": pa.bool_(),
+    "lost_reason": pa.string(),
+    "switches": pa.int64(),
+    "regained": pa.int64(),
+    "order_changes": pa.int64(),
 }
 
 

@@ -14,7 +14,7 @@ from cavcoord.control.coordinator import (
     rear_end_safe,
 )
 from cavcoord.control.schedule import Crossing, delta, hdv_estimate, merging_time
-from cavcoord.control.trajectory import Limits, Trajectory, _chain, solve
+from cavcoord.control.trajectory import Limits, Trajectory, chain_arcs, solve
 
 L, S, GAMMA, PHI, V_MIN, V_MAX = 150.0, 30.0, 1.5, 1.2, 2.0, 25.0
 
@@ -324,8 +324,8 @@ def test_below_the_entry_gap_the_bound_is_delta_once_delta_is_below_it(dip_s, sa
     spec = ZoneSpec("z", "merge", S, frozenset(), joins_lane=True, vehicle_length_m=5.0)
     limits = Limits(-3.0, 1.5, 5.0, 40.0)
     dip = [(2.5, -3.0, 0.0), (dip_s, -3.0, 0.0), (dip_s, 3.0, 0.0), (12.0, 0.0, 0.0)]
-    lead = Trajectory(_chain(0.0, 267.0, 15.0, dip), "hand")
-    own = Trajectory(_chain(0.0, 250.0, 15.0, [(2.5, -3.0, 0.0), (12.0, 0.0, 0.0)]), "hand")
+    lead = Trajectory(chain_arcs(0.0, 267.0, 15.0, dip), "hand")
+    own = Trajectory(chain_arcs(0.0, 250.0, 15.0, [(2.5, -3.0, 0.0), (12.0, 0.0, 0.0)]), "hand")
     ahead = Crossing("c1", "cav", "main", lead.tm, 7.5, lead, 400.0)
     entry = ZoneEntry(
         "c2", spec, "main", 0.0, 250.0, 15.0, 400.0, limits, None, GAMMA, PHI, (ahead,)

@@ -23,11 +23,26 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple, Protocol, runtime_checkable
 
-from cavcoord.control.schedule import Crossing, delta, hdv_estimate, merging_time
+import numpy as np
+
+from cavcoord.control.schedule import (
+    Crossing,
+    Reservation,
+    clear_of_reservations,
+    delta,
+    hdv_estimate,
+    headway,
+    leaves_slot,
+    merging_time,
+)
 from cavcoord.control.trajectory import (
+    DENSE_PROBES,
+    PROBES,
+    Arc,
     InfeasibleError,
     Limits,
     Trajectory,
+    chain_arcs,
     min_headway_slack,
     plan,
 )
@@ -43,15 +58,25 @@ class ZoneSpec:
     conflicts: frozenset[frozenset[str]] = frozenset()  # pairs of approaches that conflict
     joins_lane: bool = False  # conflicting approaches continue on one lane after the zone
     vehicle_length_m: float = 0.0  # l, for bumper-to-bumper gaps [m]
+    priority: str | None = None  # the approach with the right of way (the main road, the ring)
 
     def conflicting(self, a: str, b: str) -> bool:
         """Whether vehicles from approaches a and b conflict laterally in the merging zone."""
         return a != b and frozenset((a, b)) in self.conflicts
 
 
+class Leader(NamedTuple):
+    """A vehicle physically ahead whose announced motion a plan must respect, besides the
+    queue: its trajectory in its own route coordinates and the offset that puts it into ours
+    (its front in our coordinates = its position + ``offset_m``) [m]."""
+
+    trajectory: Trajectory
+    offset_m: float
+
+
 @dataclass(frozen=True)
 class ZoneEntry:
-    """What a controller receives when a CAV enters a control zone."""
+    """What a controller receives when a CAV enters a control zone (or plans again in it)."""
 
     vehicle_id: str
     zone: ZoneSpec
@@ -66,6 +91,18 @@ class ZoneEntry:
     phi: float  # time headway of delta [s]
     queue: tuple[Crossing, ...]  # vehicles ahead in the zone's FIFO queue, oldest first
     join_m: float = 0.0  # how far past pz the approach joins the lane it shares [m]
+    # vehicles ahead that are not in the queue but whose announced motion the plan must respect
+    leaders: tuple[Leader, ...] = ()
+    # whether the rear-end checks also hold while the CAV crosses the merging zone at its
+    # terminal speed (the 'full' policy), not only up to tm
+    through_crossing: bool = False
+    # vehicles of the priority approach still upstream of the control zone, whose arrival the
+    # merging time must leave room for (the 'full' policy)
+    reserved: tuple[Reservation, ...] = ()
+    # how the CAV's trajectory continues past its merging time (what it announces and flies),
+    # and up to where it is committed to that [m]: the rear-end checks hold that far
+    exit_rule: Callable[[Trajectory], Trajectory] | None = None
+    commit_end_m: float | None = None
 
     @property
     def predecessor(self) -> Crossing | None:
@@ -117,6 +154,7 @@ class Controller(Protocol):
 
 
 COMMIT_S = 1.0  # a CAV this close to its merging time keeps its place in the order [s]
+COMMIT_HORIZON_S = 60.0  # the longest a commitment past the merging time is followed [s]
 
 Scheduler = Callable[[ZoneEntry], float]
 Planner = Callable[[ZoneEntry, float], Trajectory]
@@ -128,7 +166,7 @@ def fifo_recursion(entry: ZoneEntry) -> float:
     conflicting = predecessor is not None and entry.zone.conflicting(
         predecessor.approach, entry.approach
     )
-    return merging_time(
+    tm = merging_time(
         t0=entry.t0,
         v0=entry.v0,
         distance=entry.pz - entry.p0,
@@ -142,6 +180,13 @@ def fifo_recursion(entry: ZoneEntry) -> float:
         vehicle_length=entry.zone.vehicle_length_m,
         joins_lane=entry.zone.joins_lane,
     )
+    if not entry.reserved:
+        return tm
+    zone = entry.zone
+    return clear_of_reservations(
+        tm, entry.t0, entry.v0, entry.pz - entry.p0, entry.reserved, zone.merging_length_m,
+        entry.gamma, entry.phi, entry.limits.v_min, zone.vehicle_length_m, zone.joins_lane,
+    )  # fmt: skip
 
 
 def rear_end_safe(entry: ZoneEntry, candidate: Trajectory) -> bool:
@@ -174,52 +219,140 @@ class RearEndCheck:
                 (c for c in reversed(entry.conflict_lane) if c.trajectory is not None), None
             )
 
+    def end(self, candidate: Trajectory, own: Trajectory) -> float:
+        """Until when the gaps must hold [s]: tm; with ``through_crossing`` the exit from the
+        merging zone, or, where the CAV is committed further (``commit_end_m``), when its
+        announced trajectory ``own`` reaches that point."""
+        entry = self.entry
+        if not entry.through_crossing:
+            return candidate.tm
+        v_m = candidate.terminal_state()[1]
+        exit_time = candidate.tm + entry.zone.merging_length_m / max(v_m, 0.1)
+        if entry.commit_end_m is None:
+            return exit_time
+        reached = own.time_at(entry.commit_end_m, candidate.tm, candidate.tm + COMMIT_HORIZON_S)
+        return max(exit_time, reached)
+
     def __call__(self, candidate: Trajectory) -> bool:
-        if self.ahead is not None and not self._keeps_gap_to_ahead(candidate):
+        entry, t0 = self.entry, candidate.t0
+        own = candidate if entry.exit_rule is None else entry.exit_rule(candidate)
+        end = self.end(candidate, own)
+        length = entry.zone.vehicle_length_m
+        gamma, phi = entry.gamma, entry.phi
+        if self.ahead is not None and not keeps_gap(
+            own, self.ahead.trajectory, self._offset(self.ahead), length, gamma, phi, t0, end
+        ):
             return False
         if self.crossed is not None:
             start = max(self.crossed.tm, candidate.t0)
-            if self._slack(self.crossed, candidate, start, candidate.tm) < -1e-6:
+            if entry.through_crossing:
+                # the gap to the conflicting CAV ahead is a same-lane gap once we are on the
+                # lane both share too: from where we reach the point where the lanes join
+                v_m = candidate.terminal_state()[1]
+                start = max(start, candidate.tm + entry.join_m / max(v_m, 0.1))
+            slack = _gap_slack(
+                own, self.crossed.trajectory, self._offset(self.crossed), length,
+                gamma, phi, start, end,
+            )  # fmt: skip
+            if slack < -1e-6:
                 return False
-        return True
+        if entry.reserved:
+            tm, v_m = candidate.tm, candidate.terminal_state()[1]
+            zone = entry.zone
+            for reservation in entry.reserved:
+                if not leaves_slot(tm, v_m, reservation, zone.merging_length_m, gamma, phi,
+                                   entry.limits.v_min, length, zone.joins_lane):  # fmt: skip
+                    return False
+                if reservation.trajectory is not None and tm < reservation.early:
+                    # it will follow us on the shared lane: its gap to us from where it joins
+                    follower = reservation.trajectory
+                    offset = (reservation.pz + reservation.join_m) - (entry.pz + entry.join_m)
+                    start = reservation.arrival + reservation.join_m / max(reservation.v, 0.1)
+                    slack = _gap_slack(
+                        follower, own, offset, length, gamma, phi, start,
+                        max(start, reservation.commit_end),
+                    )  # fmt: skip
+                    if slack < -1e-6:
+                        return False
+        return all(
+            keeps_gap(own, lead.trajectory, lead.offset_m, length, gamma, phi, t0, end)
+            for lead in entry.leaders
+        )
 
-    def _keeps_gap_to_ahead(self, candidate: Trajectory) -> bool:
-        """gap(t) >= min(delta(v(t)), g0) on [t0, tm], g0 the gap at entry (delta alone when
-        g0 >= delta(v0)): exact, on the pieces between the times where delta(v(t)) = g0."""
-        entry, t0, tm = self.entry, candidate.t0, candidate.tm
-        g0 = self._slack(self.ahead, candidate, t0, t0, required=0.0)
-        if g0 >= delta(candidate.arcs[0].v0, entry.gamma, entry.phi):
-            return self._slack(self.ahead, candidate, t0, tm) >= -1e-6
-        v_at_g0 = (g0 - entry.gamma) / entry.phi  # phi > 0 (scenario): delta = g0 there
-        cuts = [t0, *candidate.times_at_speed(v_at_g0, t0, tm), tm]
-        for a, b in zip(cuts, cuts[1:], strict=False):
-            below = delta(candidate.speed_at(0.5 * (a + b)), entry.gamma, entry.phi) <= g0
-            if self._slack(self.ahead, candidate, a, b, None if below else g0) < -1e-6:
-                return False
-        return True
+    def _offset(self, other: Crossing) -> float:
+        """What puts ``other``'s positions into the entering CAV's coordinates [m]: positions
+        compare past the point where the two lanes join (the same for vehicles of one
+        approach; at the roundabout the circulating lane reaches it 1.9 m later)."""
+        return (self.entry.pz + self.entry.join_m) - (other.pz + other.join_m)
 
-    def _slack(
-        self,
-        other: Crossing,
-        candidate: Trajectory,
-        start: float,
-        end: float,
-        required: float | None = None,
-    ) -> float:
-        """The least bumper gap from the candidate to ``other`` minus what is required (delta
-        at the candidate's speed, or the constant ``required``) over [start, end] [m]."""
-        entry = self.entry
-        # positions compared past the point where the two lanes join (the same for vehicles
-        # of one approach; at the roundabout the circulating lane reaches it 1.9 m later)
-        ahead_of_us = (other.pz + other.join_m) - (entry.pz + entry.join_m)
-        standstill, phi = (entry.gamma, entry.phi) if required is None else (required, 0.0)
-        distance = ahead_of_us + entry.zone.vehicle_length_m + standstill
-        return min_headway_slack(candidate, other.trajectory, start, end, distance, phi)
+
+def _gap_slack(
+    follower: Trajectory,
+    leader: Trajectory,
+    offset: float,
+    length: float,
+    standstill: float,
+    phi: float,
+    start: float,
+    end: float,
+) -> float:
+    """The least of gap(t) - (standstill + phi v_f(t)) over [start, end], exactly, with gap the
+    bumper gap from the follower to the leader placed at its position + ``offset`` [m]."""
+    return min_headway_slack(follower, leader, start, end, length + standstill - offset, phi)
+
+
+def keeps_gap(
+    candidate: Trajectory,
+    leader: Trajectory,
+    offset: float,
+    length: float,
+    gamma: float,
+    phi: float,
+    start: float,
+    end: float,
+    tolerance: float = 1e-6,
+) -> bool:
+    """gap(t) >= min(delta(v(t)), g0) on [start, end], g0 the gap at ``start`` (delta alone
+    when g0 >= delta there): exact, on the pieces between the times where delta(v(t)) = g0.
+
+    A CAV that enters (or plans again) closer than delta to the vehicle ahead may not let the
+    gap shrink while delta is above it; where it has slowed so that delta is below g0, delta
+    is the bound. ``tolerance`` is the slack allowed for round-off [m].
+    """
+    g0 = _gap_slack(candidate, leader, offset, length, 0.0, 0.0, start, start)
+    if g0 >= delta(candidate.speed_at(start), gamma, phi):
+        return _gap_slack(candidate, leader, offset, length, gamma, phi, start, end) >= -tolerance
+    v_at_g0 = (g0 - gamma) / phi  # phi > 0 (scenario): delta = g0 there
+    cuts = [start, *candidate.times_at_speed(v_at_g0, start, end), end]
+    for a, b in zip(cuts, cuts[1:], strict=False):
+        below = delta(candidate.speed_at(0.5 * (a + b)), gamma, phi) <= g0
+        standstill, headway_s = (gamma, phi) if below else (g0, 0.0)
+        slack = _gap_slack(candidate, leader, offset, length, standstill, headway_s, a, b)
+        if slack < -tolerance:
+            return False
+    return True
 
 
 def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
     """The energy-optimal trajectory to tm, or the earliest feasible later merging time that
-    also keeps the rear-end constraint to the planned CAV ahead."""
+    also keeps the rear-end constraint to the planned CAV ahead.
+
+    With the full policy (``entry.through_crossing``) a CAV that enters closer than delta to
+    the vehicle ahead first recovers its gap as fast as its limits allow (`recovery`), and the
+    energy-optimal trajectory starts from there.
+    """
+    check = RearEndCheck(entry)
+    if entry.through_crossing:
+        found = recovery(entry, check)
+        if found is not None:
+            arcs, t1, p1, v1 = found
+            later = replace(entry, t0=t1, p0=p1, v0=v1)
+            earliest = t1 + (entry.pz - p1) / entry.limits.v_max
+            rest = plan(
+                t1, p1, v1, max(tm, earliest), entry.pz, entry.limits, entry.v_terminal_max,
+                accept=RearEndCheck(later), probes=DENSE_PROBES,
+            )  # fmt: skip
+            return Trajectory(arcs + rest.arcs, f"recovery:{rest.case}", recovery_end=t1)
     return plan(
         entry.t0,
         entry.p0,
@@ -228,8 +361,58 @@ def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
         entry.pz,
         entry.limits,
         entry.v_terminal_max,
-        accept=RearEndCheck(entry),
+        accept=check,
+        probes=DENSE_PROBES if entry.through_crossing else PROBES,
     )
+
+
+RECOVERY_STEP_S = 0.1  # time resolution of the recovery's end [s]
+
+
+def recovery(
+    entry: ZoneEntry, check: RearEndCheck
+) -> tuple[tuple[Arc, ...], float, float, float] | None:
+    """The recovery of a short entry gap: braking at u_min (then holding v_min) from the entry
+    until the gap to every vehicle ahead (the same-lane CAV ahead and ``entry.leaders``) is at
+    least delta again, as soon as the limits allow. Returns its arcs and its end (t1, p1, v1),
+    or None if the entry gap is not short.
+
+    Raises `InfeasibleError` if the recovery would bring the gap below gamma, or would not end
+    before the merging zone: such a CAV is left to car following.
+    """
+    leaders = [(c.trajectory, check._offset(c)) for c in (check.ahead,) if c is not None]
+    leaders += [(lead.trajectory, lead.offset_m) for lead in entry.leaders]
+    t0, p0, v0 = entry.t0, entry.p0, entry.v0
+    length, gamma, phi = entry.zone.vehicle_length_m, entry.gamma, entry.phi
+    gaps = [float(t.position_at(t0)) + off - length - p0 for t, off in leaders]
+    if all(g >= delta(v0, gamma, phi) for g in gaps):
+        return None
+    b, v_min = -entry.limits.u_min, entry.limits.v_min
+    braking = max(v0 - v_min, 0.0) / b
+    reach = p0 + v0 * braking - 0.5 * b * braking**2
+    horizon = braking + max(entry.pz - reach, 0.0) / max(v_min, 0.1)
+    tau = np.arange(0.0, horizon + RECOVERY_STEP_S, RECOVERY_STEP_S)
+    braked = np.minimum(tau, braking)
+    v = v0 - b * braked
+    p = p0 + v0 * braked - 0.5 * b * braked**2 + v_min * (tau - braked)
+    inside = p < entry.pz
+    ok = np.ones(len(tau), dtype=bool)
+    least = np.inf
+    for trajectory, offset in leaders:
+        gap = trajectory.state(t0 + tau)[0] + offset - length - p
+        ok &= gap >= delta(v, gamma, phi)
+        least = np.minimum(least, gap)
+    ok &= inside
+    if not ok.any():
+        raise InfeasibleError("the short entry gap cannot be recovered before the merging zone")
+    first = int(np.argmax(ok))
+    if np.min(least[: first + 1]) < gamma:
+        raise InfeasibleError("recovering the short entry gap would come closer than gamma")
+    t1 = t0 + float(tau[first])
+    pieces = [(min(float(tau[first]), braking), -b, 0.0), (float(tau[first]) - braking, 0.0, 0.0)]
+    arcs = chain_arcs(t0, p0, v0, pieces)
+    _, v1, _ = arcs[-1].end_state()
+    return arcs, t1, float(p[first]), float(v1)
 
 
 @dataclass
@@ -252,11 +435,8 @@ class OptimalCoordination:
         return plan.trajectory.speed_at(t_next)
 
 
-def _crossing(plan_: Plan, approach: str, pz: float, join_m: float) -> Crossing:
-    """A planned CAV's place in a queue."""
-    return Crossing(
-        plan_.vehicle_id, "cav", approach, plan_.tm, plan_.v_m, plan_.trajectory, pz, join_m
-    )
+Announce = Callable[[Trajectory], Trajectory]
+"""How a CAV's trajectory continues past its merging time, as announced to those behind."""
 
 
 class Admission(NamedTuple):
@@ -278,8 +458,18 @@ class ZoneCoordinator:
     phi: float
     queue: list[Crossing] = field(default_factory=list)
     last: Crossing | None = None  # the most recent vehicle to enter (i - 1 for the next one)
+    # rear-end checks hold through the crossing of the merging zone too (the 'full' policy)
+    through_crossing: bool = False
+    # the vehicles of the priority approach still upstream that a CAV of the given approach
+    # must leave room for at the given time (`ZoneEntry.reserved`; the 'full' policy)
+    reservations: Callable[[str, float], tuple[Reservation, ...]] | None = None
+    # per CAV in the zone: how its trajectory continues past its merging time in what it
+    # announces (the queue's crossings carry that); absent: it cruises at v_m
+    _exits: dict[str, Announce] = field(default_factory=dict)
     # planned CAVs that may still be re-planned: their plan and the entry it was made from
     _records: dict[str, tuple[Plan, ZoneEntry]] = field(default_factory=dict)
+    # every CAV in the zone: the entry it was admitted with (for planning again)
+    _templates: dict[str, ZoneEntry] = field(default_factory=dict)
 
     def enter(
         self,
@@ -293,42 +483,65 @@ class ZoneCoordinator:
         limits: Limits,
         v_terminal_max: float | None = None,
         join_m: float = 0.0,
+        announce: Announce | None = None,
+        skip: frozenset[str] = frozenset(),
+        commit_end_m: float | None = None,
     ) -> Admission:
         """Register a vehicle entering the control zone; a CAV gets its plan (once).
 
         Returns the vehicle's crossing, its plan (None for HDVs and for CAVs without a
         feasible plan), the plans of CAVs that were re-planned because of it, and the merging
-        time the scheduler asked for (NaN for HDVs).
+        time the scheduler asked for (NaN for HDVs). ``announce`` continues a plan past its
+        merging time in what the queue holds of it (the CAVs behind plan against that), and
+        it is committed to that up to ``commit_end_m`` (its checks hold that far);
+        ``skip`` are queued vehicles the plan need not wait for (uncoordinated ones that give
+        way to it by the rules). Every plan leaves room for the `reservations` of its time.
+
+        With the full policy (``through_crossing``) a CAV of the zone's priority approach
+        first tries to go before the queued CAVs of the other approach that it can merge
+        ahead of (the order by earliest arrival: on the main road at 40 m/s it can lose less
+        than a second within 150 m, the ramp's CAVs can wait); those are re-planned.
 
         If a CAV cannot wait as long as the FIFO order asks (its requested merging time is
         later than any it can reach without breaking a limit, as for a 40 m/s main-road
         vehicle behind a slower ramp vehicle that entered first), it is placed before the
         queued CAVs it cannot wait for, provided they have not yet reached their merging
-        zone; those are re-planned from their current planned state, in order. This is the
-        only event that changes a plan after entry.
+        zone; those are re-planned from their current planned state, in order. With the
+        legacy policy this is the only event that changes a plan after entry.
         """
         replans: dict[str, Plan] = {}
         plan_ = None
         requested = float("nan")
-        resequenced: tuple[int, list[Crossing]] | None = None
+        if announce is not None:
+            self._exits[vehicle_id] = announce
+        resequenced: tuple[int, list[Crossing], list[Crossing]] | None = None
         if kind == "cav":
-            ahead = tuple(self.queue) if self.queue else ((self.last,) if self.last else ())
+            queue = [c for c in self.queue if c.vehicle_id not in skip] if skip else self.queue
+            ahead = tuple(queue) if queue else ((self.last,) if self.last else ())
             entry = self._entry(
                 vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead, join_m
             )
-            plan_ = self.controller.plan(entry)
-            if plan_ is not None:
+            if self.through_crossing:
+                entry = replace(entry, exit_rule=announce, commit_end_m=commit_end_m)
+            early = self.through_crossing and approach == self.spec.priority
+            if early:
+                plan_, replans, resequenced = self._insert_earlier(entry)
+            if plan_ is None:
+                plan_ = self.controller.plan(entry)
+            if plan_ is not None and resequenced is None:
                 requested = plan_.tm_requested
             else:
-                # what was asked, for the record; a controller without a scheduler has none
-                scheduler = getattr(self.controller, "scheduler", None)
-                requested = scheduler(entry) if scheduler is not None else float("nan")
-                plan_, replans, resequenced = self._insert_earlier(entry)
+                requested = self._requested(entry)  # what was asked, for the record
+                if plan_ is None and not early:
+                    plan_, replans, resequenced = self._insert_earlier(entry)
                 if plan_ is not None:
                     plan_ = replace(plan_, case=f"resequenced:{plan_.case}")
+        if kind == "cav":
+            # what a later re-plan starts from (reservations are taken afresh then)
+            self._templates[vehicle_id] = replace(entry, queue=(), reserved=())
         if plan_ is not None:
-            crossing = _crossing(plan_, approach, pz, join_m)
-            self._records[vehicle_id] = (plan_, replace(entry, queue=()))
+            crossing = self._crossing(plan_, approach, pz, join_m)
+            self._records[vehicle_id] = (plan_, self._templates[vehicle_id])
         else:
             # HDVs, and CAVs left to car following, are estimated from their entry state.
             crossing = hdv_estimate(
@@ -337,12 +550,34 @@ class ZoneCoordinator:
         if resequenced is None:
             self.queue.append(crossing)
         else:
-            position, displaced = resequenced
-            self.queue = self.queue[:position] + [crossing] + displaced
+            position, before, after = resequenced
+            self.queue = self.queue[:position] + before + [crossing] + after
             for vid, new in replans.items():
                 self._records[vid] = (new, self._records[vid][1])
         self.last = self.queue[-1]
         return Admission(crossing, plan_, replans, requested)
+
+    def _requested(self, entry: ZoneEntry) -> float:
+        """The merging time the scheduler asks for in the FIFO order, for the record (NaN for
+        a controller without a scheduler)."""
+        scheduler = getattr(self.controller, "scheduler", None)
+        return scheduler(entry) if scheduler is not None else float("nan")
+
+    def announced(self, plan_: Plan) -> Trajectory:
+        """The trajectory a planned CAV announces: its plan, continued past its merging time
+        as given on its entry (``announce``)."""
+        extend = self._exits.get(plan_.vehicle_id)
+        return plan_.trajectory if extend is None else extend(plan_.trajectory)
+
+    def _crossing(self, plan_: Plan, approach: str, pz: float, join_m: float) -> Crossing:
+        """A planned CAV's place in the queue, with the trajectory it announces."""
+        trajectory = self.announced(plan_)
+        return Crossing(
+            plan_.vehicle_id, "cav", approach, plan_.tm, plan_.v_m, trajectory, pz, join_m
+        )
+
+    def _reserved(self, approach: str, t: float) -> tuple[Reservation, ...]:
+        return () if self.reservations is None else self.reservations(approach, t)
 
     def _entry(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead, join_m):
         return ZoneEntry(
@@ -359,41 +594,68 @@ class ZoneCoordinator:
             self.phi,
             tuple(ahead),
             join_m,
+            through_crossing=self.through_crossing,
+            reserved=self._reserved(approach, t0),
         )
 
     def _insert_earlier(self, entry: ZoneEntry):
         """The plan of a CAV placed before the queued CAVs it cannot wait for, the re-plans of
-        those, and where the queue changes (position, the crossings from there on)."""
+        those, and where the queue changes (position, the re-planned crossings that now go
+        before it, those that go after it).
+
+        HDVs, switched and committed CAVs keep their place. With the full policy
+        (``through_crossing``) the CAVs of the entrant's own lane in the moved part of the
+        queue move up with it, since they are physically ahead of it: they are re-planned
+        first, in their order. Otherwise a vehicle on its own lane ends the search.
+        """
         for k in range(len(self.queue) - 1, -1, -1):
             displaced = self.queue[k:]
             if any(
-                c.vehicle_id not in self._records
-                or c.tm <= entry.t0 + COMMIT_S
-                or not self.spec.conflicting(c.approach, entry.approach)
-                for c in displaced
+                c.vehicle_id not in self._records or c.tm <= entry.t0 + COMMIT_S for c in displaced
             ):
-                # HDVs, switched and committed CAVs keep their place, and so does any vehicle
-                # on our own lane: it is physically ahead of us.
                 break
-            ahead = self.queue[:k]
-            own = self.controller.plan(replace(entry, queue=tuple(ahead)))
+            same = [c for c in displaced if not self.spec.conflicting(c.approach, entry.approach)]
+            if same and not self.through_crossing:
+                break
+            if len(same) == len(displaced):
+                continue  # nothing to go before yet
+            others = [c for c in displaced if self.spec.conflicting(c.approach, entry.approach)]
+            order = list(self.queue[:k])
+            replans: dict[str, Plan] = {}
+            if not self._replan_in_order(same, order, replans, entry.t0):
+                continue
+            own = self.controller.plan(replace(entry, queue=tuple(order)))
             if own is None:
                 continue
-            order = [*ahead, _crossing(own, entry.approach, entry.pz, entry.join_m)]
-            replans: dict[str, Plan] = {}
-            for c in displaced:
-                old, template = self._records[c.vehicle_id]
-                p, v, _ = old.trajectory.state(entry.t0)
-                new = self.controller.plan(
-                    replace(template, t0=entry.t0, p0=float(p), v0=float(v), queue=tuple(order))
-                )
-                if new is None:
-                    break
-                replans[c.vehicle_id] = new
-                order.append(_crossing(new, c.approach, c.pz, c.join_m))
-            else:
-                return own, replans, (k, order[k + 1 :])
+            before = order[k:]
+            order.append(self._crossing(own, entry.approach, entry.pz, entry.join_m))
+            if self._replan_in_order(others, order, replans, entry.t0):
+                return own, replans, (k, before, order[k + len(before) + 1 :])
         return None, {}, None
+
+    def _replan_in_order(
+        self, crossings: list[Crossing], order: list[Crossing], replans: dict[str, Plan], t: float
+    ) -> bool:
+        """Re-plan queued CAVs one after another behind ``order`` (which grows), each from
+        where its plan has it at time t; False as soon as one has no feasible plan."""
+        for c in crossings:
+            old, template = self._records[c.vehicle_id]
+            p, v, _ = old.trajectory.state(t)
+            new = self.controller.plan(
+                replace(
+                    template,
+                    t0=t,
+                    p0=float(p),
+                    v0=float(v),
+                    queue=tuple(order),
+                    reserved=self._reserved(c.approach, t),
+                )  # fmt: skip
+            )
+            if new is None:
+                return False
+            replans[c.vehicle_id] = new
+            order.append(self._crossing(new, c.approach, c.pz, c.join_m))
+        return True
 
     def release(self, vehicle_id: str, t: float, p: float, v: float, v_min: float) -> None:
         """A CAV stopped following its plan (it switched or yields).
@@ -417,7 +679,84 @@ class ZoneCoordinator:
                     self.last = self.queue[i]
                 break
 
+    def replan(
+        self,
+        vehicle_id: str,
+        t: float,
+        p: float,
+        v: float,
+        leaders: tuple[Leader, ...] = (),
+        later: bool = True,
+        accept: Callable[[Plan], bool] | None = None,
+    ) -> tuple[Plan | None, int]:
+        """Plan again for a queued CAV from its state now (t, p, v) [s, m, m/s].
+
+        The plan goes after the queue ahead of the CAV and must leave every planned CAV
+        behind it its merging time (the recursion's headway after the new one); ``leaders``
+        are vehicles ahead outside the queue whose announced motion it must respect. If it
+        does not fit before the planned conflicting CAV behind it and ``later`` is set, the
+        CAV is moved behind the conflicting CAVs that follow it, one at a time, up to its
+        first same-lane successor (which is physically behind it). ``accept`` may refuse a
+        plan (the layer's check for uncoordinated foes). Returns the plan (None if none fits;
+        the queue is then unchanged) and how many places it moved back.
+        """
+        template = self._templates.get(vehicle_id)
+        index = next((i for i, c in enumerate(self.queue) if c.vehicle_id == vehicle_id), None)
+        if template is None or index is None:
+            return None, 0
+        own = self.queue[index]
+        others = self.queue[:index] + self.queue[index + 1 :]
+        reserved = self._reserved(own.approach, t)
+        last_place = len(others)
+        for j in range(index, len(others)):
+            if not self.spec.conflicting(others[j].approach, own.approach):
+                last_place = j  # the first same-lane successor: it stays behind us
+                break
+        for place in range(index, last_place + 1):
+            ahead, behind = others[:place], others[place:]
+            entry = replace(
+                template, t0=t, p0=p, v0=v, queue=tuple(ahead), leaders=leaders, reserved=reserved
+            )
+            new = self.controller.plan(entry)
+            if new is None:
+                if not later:
+                    break
+                continue
+            crossing = self._crossing(new, own.approach, own.pz, own.join_m)
+            if self._leaves_room(crossing, behind, template) and (accept is None or accept(new)):
+                self.queue = [*ahead, crossing, *behind]
+                self._records[vehicle_id] = (new, template)
+                if self.last is not None and self.last.vehicle_id == vehicle_id:
+                    self.last = crossing
+                return new, place - index
+            if not later:
+                break
+        return None, 0
+
+    def _leaves_room(self, crossing: Crossing, behind: list[Crossing], template) -> bool:
+        """Whether every planned CAV behind a new crossing still merges at least the
+        recursion's headway after it."""
+        for c in behind:
+            if c.trajectory is None:
+                continue  # no plan to keep: the layer's yield check looks after those
+            h = headway(
+                crossing,
+                self.spec.conflicting(c.approach, crossing.approach),
+                c.v_m,
+                self.spec.merging_length_m,
+                self.gamma,
+                self.phi,
+                template.limits.v_min,
+                self.spec.vehicle_length_m,
+                self.spec.joins_lane,
+            )
+            if c.tm < crossing.tm + h - 1e-6:
+                return False
+        return True
+
     def leave(self, vehicle_id: str) -> None:
         """Remove a vehicle that has left the merging zone (or the network)."""
         self.queue = [c for c in self.queue if c.vehicle_id != vehicle_id]
         self._records.pop(vehicle_id, None)
+        self._templates.pop(vehicle_id, None)
+        self._exits.pop(vehicle_id, None)

@@ -6,20 +6,38 @@ and a way to ask for a vehicle's leader; it returns the commands for the CAVs. W
 - detects zone boundaries with one vectorised comparison per step (each vehicle carries the
   position of its next boundary), so per-vehicle Python work happens only at events;
 - registers every vehicle entering a control zone with that zone's coordinator (HDVs as
-  measured; CAVs get their plan once, on entry);
+  measured; CAVs get their plan on entry);
 - commands each planned CAV along its trajectory, then at its terminal speed through the
   merging zone, and hands it back to the car-following model after the merging zone;
-- switches a CAV to car following for the rest of the zone when the rear-end constraint to
-  the vehicle physically ahead becomes active: it is handed back to W99, the model it drives
-  between zones (study.md 4.6), with the deceleration |u_min| of its plan;
+- switches a CAV to car following when the rear-end constraint to the vehicle physically
+  ahead becomes active: it is handed back to W99, the model it drives between zones
+  (study.md 4.6), with the deceleration |u_min| of its plan;
 - makes a CAV yield (hand it, the same way, to W99 and SUMO's right-of-way rules) when a
   vehicle on a conflicting approach that is not following a coordinated plan (an HDV, or a
   switched CAV) is predicted in the merging zone during its own crossing;
 - holds a CAV between zones, and an HDV, at a standstill when SUMO's W99 would let it creep
   into a stopped leader (the creep guard);
 - records one event row per vehicle and zone: entry state, requested, planned and realised
-  merging times, the planned crossing speed, switches, the plan's case, and the planned and
-  realised control effort.
+  merging times, the planned crossing speed, switches, the plan's case, the planned and
+  realised control effort, and whether the passage was coordinated (and if not, why).
+
+Every vehicle in a zone has one `Mode`; `ControlLayer._move` is the one place that changes it,
+against the table `TRANSITIONS`, and keeps the layer's sets and the coordinator's queue
+consistent with it.
+
+Two policies (scenario ``coordination.policy``):
+
+- ``legacy``: a planned CAV switches for the rest of the zone as soon as the gap to whatever is
+  ahead is at most delta (or too short to brake to its speed at u_min).
+- ``full``: a planned CAV behind a CAV that follows an announced trajectory compatible with its
+  own plan (checked exactly, once per pair of plans, `keeps_gap`) relies on that plan and does
+  not switch at delta. It falls back to the delta rule only behind a vehicle that follows no
+  plan or has fallen behind its announced trajectory by more than
+  ``coordination.leader_tolerance_m``. A plan that conflicts with the announced trajectory
+  ahead (a new plan ahead, or one in another zone) is replaced by a new one that respects it.
+  A CAV that left its merging zone keeps its terminal speed (mode ``hold``) while a planned CAV
+  behind relies on it, so the trajectory it announced stays true. A CAV that had to switch,
+  yield or enter without a feasible plan plans again from its state once the reason is gone.
 
 Speed modes: planned CAVs run with mode 0 (our commands only; foes already inside a junction
 are still regarded), guarded ones with 7, released and switched ones go back to SUMO's default
@@ -37,18 +55,21 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
 from cavcoord.control.coordinator import (
     Controller,
+    Leader,
     OptimalCoordination,
     Plan,
     ZoneCoordinator,
     ZoneSpec,
+    keeps_gap,
 )
-from cavcoord.control.schedule import delta
-from cavcoord.control.trajectory import Limits
+from cavcoord.control.schedule import Reservation, delta
+from cavcoord.control.trajectory import Arc, Limits, Trajectory, chain_arcs, with_exit
 from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT
 
 ENTER_CONTROL, ENTER_MERGING, EXIT_MERGING = 0, 1, 2
@@ -65,6 +86,63 @@ CREEP_GAP_M = 1.0  # [m] beyond gamma
 CREEP_HDV_MARGIN_M = 0.1  # [m] beyond CC0 for HDVs
 CREEP_RELEASE_M = 0.5  # a held vehicle is let go once its gap exceeds the hold gap by this [m]
 LOOKAHEAD_M = 300.0  # leader search distance [m]
+ON_TIME_S = 0.2  # a planned CAV reaching its merging zone this close to t^m is coordinated [s]
+
+# 'full' policy
+CHECK_TOLERANCE_M = 0.05  # slack of the on-line gap check for tracking round-off [m]
+REGAIN_INTERVAL_S = 1.0  # a CAV without a plan tries to plan again this often [s]
+REGAIN_MIN_TIME_S = 1.0  # ... if it is at least this far (at its speed) from the merging zone
+REGAIN_MARGIN_M = 2.0  # ... and, behind a vehicle that follows no plan, this far beyond delta
+HOLD_MAX_S = 30.0  # the longest a CAV follows its announced trajectory past its merging zone [s]
+
+
+class Mode(StrEnum):
+    """What a vehicle does in the zone it is in (the event columns keep these values)."""
+
+    PLANNED = "plan"  # a CAV on its plan, before the merging zone
+    MERGING = "merging"  # a CAV crossing the merging zone at its plan's terminal speed
+    HOLDING = "hold"  # past the merging zone, keeping that speed for a CAV that relies on it
+    FOLLOWING = "following"  # a CAV that left its plan to follow the vehicle ahead (W99)
+    YIELDING = "yield"  # a CAV that left its plan to give way (W99, SUMO's right of way)
+    FREE = "free"  # no plan in this zone: an HDV, or a CAV without a feasible plan
+
+
+COMMANDED = frozenset({Mode.PLANNED, Mode.MERGING, Mode.HOLDING})  # under our speed commands
+UNPLANNED = frozenset({Mode.FOLLOWING, Mode.YIELDING, Mode.FREE})  # their foes check them
+
+TRANSITIONS: dict[Mode | None, frozenset[Mode]] = {
+    None: frozenset({Mode.PLANNED, Mode.FREE}),  # entering a control zone
+    Mode.PLANNED: frozenset({Mode.PLANNED, Mode.MERGING, Mode.FOLLOWING, Mode.YIELDING}),
+    Mode.MERGING: frozenset({Mode.HOLDING, Mode.FOLLOWING}),
+    Mode.HOLDING: frozenset(),
+    Mode.FOLLOWING: frozenset({Mode.PLANNED}),
+    Mode.YIELDING: frozenset({Mode.PLANNED}),
+    Mode.FREE: frozenset({Mode.PLANNED}),
+}
+"""The allowed mode changes. Leaving the zone (past the merging zone, the end of a hold, or out
+of the network) is allowed from every mode. PLANNED -> PLANNED is a new plan; FOLLOWING,
+YIELDING and FREE -> PLANNED is coordination regained (a CAV only; 'full' policy)."""
+
+LOST_REASONS = {
+    "": "coordinated: crossed the merging zone on a plan within 0.2 s of its t^m",
+    "infeasible": "no feasible plan on entry, and none later",
+    "entered_short": "switched at its entry step: it entered closer than delta to the vehicle "
+    "ahead",
+    "behind_hdv": "switched behind a human driver (the rear-end constraint became active)",
+    "leader_uncoordinated": "switched behind a CAV that follows no plan (switched, yielding, "
+    "or without one)",
+    "leader_between_zones": "switched behind a CAV outside every control zone (driving W99)",
+    "leader_off_plan": "switched behind a CAV that fell behind its announced trajectory",
+    "leader_plan_conflict": "the announced trajectory ahead leaves too small a gap and no new "
+    "plan fits",
+    "gap_at_delta": "switched at a gap of delta behind a CAV on its plan (legacy policy)",
+    "yield_to_hdv": "gave way to a human driver on a conflicting approach",
+    "yield_to_cav": "gave way to a CAV on a conflicting approach that follows no plan",
+    "late": "reached the merging zone on its plan more than 0.2 s away from t^m",
+    "unfinished": "had not crossed its merging zone when the run ended (not counted)",
+    "hdv": "a human driver (not counted)",
+}
+"""Every value of the event column ``lost_reason``, with its meaning."""
 
 
 def approach_of(zone_kind: str, route: str) -> str:
@@ -77,12 +155,19 @@ def approach_of(zone_kind: str, route: str) -> str:
 
 
 YIELD_MARGIN_S = 0.3  # yield if an uncoordinated foe may be this close to our window [s]
+GIVE_WAY_MARGIN_M = 2.0  # a minor-approach driver this far short of stopping still gives way
 
 CONFLICTS = {
     "merge": frozenset({frozenset((ROUTE_MAIN, ROUTE_RAMP))}),
     "roundabout": frozenset({frozenset(("entry", "circulating"))}),
     "speed_reduction": frozenset(),
 }
+PRIORITY = {"merge": ROUTE_MAIN, "roundabout": "circulating", "speed_reduction": None}
+"""The approach with the right of way in each kind of zone (SUMO's junctions give it too)."""
+
+
+# Verdicts on the vehicle ahead (full policy).
+_UNPLANNED, _OFF_PLAN, _TRUSTED, _CONFLICT = range(4)
 
 
 class _ByVehicle:
@@ -118,17 +203,31 @@ class _RouteZone:
     join_m: float = 0.0  # past merge_start, where the route reaches the zone's shared lane
 
 
-@dataclass
+@dataclass(eq=False)
 class _Active:
-    """A vehicle between its control-zone entry and its merging-zone exit."""
+    """A vehicle in a zone: from its control-zone entry to its merging-zone exit (or the end
+    of its hold)."""
 
     k: int
     route_zone: _RouteZone
     event: dict
     plan: Plan | None
-    mode: str  # 'plan', 'merging', 'following' (switched), 'yield', 'free' (uncontrolled)
+    mode: Mode | None  # None until its entry into the zone is processed
+    # its plan as announced to the CAVs behind (continued past the merging time, full policy)
+    announced: Trajectory | None = None
     last_speed: float = 0.0
     effort: float = 0.0
+    # the merging-zone exit on its plan [s]: how long a CAV behind may rely on the plan ahead
+    window_end: float = math.inf
+    # per vehicle ahead: its plan this vehicle's plan was checked against, and the verdict
+    trust: dict[int, tuple[Plan, int]] = field(default_factory=dict)
+    dependents: set[int] = field(default_factory=set)  # CAVs whose plans rely on this one's
+    relies_on: list[_Active] = field(default_factory=list)  # whose plans this one relies on
+    next_regain: float = 0.0  # earliest time of its next attempt to plan again [s]
+    hold_until: float = math.inf  # the latest end of a hold [s]
+    to_next_zone: bool = False  # holding on the stretch to the next zone (full policy)
+    next_start: float = math.inf  # where that next zone's control zone starts [m]
+    decel_after: float | None = None  # the deceleration to set when it leaves the zone
 
 
 @dataclass
@@ -153,6 +252,10 @@ class ControlLayer:
     # [m/s^2]; elsewhere, outside their plans, CAVs decelerate at |u_min| like HDVs. None
     # leaves decelerations alone.
     srz_approach_decel: float | None = None
+    policy: str = "legacy"  # coordination.policy: 'full' or 'legacy'
+    # per route, the speed limit after its last zone [m/s] (default: that zone's v_max)
+    exit_limits: dict[str, float] = field(default_factory=dict)
+    leader_tolerance_m: float = 0.5  # coordination.leader_tolerance_m
     coordinators: dict[str, ZoneCoordinator] = field(init=False)
     next_boundary: np.ndarray = field(init=False)
     _cursor: np.ndarray = field(init=False)
@@ -160,7 +263,7 @@ class ControlLayer:
     active: dict[int, _Active] = field(init=False, default_factory=dict)
     events: list[dict] = field(init=False, default_factory=list)
     _pending: list[tuple[str, float, int]] = field(init=False, default_factory=list)
-    # the active vehicles under our commands (modes plan and merging)
+    # the active vehicles under our commands (modes plan, merging and hold)
     _controlled: dict[int, _Active] = field(init=False, default_factory=dict)
     # per (zone, approach), the active vehicles that follow no plan (HDVs, CAVs without a plan
     # or switched: modes free, following, yield), and per (zone, approach) the approaches that
@@ -168,12 +271,20 @@ class ControlLayer:
     _uncoordinated: dict[tuple[str, str], dict[int, _Active]] = field(
         init=False, default_factory=dict
     )
+    # the CAVs among those that may plan again (full policy)
+    _regainable: dict[int, _Active] = field(init=False, default_factory=dict)
     _foes: dict[tuple[str, str], tuple[str, ...]] = field(init=False, default_factory=dict)
     _guarded: set[int] = field(init=False, default_factory=set)  # held by the creep guard
 
     def __post_init__(self) -> None:
+        if self.policy not in ("full", "legacy"):
+            raise ValueError(f"unknown coordination policy {self.policy!r}")
+        self.full = self.policy == "full"
         self.coordinators = {
-            z.name: ZoneCoordinator(z, self.controller, self.gamma, self.phi) for z in self.zones
+            z.name: ZoneCoordinator(
+                z, self.controller, self.gamma, self.phi, through_crossing=self.full
+            )
+            for z in self.zones
         }
         self._boundaries = {}
         for route, zones in self.route_zones.items():
@@ -217,9 +328,63 @@ class ControlLayer:
                 self.srz_approach_decel if after == "speed_reduction" else -self.u_min
                 for after in [*kinds[1:], None]
             ]
+        # full policy: per route and zone, how a plan continues past its merging zone in what
+        # the CAV announces (it may have to brake for the next zone, the SRZ, on the way);
+        # per route, since positions are along each route
+        self._announce: dict[tuple[str, str], Callable[[Trajectory], Trajectory]] = {}
+        # and up to where it is committed to it: the next control zone (None after the last)
+        self._commit_end: dict[tuple[str, str], float | None] = {}
+        if self.full:
+            for route, zones in self.route_zones.items():
+                v_after = self.exit_limits.get(route, zones[-1].limits.v_max) if zones else 0.0
+                for rz, nxt in zip(zones, [*zones[1:], None], strict=True):
+                    self._announce[(route, rz.name)] = self._exit_rule(rz, nxt, v_after)
+                    self._commit_end[(route, rz.name)] = None if nxt is None else nxt.control_start
+        # full policy: per zone, the routes that reach it on its priority approach, whose
+        # vehicles upstream of the control zone a CAV of the other approach leaves room for
+        routes = sorted(self.route_zones)
+        self._route_code = np.array([routes.index(r) for r in self.routes], dtype=np.int64)
+        self._priority_routes: dict[str, list[tuple[int, str, _RouteZone]]] = {}
+        for route, zones in self.route_zones.items():
+            for rz in zones:
+                if rz.approach == self.coordinators[rz.name].spec.priority:
+                    entry = (routes.index(route), route, rz)
+                    self._priority_routes.setdefault(rz.name, []).append(entry)
+        if self.full:
+            for name, coordinator in self.coordinators.items():
+                if name in self._priority_routes:
+                    coordinator.reservations = self._reservation_source(name)
+        self._network = (np.empty(0, dtype=np.int64), np.empty(0), np.empty(0))
+        self._slot_now: dict[int, int] = {}  # full policy: slots in this step's arrays
         self._cursor = np.zeros(count, dtype=np.int64)
         first = {r: (b[0][0] if b else math.inf) for r, b in self._boundaries.items()}
         self.next_boundary = np.array([first[r] for r in self.routes], dtype=float)
+
+    def _exit_rule(self, rz: _RouteZone, nxt: _RouteZone | None, v_after: float):
+        """How a CAV's announced trajectory continues past zone ``rz`` (`with_exit`): through
+        the merging zone at its terminal speed, then accelerating at u_max / 2 towards the
+        next zone's speed, or braking at the gentle SRZ-approach deceleration so that it
+        reaches the next control zone at a speed from which that zone's speed cap is
+        reachable at |u_min| / 2 (28.2 m/s for the SRZ). After the last zone, towards
+        ``v_after``, the limit of the road after it [m/s]."""
+        decel = self.srz_approach_decel or -self.u_min
+        accel = 0.5 * rz.limits.u_max
+        if nxt is None:
+            v_next, start = v_after, None
+        else:
+            v_next, start = nxt.limits.v_max, nxt.control_start
+            if nxt.v_terminal_max is not None:
+                # reachable at half the braking limit: the plans' control is linear in time,
+                # so braking to the cap at 2.4 m/s^2 over the whole zone leaves them only a
+                # narrow window of merging times (they need close to u_min throughout)
+                length = nxt.merge_start - nxt.control_start
+                room = -self.u_min * length
+                v_next = min(v_next, math.sqrt(nxt.v_terminal_max**2 + room))
+
+        def extend(trajectory: Trajectory) -> Trajectory:
+            return with_exit(trajectory, rz.merge_end, start, v_next, decel, -self.u_min, accel)
+
+        return extend
 
     # ----------------------------------------------------------------------- the step
 
@@ -245,13 +410,16 @@ class ControlLayer:
         `MODE_RELEASE` hands the vehicle back to its car-following model, and (id, value,
         `MODE_DECEL`) sets its deceleration.
         """
+        self._network = (index, positions, speeds)
+        if self.full and index is not self._index_seen:
+            self._slot_now = dict(zip(index.tolist(), range(len(index)), strict=True))
         crossed = np.flatnonzero(positions >= self.next_boundary[index])
         for j in crossed:
             self._handle_boundaries(now, int(index[j]), float(positions[j]), float(speeds[j]))
         commands = self._pending
         self._pending = []
         commands += self._creep_guard(index, speeds, leader, previous_speeds)
-        if not self._controlled:
+        if not self._controlled and not self._regainable:
             return commands
         if index is not self._index_seen:  # the loop builds a new array when the set changes
             self._slot = dict(zip(index.tolist(), range(len(index)), strict=True))
@@ -262,8 +430,12 @@ class ControlLayer:
             v = speed_of.get(k)
             if v is None:
                 continue
-            commands.append(self._command(now, k, act, v, leader, speed_of, positions_of))
-        commands += self._pending  # the decelerations of this step's switches
+            command = self._command(now, k, act, v, leader, speed_of, positions_of)
+            if command is not None:
+                commands.append(command)
+        if self._regainable:
+            commands += self._regain(now, leader, speed_of, positions_of)
+        commands += self._pending  # the releases and decelerations of this step's switches
         self._pending = []
         return commands
 
@@ -306,16 +478,21 @@ class ControlLayer:
         return commands
 
     def _command(self, now, k, act, v, leader, speed_of, positions_of):
-        """A planned CAV's command for the next step (and its switches)."""
+        """A commanded CAV's command for the next step (None if it left its plan: the release
+        is among the pending commands)."""
         vid = self.vehicle_ids[k]
-        planning = act.mode == "plan"
-        if planning:
+        mode = act.mode
+        if mode is Mode.PLANNED:
             u = (v - act.last_speed) / self.step_s
             act.effort += 0.5 * u * u * self.step_s
             planned = self.controller.speed_command(act.plan, now + self.step_s)
+        elif mode is Mode.HOLDING:
+            planned = act.announced.speed_at(now + self.step_s)
         else:
             planned = act.plan.v_m
         act.last_speed = v
+        if mode is Mode.HOLDING and (not act.to_next_zone or now >= act.hold_until):
+            return self._hold(now, act, planned, leader, speed_of)
         found = leader(vid)
         if found is not None:
             gap = found[1]
@@ -326,49 +503,333 @@ class ControlLayer:
             # u_min counts as active too. Before the merging zone, a coordinated vehicle of
             # the conflicting approach seen ahead through the junction is not on our lane
             # yet: the schedule keeps us apart there (the lateral constraint).
-            active = gap <= delta(v, self.gamma, self.phi) or planned > self._safe_speed(
-                gap, speed_of.get(leader_k, 0.0)
-            )
             merging_foe = (
-                planning
+                mode is Mode.PLANNED
                 and leader_act is not None
-                and leader_act.mode in ("plan", "merging")
-                and leader_act.route_zone.name == act.route_zone.name
-                and leader_act.route_zone.approach != act.route_zone.approach
+                and leader_act.mode in (Mode.PLANNED, Mode.MERGING)
+                and _conflicting(leader_act, act)
             )
-            if active and not merging_foe:
-                act.event["switch_phase"] = act.mode
-                act.event["switch_gap_m"] = gap
-                act.event["switch_leader"] = found[0]
-                act.event["switch_leader_mode"] = leader_act.mode if leader_act else "outside"
-                return self._switch(now, act, "rear_end", positions_of[k], v)
-        if planning and self._must_yield(now, act, positions_of, speed_of):
-            return self._switch(now, act, "yield", positions_of[k], v)
+            if self.full and not merging_foe:
+                # with the full policy also in the merging zone up to where the lanes join
+                rz = act.route_zone
+                merging_foe = (
+                    mode is Mode.MERGING
+                    and leader_act is not None
+                    and leader_act.mode in COMMANDED
+                    and _conflicting(leader_act, act)
+                    and positions_of[k] < rz.merge_start + rz.join_m
+                )
+            verdict = _UNPLANNED
+            if self.full:
+                verdict = self._verdict(now, act, v, gap, leader_k, leader_act, positions_of)
+                if verdict == _CONFLICT and not merging_foe:
+                    if mode is Mode.PLANNED and self._plan_behind(
+                        now, act, positions_of[k], v, gap, leader_act
+                    ):
+                        planned = self.controller.speed_command(act.plan, now + self.step_s)
+                    elif mode is Mode.HOLDING:
+                        self._leave_zone(act, now)  # to W99 for the rest of the stretch
+                        return None
+                    else:
+                        self._record_switch(act, gap, found[0], leader_act)
+                        self._switch(now, act, "rear_end", positions_of[k], v,
+                                     "leader_plan_conflict")  # fmt: skip
+                        return None
+            if verdict in (_UNPLANNED, _OFF_PLAN) and not merging_foe:
+                active = gap <= delta(v, self.gamma, self.phi) or planned > self._safe_speed(
+                    gap, speed_of.get(leader_k, 0.0)
+                )
+                if active and mode is Mode.HOLDING:
+                    self._leave_zone(act, now)
+                    return None
+                if active:
+                    self._record_switch(act, gap, found[0], leader_act)
+                    lost = self._rear_end_reason(now, act, leader_k, leader_act, verdict)
+                    self._switch(now, act, "rear_end", positions_of[k], v, lost)
+                    return None
+        if mode is Mode.PLANNED:
+            foe = self._yield_foe(now, act, act.plan, positions_of, speed_of)
+            if foe is not None:
+                lost = "yield_to_cav" if self._is_cav[foe] else "yield_to_hdv"
+                self._record_switch(act, math.nan, self.vehicle_ids[foe], self.active.get(foe))
+                self._switch(now, act, "yield", positions_of[k], v, lost)
+                return None
         return vid, max(0.0, planned), MODE_PLAN
 
+    def _record_switch(self, act: _Active, gap: float, leader_id: str, leader_act) -> None:
+        """The switch columns of the event: the first switch of the passage."""
+        if act.event["switched"]:
+            return
+        act.event["switch_phase"] = act.mode.value
+        act.event["switch_gap_m"] = gap
+        act.event["switch_leader"] = leader_id
+        act.event["switch_leader_mode"] = leader_act.mode.value if leader_act else "outside"
+
+    def _rear_end_reason(self, now, act, leader_k, leader_act, verdict) -> str:
+        """Why a rear-end switch lost the passage its coordination (`LOST_REASONS`)."""
+        if now <= act.event["t0_s"] + 1e-9:
+            return "entered_short"
+        if leader_k < 0 or not self._is_cav[leader_k]:
+            return "behind_hdv"
+        if leader_act is None:
+            return "leader_between_zones"
+        if leader_act.mode in UNPLANNED:
+            return "leader_uncoordinated"
+        return "leader_off_plan" if verdict == _OFF_PLAN else "gap_at_delta"
+
+    def _reservations(self, zone: str, approach: str, now: float) -> tuple[Reservation, ...]:
+        """The vehicles of the zone's priority approach still upstream of its control zone
+        (full policy), with the window in which they can reach the merging zone: a CAV of the
+        other approach leaves them room (the order by earliest arrival: a main-road vehicle
+        at 40 m/s can lose less than a second within the 150 m of its control zone)."""
+        priority = self._priority_routes.get(zone)
+        if not self.full or not priority or approach == priority[0][2].approach:
+            return ()
+        index, positions, speeds = self._network
+        found = []
+        codes = self._route_code[index]
+        for code, route, prz in priority:
+            limits = prz.limits
+            announce = self._announce[(route, prz.name)]
+            commit_end = self._commit_end[(route, prz.name)]
+            for j in np.flatnonzero((codes == code) & (positions < prz.control_start)):
+                v, position = float(speeds[j]), float(positions[j])
+                distance = prz.merge_start - position
+                late = now + distance / max(v, limits.v_min)
+                quickest = _fastest(now, position, v, prz.merge_start, limits)
+                early, fastest = quickest.tm, announce(quickest)
+                end = fastest.time_at(
+                    prz.merge_end if commit_end is None else commit_end, early, early + HOLD_MAX_S
+                )
+                found.append(
+                    Reservation(
+                        self.vehicle_ids[index[j]],
+                        prz.approach,
+                        early,
+                        late,
+                        max(v, 0.1),
+                        fastest,
+                        prz.merge_start,
+                        prz.join_m,
+                        end,
+                    )  # fmt: skip
+                )
+        return tuple(found)
+
+    def _reservation_source(self, zone: str):
+        def reservations(approach: str, now: float) -> tuple[Reservation, ...]:
+            return self._reservations(zone, approach, now)
+
+        return reservations
+
+    def _verdict(self, now, act, v, gap, leader_k, leader_act, positions_of) -> int:
+        """Whether this CAV may rely on the vehicle ahead (full policy): it follows an
+        announced trajectory (within the tolerance) that keeps the gap with our plan up to
+        our merging-zone exit (checked once per pair of plans)."""
+        if leader_act is None or leader_act.mode not in COMMANDED:
+            return _UNPLANNED
+        announced = leader_act.announced
+        measured = positions_of.get(leader_k)
+        if measured is None or measured < announced.position_at(now) - self.leader_tolerance_m:
+            return _OFF_PLAN
+        cached = act.trust.get(leader_k)
+        if cached is not None and cached[0] is leader_act.plan:
+            return cached[1]
+        own = act.announced
+        offset = gap + self.vehicle_length + own.position_at(now) - announced.position_at(now)
+        start = max(now, own.recovery_end or now)  # the recovery itself was checked by the planner
+        if _conflicting(leader_act, act):
+            # a CAV of the other approach is on our lane once we reach the point where the
+            # lanes join (as in the planner's check)
+            rz = act.route_zone
+            start = max(now, act.plan.tm + rz.join_m / max(act.plan.v_m, 0.1))
+        ok = keeps_gap(
+            own,
+            announced,
+            offset,
+            self.vehicle_length,
+            self.gamma,
+            self.phi,
+            start,
+            max(act.window_end, start),
+            CHECK_TOLERANCE_M,
+        )
+        verdict = _TRUSTED if ok else _CONFLICT
+        act.trust[leader_k] = (leader_act.plan, verdict)
+        if ok:
+            leader_act.dependents.add(act.k)
+            act.relies_on.append(leader_act)
+        return verdict
+
+    def _plan_behind(self, now, act, position, v, gap, leader_act) -> bool:
+        """Plan again behind a vehicle whose announced trajectory conflicts with our plan
+        (full policy); True if a plan was found and taken."""
+        announced = leader_act.announced
+        offset = gap + self.vehicle_length + position - announced.position_at(now)
+        return self._take_new_plan(now, act, position, v, (Leader(announced, offset),))
+
+    def _take_new_plan(self, now, act, position, v, leaders, accept=None) -> bool:
+        """Ask the coordinator for a new plan from the CAV's state now; adopt it if found."""
+        coordinator = self.coordinators[act.route_zone.name]
+        new, moved = coordinator.replan(
+            self.vehicle_ids[act.k], now, position, v, leaders, accept=accept
+        )
+        if new is None:
+            return False
+        event = act.event
+        _spend(act, now)
+        event["planned_cost"] = event.get("cost_spent", 0.0) + new.cost()
+        event["planned_tm_s"] = new.tm
+        event["planned_vm_mps"] = new.v_m
+        event["plan"] = new.case
+        event["order_changes"] += moved
+        if act.mode is Mode.PLANNED:
+            event["replanned"] += 1
+        else:
+            event["regained"] += 1
+        self._move(act, Mode.PLANNED, now, plan=new)
+        return True
+
+    def _regain(self, now, leader, speed_of, positions_of) -> list[tuple[str, float, int]]:
+        """CAVs that left their plan (or had none) plan again from their state once the
+        reason is gone (full policy): the vehicle ahead follows a plan they can respect, or
+        is far enough beyond delta to keep delta to it at its present speed, and no
+        uncoordinated foe is in the way of the new crossing."""
+        commands = []
+        for k, act in list(self._regainable.items()):
+            if now < act.next_regain:
+                continue
+            act.next_regain = now + REGAIN_INTERVAL_S
+            position, v = positions_of.get(k), speed_of.get(k)
+            if position is None:
+                continue
+            rz = act.route_zone
+            if rz.merge_start - position < max(v, rz.limits.v_min) * REGAIN_MIN_TIME_S:
+                self._regainable.pop(k, None)  # too close to its merging zone to plan
+                continue
+            leaders = ()
+            found = leader(self.vehicle_ids[k])
+            if found is not None:
+                gap = found[1]
+                leader_k = self._index_of.get(found[0], -1)
+                leader_act = self.active.get(leader_k)
+                if leader_act is not None and leader_act.mode in COMMANDED:
+                    announced = leader_act.announced
+                    offset = gap + self.vehicle_length + position - announced.position_at(now)
+                    leaders = (Leader(announced, offset),)
+                else:
+                    if gap < delta(v, self.gamma, self.phi) + REGAIN_MARGIN_M:
+                        continue
+                    v_leader = speed_of.get(leader_k, 0.0)
+                    ahead = _cruise(now, v_leader)
+                    leaders = (Leader(ahead, gap + self.vehicle_length + position),)
+
+            def no_foe(plan: Plan, act=act) -> bool:
+                return self._yield_foe(now, act, plan, positions_of, speed_of) is None
+
+            if self._take_new_plan(now, act, position, v, leaders, accept=no_foe):
+                commands.append(
+                    (
+                        self.vehicle_ids[k],
+                        self.controller.speed_command(act.plan, now + self.step_s),
+                        MODE_PLAN,
+                    )
+                )
+        return commands
+
+    def _hold(self, now, act, speed, leader, speed_of):
+        """Past its merging zone, a CAV follows the trajectory it announced (full policy):
+        up to the next control zone (the feasibility-enforcement stretch: the exit rule brings
+        it there at a speed from which that zone's plans are feasible), and after its last
+        zone while a CAV behind relies on it; unless its own leader makes that unsafe."""
+        vid = self.vehicle_ids[act.k]
+        if (not act.dependents and not act.to_next_zone) or now >= act.hold_until:
+            self._leave_zone(act, now)
+            return None
+        found = leader(vid)
+        if found is not None:
+            leader_k = self._index_of.get(found[0], -1)
+            if speed > self._safe_speed(found[1], speed_of.get(leader_k, 0.0)):
+                self._leave_zone(act, now)
+                return None
+        return vid, speed, MODE_PLAN
+
     def _switch(
-        self, now: float, act: _Active, reason: str, position: float, v: float
-    ) -> tuple[str, float, int]:
-        """Leave the plan for the rest of the zone ('rear_end': follow the vehicle ahead,
-        'yield': give way) and drive W99 with the plan's |u_min|; returns the release command.
+        self, now: float, act: _Active, reason: str, position: float, v: float, lost: str
+    ) -> None:
+        """Leave the plan ('rear_end': follow the vehicle ahead, 'yield': give way) and drive
+        W99 with the plan's |u_min|; the release goes among the pending commands.
 
         W99 is the car-following model of study.md 4.6. A string-stable ACC law (constant time
         gap delta) that switched CAVs followed before discharged the roundabout entry's queue
         at 3.1 s per vehicle against W99's 2.7 s, and the high volume jammed (README,
         "Rear-end switch").
         """
-        vid = self.vehicle_ids[act.k]
         self.coordinators[act.route_zone.name].release(
-            vid, now, position, v, act.route_zone.limits.v_min
+            self.vehicle_ids[act.k], now, position, v, act.route_zone.limits.v_min
         )
-        act.mode = "following" if reason == "rear_end" else "yield"
-        self._uncoordinated.setdefault(_key(act.route_zone), {})[act.k] = act
-        self._controlled.pop(act.k, None)
-        act.event["switched"] = True
-        act.event["switch_time_s"] = now
-        act.event["switch_reason"] = reason
+        event = act.event
+        _spend(act, now)
+        if not event["switched"]:
+            event["switched"] = True
+            event["switch_time_s"] = now
+            event["switch_reason"] = reason
+        event["switches"] += 1
+        event["lost_reason"] = lost
+        event["coordinated"] = False
+        self._move(act, Mode.FOLLOWING if reason == "rear_end" else Mode.YIELDING, now)
         self._set_decel(act.k, -self.u_min)
-        return vid, -1.0, MODE_RELEASE
+
+    def _move(self, act: _Active, mode: Mode, now: float, plan: Plan | None = None) -> None:
+        """The one place that changes a vehicle's mode: it keeps the layer's sets (commanded,
+        uncoordinated, regainable) and the reliances between plans consistent; a vehicle
+        leaving our commands gets its release command. The coordinator's queue is kept by
+        the callers' requests to it (`release`, `replan`)."""
+        old = act.mode
+        if mode not in TRANSITIONS[old]:
+            raise ValueError(f"a vehicle cannot go from mode {old} to {mode}")
+        k, key = act.k, _key(act.route_zone)
+        if old in UNPLANNED:
+            self._uncoordinated.get(key, {}).pop(k, None)
+            self._regainable.pop(k, None)
+        if mode is Mode.PLANNED:
+            if old in UNPLANNED:
+                act.last_speed = plan.trajectory.arcs[0].v0  # its speed now, for the effort
+            act.plan = plan
+            act.announced = self.coordinators[act.route_zone.name].announced(plan)
+            act.trust.clear()
+            self._drop_reliances(act)
+            crossing = act.route_zone.merge_end - act.route_zone.merge_start
+            act.window_end = plan.tm + crossing / max(plan.v_m, 0.1)
+            commit_end = self._commit_end.get((self.routes[k], act.route_zone.name))
+            if commit_end is not None:  # it flies its announced trajectory on to that point
+                reached = act.announced.time_at(commit_end, plan.tm, plan.tm + HOLD_MAX_S)
+                act.window_end = max(act.window_end, reached)
+            self._guarded.discard(k)  # the plan takes over from the creep guard
+        elif mode in UNPLANNED:
+            self._uncoordinated.setdefault(key, {})[k] = act
+            self._drop_reliances(act)
+            if self.full and self._is_cav[k]:
+                act.next_regain = now + REGAIN_INTERVAL_S
+                self._regainable[k] = act
+        elif mode is Mode.HOLDING:
+            self._drop_reliances(act)
+            act.trust.clear()
+            act.hold_until = now + HOLD_MAX_S
+            if act.to_next_zone:  # it relies on the vehicle ahead up to the next zone
+                act.window_end = act.announced.time_at(act.next_start, now, act.hold_until)
+        if mode in COMMANDED:
+            self._controlled[k] = act
+        elif old in COMMANDED:
+            self._controlled.pop(k, None)
+            self._pending.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
+        act.mode = mode
+
+    def _drop_reliances(self, act: _Active) -> None:
+        """This vehicle's plan no longer relies on the ones ahead."""
+        for other in act.relies_on:
+            other.dependents.discard(act.k)
+        act.relies_on.clear()
 
     def _set_decel(self, k: int, decel: float | None) -> None:
         """Give a CAV this deceleration, with a command if it has another one now (None,
@@ -392,10 +853,16 @@ class ControlLayer:
             0.0, -b * self.step_s + math.sqrt((b * self.step_s) ** 2 + 2 * b * room)
         )
 
-    def _must_yield(self, now, act, positions_of, speed_of) -> bool:
-        """Whether an uncoordinated conflicting vehicle may be in the merging zone with us."""
+    def _yield_foe(self, now, act, plan, positions_of, speed_of) -> int | None:
+        """An uncoordinated conflicting vehicle that may be in the merging zone with us on
+        ``plan``, or None.
+
+        With the full policy a CAV of the approach with the right of way does not yield to
+        one that can still stop before the merging zone: that one gives way by SUMO's
+        right-of-way rules (`_gives_way`)."""
         rz = act.route_zone
         window = None  # our occupancy, worked out only when there is a foe to compare with
+        priority = self.full and rz.approach == PRIORITY[self.coordinators[rz.name].spec.kind]
         # Coordinated vehicles are kept apart by the schedule; only the others are checked.
         # A stopped one is predicted at 0.5 m/s: a long occupancy, on the safe side.
         for foe in self._foes[_key(rz)]:
@@ -403,11 +870,14 @@ class ControlLayer:
                 position = positions_of.get(other_k, None)
                 if position is None:
                     continue
+                speed = speed_of.get(other_k, 0.0)
+                if priority and self._gives_way(other.route_zone, position, speed):
+                    continue
                 if window is None:
                     length = self.coordinators[rz.name].spec.merging_length_m + self.vehicle_length
-                    window = act.plan.tm, act.plan.tm + length / max(act.plan.v_m, 0.5)
+                    window = plan.tm, plan.tm + length / max(plan.v_m, 0.5)
                 window_start, window_end = window
-                v = max(speed_of.get(other_k, 0.0), 0.5)
+                v = max(speed, 0.5)
                 orz = other.route_zone
                 if position >= orz.merge_start:
                     start, end = now, now + (orz.merge_end - position + self.vehicle_length) / v
@@ -415,8 +885,32 @@ class ControlLayer:
                     start = now + (orz.merge_start - position) / v
                     end = start + (orz.merge_end - orz.merge_start + self.vehicle_length) / v
                 if start < window_end + YIELD_MARGIN_S and end > window_start - YIELD_MARGIN_S:
-                    return True
-        return False
+                    return other_k
+        return None
+
+    def _gives_way(self, rz: _RouteZone, position: float, speed: float) -> bool:
+        """Whether an uncoordinated vehicle of a minor approach (driving W99 under SUMO's
+        right-of-way rules) can still stop before its merging zone at |u_min|, after one
+        step and with a margin: then it gives way to the priority approach."""
+        room = rz.merge_start - position - speed * self.step_s - GIVE_WAY_MARGIN_M
+        return room >= 0.0 and speed * speed <= -2.0 * self.u_min * room
+
+    def _skipped(self, rz: _RouteZone) -> frozenset[str]:
+        """For a CAV entering on a zone's priority approach (full policy): the queued
+        uncoordinated vehicles of the other approach that will give way to it by the rules,
+        so its merging time does not wait for them."""
+        if not self.full or rz.approach != PRIORITY[self.coordinators[rz.name].spec.kind]:
+            return frozenset()
+        _, positions, speeds = self._network
+        skipped = []
+        for foe in self._foes[_key(rz)]:
+            for other_k, other in self._uncoordinated.get((rz.name, foe), {}).items():
+                j = self._slot_now.get(other_k)
+                if j is not None and self._gives_way(
+                    other.route_zone, float(positions[j]), float(speeds[j])
+                ):
+                    skipped.append(self.vehicle_ids[other_k])
+        return frozenset(skipped)
 
     # ------------------------------------------------------------------ boundaries
 
@@ -431,13 +925,18 @@ class ControlLayer:
             elif kind == ENTER_MERGING:
                 self._reach_merging(now, k, position, speed, at)
             else:
-                self._exit(k, self._decel_after[route][zone_i])
+                zones = self.route_zones[route]
+                next_zone = zones[zone_i + 1] if zone_i + 1 < len(zones) else None
+                self._exit(now, k, self._decel_after[route][zone_i], next_zone)
             self._cursor[k] += 1
         self.next_boundary[k] = (
             points[self._cursor[k]][0] if self._cursor[k] < len(points) else math.inf
         )
 
     def _enter(self, now: float, k: int, rz: _RouteZone, position: float, speed: float) -> None:
+        previous = self.active.get(k)
+        if previous is not None:  # still holding for a CAV behind in the zone before
+            self._leave_zone(previous, now)
         coordinator = self.coordinators[rz.name]
         kind = self.kinds[k]
         vid = self.vehicle_ids[k]
@@ -452,6 +951,9 @@ class ControlLayer:
             rz.limits,
             rz.v_terminal_max,
             rz.join_m,
+            announce=self._announce.get((self.routes[k], rz.name)) if kind == "cav" else None,
+            commit_end_m=self._commit_end.get((self.routes[k], rz.name)),
+            skip=self._skipped(rz) if kind == "cav" else frozenset(),
         )
         for other_id, new in replans.items():
             other = self.active.get(self._index_of[other_id])
@@ -463,11 +965,13 @@ class ControlLayer:
             other.event["planned_tm_s"] = new.tm
             other.event["planned_vm_mps"] = new.v_m
             other.event["replanned"] += 1
+            other.event["order_changes"] += 1
             other.event["plan"] = new.case
-            other.plan = new
+            self._move(other, Mode.PLANNED, now, plan=new)
         case = "estimate"
         if kind == "cav":
             case = plan.case if plan is not None else "infeasible"
+        lost = "hdv" if kind != "cav" else ("unfinished" if plan is not None else "infeasible")
         event = {
             "vehicle_id": vid,
             "kind": kind,
@@ -487,59 +991,144 @@ class ControlLayer:
             "planned_cost": plan.cost() if plan is not None else math.nan,
             "realised_cost": math.nan,
             "replanned": 0,
+            "coordinated": False,
+            "lost_reason": lost,
+            "switches": 0,
+            "regained": 0,
+            "order_changes": 1 if plan is not None and plan.case.startswith("resequenced") else 0,
         }
         self.events.append(event)
-        mode = "plan" if plan is not None else "free"
-        act = _Active(k, rz, event, plan, mode, last_speed=speed)
+        act = _Active(k, rz, event, None, None, last_speed=speed)
         self.active[k] = act
         if plan is not None:
-            self._controlled[k] = act
-            self._guarded.discard(k)  # the plan takes over from the creep guard
+            self._move(act, Mode.PLANNED, now, plan=plan)
         else:
-            self._uncoordinated.setdefault(_key(rz), {})[k] = act
+            self._move(act, Mode.FREE, now)
+            if self.full:
+                self._set_decel(k, -self.u_min)  # it drives W99 in the zone, like a switched CAV
 
     def _reach_merging(self, now, k, position, speed, merge_start) -> None:
         act = self.active.get(k)
         if act is None:
             return
         # interpolate the crossing within the step (positions are end-of-step)
-        act.event["realised_tm_s"] = now - (position - merge_start) / max(speed, 1e-3)
-        if act.mode == "plan":
+        realised = now - (position - merge_start) / max(speed, 1e-3)
+        act.event["realised_tm_s"] = realised
+        if act.mode is Mode.PLANNED:
             # the part of this last step that was still inside the control zone
             u = (speed - act.last_speed) / self.step_s
             inside = 1.0 - (position - merge_start) / max(speed * self.step_s, 1e-9)
             act.effort += 0.5 * u * u * self.step_s * min(max(inside, 0.0), 1.0)
             act.event["realised_cost"] = act.effort
-            act.mode = "merging"
+            on_time = abs(realised - act.plan.tm) <= ON_TIME_S
+            act.event["coordinated"] = on_time
+            act.event["lost_reason"] = "" if on_time else "late"
+            self._move(act, Mode.MERGING, now)
+        elif act.mode in UNPLANNED:
+            self._regainable.pop(k, None)
 
-    def _exit(self, k: int, decel_after: float | None) -> None:
-        """A vehicle left its merging zone: released, and with the deceleration of the stretch
-        ahead (the gentler one on the way to an SRZ, where a CAV must arrive in a state its
-        plan can brake from)."""
-        self._controlled.pop(k, None)
-        act = self.active.pop(k, None)
+    def _exit(
+        self, now: float, k: int, decel_after: float | None, next_zone: _RouteZone | None
+    ) -> None:
+        """A vehicle left its merging zone: released (or, with the full policy, following
+        its announced trajectory on to the next zone, ``next_zone``, or while a CAV behind
+        relies on it: `_hold`), and with the deceleration of the stretch ahead (the gentler
+        one on the way to an SRZ, where a CAV must arrive in a state its plan can brake
+        from)."""
+        act = self.active.get(k)
+        if act is not None and act.mode is Mode.MERGING and self.full:
+            self._drop_reliances(act)
+            act.to_next_zone = next_zone is not None
+            act.next_start = math.inf if next_zone is None else next_zone.control_start
+            if act.dependents or next_zone is not None:
+                act.decel_after = decel_after
+                self._move(act, Mode.HOLDING, now)
+                return
         if act is not None:
-            self._forget(act)
-            if act.mode in ("plan", "merging"):
-                self._pending.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
+            self._leave_zone(act, now)
         self._set_decel(k, decel_after)
+
+    def _leave_zone(self, act: _Active, now: float, release: bool = True) -> None:
+        """A vehicle leaves its zone (past its merging zone, at the end of a hold, or out of
+        the network): out of the coordinator's queue and every set; a commanded one is
+        released unless ``release`` is False (it enters another zone in the same step)."""
+        k = act.k
+        self.active.pop(k, None)
+        self.coordinators[act.route_zone.name].leave(self.vehicle_ids[k])
+        self._uncoordinated.get(_key(act.route_zone), {}).pop(k, None)
+        self._regainable.pop(k, None)
+        self._drop_reliances(act)
+        act.dependents.clear()
+        if self._controlled.pop(k, None) is not None and release:
+            self._pending.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
+            if act.mode is Mode.HOLDING:
+                self._set_decel(k, act.decel_after)
 
     def vehicle_left(self, k: int) -> None:
         """A vehicle left the network: drop it from any zone it was in."""
-        self._controlled.pop(k, None)
         self._guarded.discard(k)
-        act = self.active.pop(k, None)
+        act = self.active.get(k)
         if act is not None:
-            self._forget(act)
+            self._leave_zone(act, math.nan, release=False)
 
-    def _forget(self, act: _Active) -> None:
-        """A vehicle left its zone: out of the coordinator's queue and of the foe lists."""
-        self.coordinators[act.route_zone.name].leave(self.vehicle_ids[act.k])
-        self._uncoordinated.get(_key(act.route_zone), {}).pop(act.k, None)
+
+def _spend(act: _Active, now: float) -> None:
+    """Book the control effort a planned CAV's plan spent until now (it leaves the plan)."""
+    if act.mode is Mode.PLANNED:
+        event = act.event
+        event["cost_spent"] = event.get("cost_spent", 0.0) + act.plan.trajectory.cost_until(now)
+
+
+def _conflicting(one: _Active, other: _Active) -> bool:
+    """Whether two vehicles are in the same zone on different approaches."""
+    return (
+        one.route_zone.name == other.route_zone.name
+        and one.route_zone.approach != other.route_zone.approach
+    )
 
 
 def _key(rz: _RouteZone) -> tuple[str, str]:
     return rz.name, rz.approach
+
+
+def _fastest(now: float, position: float, v: float, pz: float, limits: Limits) -> Trajectory:
+    """The quickest way from (position, v) to pz: at u_max up to v_max, then cruising; its
+    tm is the arrival at pz."""
+    distance = pz - position
+    v = min(v, limits.v_max)
+    ramp = (limits.v_max**2 - v * v) / (2.0 * limits.u_max)
+    if ramp >= distance:
+        t = (math.sqrt(v * v + 2.0 * limits.u_max * distance) - v) / limits.u_max
+        pieces = [(t, limits.u_max, 0.0)]
+    else:
+        accelerating = (limits.v_max - v) / limits.u_max
+        pieces = [(accelerating, limits.u_max, 0.0), ((distance - ramp) / limits.v_max, 0.0, 0.0)]
+    arcs = chain_arcs(now, position, v, pieces)
+    return Trajectory(arcs or (Arc(now, now + 1e-6, position, v, 0.0, 0.0),), "fastest")
+
+
+def _slowest(
+    now: float, position: float, v: float, control_start: float, pz: float, limits: Limits
+) -> Trajectory:
+    """The slowest way from (position, v) upstream of a control zone to pz: holding its speed
+    to the control zone, then braking at u_min (to v_min at most); its tm is the arrival at
+    pz."""
+    v = max(min(v, limits.v_max), limits.v_min)
+    b, length = -limits.u_min, pz - control_start
+    pieces = [(max(control_start - position, 0.0) / v, 0.0, 0.0)]
+    if v * v - limits.v_min**2 >= 2.0 * b * length:
+        pieces.append(((v - math.sqrt(v * v - 2.0 * b * length)) / b, -b, 0.0))
+    else:
+        braking = (v - limits.v_min) / b
+        ramp = (v * v - limits.v_min**2) / (2.0 * b)
+        pieces += [(braking, -b, 0.0), ((length - ramp) / limits.v_min, 0.0, 0.0)]
+    arcs = chain_arcs(now, position, v, pieces)
+    return Trajectory(arcs or (Arc(now, now + 1e-6, position, v, 0.0, 0.0),), "slowest")
+
+
+def _cruise(now: float, v: float) -> Trajectory:
+    """A vehicle at position 0 at ``now`` that holds its speed v (a prediction) [m/s]."""
+    return Trajectory((Arc(now, now + 1.0, 0.0, v, 0.0, 0.0),), "cruise")
 
 
 def _limits_between(spans, start_m: float, end_m: float) -> list[float]:
@@ -552,22 +1141,26 @@ def _limits_between(spans, start_m: float, end_m: float) -> list[float]:
     ]
 
 
+def _inflexible_priority(zone, route_zones: dict[str, list[_RouteZone]]) -> str | None:
+    """The zone's priority approach if its vehicles cannot wait: one arriving at the limit
+    cannot slow to v_min within the control zone at u_min (the merge's main road at 40 m/s:
+    1,575 > 900 m^2/s^2); the CAVs of the other approach then leave room for its vehicles
+    still upstream, and its CAVs go first when they can (full policy). None otherwise: at the
+    roundabout the ring's vehicles (25 m/s) can wait, and giving them the first slots starves
+    the entry."""
+    approach = PRIORITY[zone.kind]
+    for zones in route_zones.values():
+        for rz in zones:
+            if rz.name == zone.name and rz.approach == approach:
+                limits, length = rz.limits, rz.merge_start - rz.control_start
+                if limits.v_max**2 - limits.v_min**2 > -2.0 * limits.u_min * length:
+                    return approach
+    return None
+
+
 def build_control_layer(scenario, corridor, demand, controller: Controller | None = None):
     """A control layer for a scenario's corridor and a run's demand table."""
     v = scenario.vehicles
-    zones = []
-    for zone in scenario.zones():
-        zones.append(
-            ZoneSpec(
-                zone.name,
-                zone.kind,
-                zone.merging_length_m,
-                CONFLICTS[zone.kind],
-                # after the merge and the roundabout entry both approaches share one lane
-                joins_lane=True,
-                vehicle_length_m=v.length_m,
-            )
-        )
     route_zones: dict[str, list[_RouteZone]] = {}
     joins = corridor.join_offsets()
     for route, route_zone_list in corridor.route_zones.items():
@@ -591,6 +1184,20 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
                 )
             )
         route_zones[route] = items
+    zones = []
+    for zone in scenario.zones():
+        zones.append(
+            ZoneSpec(
+                zone.name,
+                zone.kind,
+                zone.merging_length_m,
+                CONFLICTS[zone.kind],
+                # after the merge and the roundabout entry both approaches share one lane
+                joins_lane=True,
+                vehicle_length_m=v.length_m,
+                priority=_inflexible_priority(zone, route_zones),
+            )
+        )
     return ControlLayer(
         zones=zones,
         route_zones=route_zones,
@@ -606,4 +1213,9 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
         guard_hdvs=v.hdv_creep_guard,
         hdv_standstill_m=v.w99.cc0_m,
         srz_approach_decel=v.cav_decel_mps2,
+        policy=scenario.coordination.policy,
+        exit_limits={
+            route: corridor.route_spans[route][-1].speed_limit_mps for route in corridor.route_zones
+        },
+        leader_tolerance_m=scenario.coordination.leader_tolerance_m,
     )

@@ -24,6 +24,7 @@ Choices where the study is silent (documented in the README):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,83 @@ def headway(
     if conflicting:
         return (max(merging_length, rear_end) if joins_lane else merging_length) / speed
     return rear_end / speed
+
+
+class Reservation(NamedTuple):
+    """A vehicle of a zone's priority approach that has not entered its control zone yet, with
+    the window in which it can reach the merging zone: ``early`` if it accelerated at u_max to
+    the limit, ``late`` if it held its speed [s], and its speed there [m/s].
+
+    ``trajectory`` is the slowest motion it can have in its own route coordinates (braking at
+    u_min through its control zone, reaching the merging zone at ``arrival``, then going on as
+    it would announce) up to ``commit_end`` [s]; ``pz`` and ``join_m`` place it like a queued
+    `Crossing`. A CAV that merges ahead of it checks that even so it keeps the rear-end gap of
+    this follower, which cannot slow down much."""
+
+    vehicle_id: str
+    approach: str
+    early: float
+    late: float
+    v: float
+    trajectory: object | None = None
+    pz: float = float("nan")
+    join_m: float = 0.0
+    commit_end: float = float("nan")
+    arrival: float = float("nan")
+
+
+def leaves_slot(
+    tm: float,
+    v_m: float,
+    reservation: Reservation,
+    merging_length: float,
+    gamma: float,
+    phi: float,
+    v_min: float,
+    vehicle_length: float = 0.0,
+    joins_lane: bool = False,
+) -> bool:
+    """Whether merging at tm with speed v_m leaves a reserved vehicle its slot: we merge a
+    conflict headway before its earliest arrival, or one after its latest."""
+    ours = Crossing("", "cav", "", tm, v_m)
+    if tm + headway(ours, True, reservation.v, merging_length, gamma, phi, v_min,
+                    vehicle_length, joins_lane) <= reservation.early:  # fmt: skip
+        return True
+    theirs = Crossing(reservation.vehicle_id, "hdv", reservation.approach, reservation.late,
+                      reservation.v)  # fmt: skip
+    after = headway(theirs, True, v_m, merging_length, gamma, phi, v_min, vehicle_length,
+                    joins_lane)  # fmt: skip
+    return tm >= reservation.late + after - 1e-9
+
+
+def clear_of_reservations(
+    tm: float,
+    t0: float,
+    v0: float,
+    distance: float,
+    reservations: tuple[Reservation, ...],
+    merging_length: float,
+    gamma: float,
+    phi: float,
+    v_min: float,
+    vehicle_length: float = 0.0,
+    joins_lane: bool = False,
+) -> float:
+    """The earliest merging time at or after tm that leaves every reservation its slot [s].
+
+    Our crossing speed is estimated as the free-terminal-speed trajectory's,
+    v(tm) = (3 D / T - v0) / 2, at least v_min (`models.md` 4.1).
+    """
+    for reservation in sorted(reservations, key=lambda r: r.early):
+        v_m = max(v_min, 0.5 * (3.0 * distance / max(tm - t0, 1e-6) - v0))
+        if leaves_slot(tm, v_m, reservation, merging_length, gamma, phi, v_min,
+                       vehicle_length, joins_lane):  # fmt: skip
+            continue
+        theirs = Crossing(reservation.vehicle_id, "hdv", reservation.approach, reservation.late,
+                          reservation.v)  # fmt: skip
+        tm = reservation.late + headway(theirs, True, min(v0, v_m), merging_length, gamma, phi,
+                                        v_min, vehicle_length, joins_lane)  # fmt: skip
+    return tm
 
 
 def merging_time(

@@ -96,6 +96,8 @@ class Trajectory:
 
     arcs: tuple[Arc, ...]
     case: str  # which solution: 'unconstrained', 'u_min', 'v_min', 'u_min+v_min', ...
+    # the end of a recovery at u_min that opens a short entry gap to delta first [s], if any
+    recovery_end: float | None = None
 
     @property
     def t0(self) -> float:
@@ -137,6 +139,30 @@ class Trajectory:
             return v
         tau = min(max(t - arc.t_start, 0.0), arc.t_end - arc.t_start)
         return arc.v0 + arc.u0 * tau + 0.5 * arc.jerk * tau**2
+
+    def position_at(self, t: float) -> float:
+        """Position at one time [m]: the scalar fast path of `state` (before t0 the entry
+        position, after tm cruising at the terminal speed)."""
+        if t >= self.tm:
+            pm, vm, _ = self.terminal_state()
+            return pm + vm * (t - self.tm)
+        arc = self._arc_at(t)
+        tau = max(t - arc.t_start, 0.0)
+        return arc.p0 + arc.v0 * tau + 0.5 * arc.u0 * tau**2 + arc.jerk * tau**3 / 6.0
+
+    def time_at(self, position: float, start: float, end: float) -> float:
+        """When the trajectory (moving forward) reaches a position, searched in [start, end]
+        to a millisecond; ``end`` if it has not reached it by then [s]."""
+        if self.position_at(end) < position:
+            return end
+        low, high = start, end
+        while high - low > 1e-3:
+            middle = 0.5 * (low + high)
+            if self.position_at(middle) < position:
+                low = middle
+            else:
+                high = middle
+        return high
 
     def state(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position [m], speed [m/s] and control [m/s^2] at times t (vectorised).
@@ -284,7 +310,7 @@ def _quadratic_roots(a: float, b: float, c: float) -> tuple[float, ...]:
     return (q / a, c / q) if q != 0.0 else (0.0,)
 
 
-def _chain(t0: float, p0: float, v0: float, pieces: list[tuple[float, float, float]]) -> tuple:
+def chain_arcs(t0: float, p0: float, v0: float, pieces: list[tuple[float, float, float]]) -> tuple:
     """Arcs from (duration, u at start, jerk) pieces; zero-length pieces are dropped."""
     arcs = []
     t, p, v = t0, p0, v0
@@ -307,7 +333,7 @@ def unconstrained_free(t0: float, p0: float, v0: float, tm: float, pz: float) ->
     if T <= 0:
         raise InfeasibleError("the merging time must be after the entry time")
     u0 = 3.0 * (D - v0 * T) / T**2
-    return Trajectory(_chain(t0, p0, v0, [(T, u0, -u0 / T)]), "unconstrained")
+    return Trajectory(chain_arcs(t0, p0, v0, [(T, u0, -u0 / T)]), "unconstrained")
 
 
 def unconstrained_fixed(
@@ -319,7 +345,7 @@ def unconstrained_fixed(
         raise InfeasibleError("the merging time must be after the entry time")
     u_start = 2.0 * (3.0 * D - T * (2.0 * v0 + vm)) / T**2
     jerk = 6.0 * ((v0 + vm) * T - 2.0 * D) / T**3
-    return Trajectory(_chain(t0, p0, v0, [(T, u_start, jerk)]), "unconstrained_fixed")
+    return Trajectory(chain_arcs(t0, p0, v0, [(T, u_start, jerk)]), "unconstrained_fixed")
 
 
 def free_cost(T: float, D: float, v0: float) -> float:
@@ -359,7 +385,7 @@ def _bound_then_ramp(t0, p0, v0, T, D, bound) -> Trajectory | None:
     r = min(r, T)
     if r <= 0.0:  # the bound holds to the end: u(tm) = bound, not 0; not this family
         return None
-    return Trajectory(_chain(t0, p0, v0, [(T - r, bound, 0.0), (r, bound, -bound / r)]), "")
+    return Trajectory(chain_arcs(t0, p0, v0, [(T - r, bound, 0.0), (r, bound, -bound / r)]), "")
 
 
 def _ramp_then_cruise(t0, p0, v0, T, D, v_cruise) -> Trajectory | None:
@@ -371,7 +397,7 @@ def _ramp_then_cruise(t0, p0, v0, T, D, v_cruise) -> Trajectory | None:
         return None
     tau1 = min(tau1, T)
     u0 = 2.0 * (v_cruise - v0) / tau1
-    return Trajectory(_chain(t0, p0, v0, [(tau1, u0, -u0 / tau1), (T - tau1, 0.0, 0.0)]), "")
+    return Trajectory(chain_arcs(t0, p0, v0, [(tau1, u0, -u0 / tau1), (T - tau1, 0.0, 0.0)]), "")
 
 
 def _bound_ramp_cruise(t0, p0, v0, T, D, bound, v_cruise) -> Trajectory | None:
@@ -392,7 +418,7 @@ def _bound_ramp_cruise(t0, p0, v0, T, D, bound, v_cruise) -> Trajectory | None:
         return None
     tau1, cruise = max(tau1, 0.0), max(cruise, 0.0)
     pieces = [(tau1, bound, 0.0), (r, bound, -bound / r), (cruise, 0.0, 0.0)]
-    return Trajectory(_chain(t0, p0, v0, pieces), "")
+    return Trajectory(chain_arcs(t0, p0, v0, pieces), "")
 
 
 def _candidates(t0, p0, v0, tm, pz, limits: Limits):
@@ -433,10 +459,48 @@ def _capped_braking(t0, p0, v0, T, D, limits, v_cap):
     s = (6.0 * D - 2.0 * (2.0 * v0 + v_cap) * T - u * T * T) / denominator
     if not 0.0 <= s < T or s > (v0 - v_cap) / -u:
         return
-    first = _chain(t0, p0, v0, [(s, u, 0.0)])
+    first = chain_arcs(t0, p0, v0, [(s, u, 0.0)])
     p1, v1, _ = first[-1].end_state() if first else (p0, v0, 0.0)
     rest = unconstrained_fixed(t0 + s, p1, v1, t0 + T, p0 + D, v_cap)
     yield "u_min+terminal_speed", Trajectory(first + rest.arcs, "")
+
+
+def with_exit(
+    trajectory: Trajectory,
+    exit_m: float,
+    next_start_m: float | None,
+    v_next: float,
+    decel: float,
+    decel_max: float,
+    accel: float,
+) -> Trajectory:
+    """The trajectory continued past its merging time, as a CAV announces it to the CAVs
+    behind it: it crosses the merging zone (to ``exit_m``) at its terminal speed v_m; then,
+    if v_m is below ``v_next``, it accelerates at ``accel`` to v_next and cruises; if above,
+    it cruises and brakes at ``decel`` so that it reaches the next control zone
+    (``next_start_m``) at no more than v_next (from the exit at up to ``decel_max`` if the
+    stretch is too short for ``decel``) [m, m/s, m/s^2]. ``next_start_m`` None: there is no
+    next zone, v_next is the limit of the road after.
+
+    The result's last arc ends where its speed settles (its ``tm`` is not the merging time).
+    """
+    pz, v_m, _ = trajectory.terminal_state()
+    crossing = exit_m - pz
+    if v_m < v_next - 1e-9:
+        pieces = [(crossing / v_m, 0.0, 0.0), ((v_next - v_m) / accel, accel, 0.0)]
+        extra = chain_arcs(trajectory.tm, pz, v_m, pieces)
+        return Trajectory(trajectory.arcs + extra, trajectory.case, trajectory.recovery_end)
+    if next_start_m is None or v_m <= v_next + 1e-9 or next_start_m <= exit_m:
+        return trajectory
+    room = next_start_m - exit_m
+    needed = (v_m * v_m - v_next * v_next) / (2.0 * decel)
+    if needed > room:
+        decel = min((v_m * v_m - v_next * v_next) / (2.0 * room), decel_max)
+    cruise_m = max(room - needed, 0.0) + crossing
+    v_end = math.sqrt(max(v_m * v_m - 2.0 * decel * (next_start_m - pz - cruise_m), 0.0))
+    pieces = [(cruise_m / v_m, 0.0, 0.0), ((v_m - v_end) / decel, -decel, 0.0)]
+    extra = chain_arcs(trajectory.tm, pz, v_m, pieces)
+    return Trajectory(trajectory.arcs + extra, trajectory.case, trajectory.recovery_end)
 
 
 def solve(
@@ -468,6 +532,13 @@ def solve(
     return best
 
 
+PROBES = (1.02, 1.1, 1.25, 1.5, 2.0, 3.0, 5.0)
+"""Multiples of the requested time to merge that `earliest_feasible` tries before bisecting."""
+DENSE_PROBES = (1.02, 1.05, 1.1, 1.15, 1.2, 1.25, 1.3, 1.4, 1.5, 1.65, 1.8, 2.0, 2.5, 3.0, 4.0, 5.0)
+"""Finer probes: where feasible merging times form a narrow window (braking from a high speed
+to a speed cap, a slot between reserved crossings), coarse probes can miss it."""
+
+
 def earliest_feasible(
     t0: float,
     p0: float,
@@ -478,14 +549,19 @@ def earliest_feasible(
     v_terminal_max: float | None = None,
     accept: Callable[[Trajectory], bool] | None = None,
     resolution_s: float = 1e-3,
+    probes: tuple[float, ...] = PROBES,
 ) -> Trajectory | None:
     """The feasible trajectory with the earliest merging time at or after ``tm_request``.
 
     ``accept`` adds a condition (e.g. rear-end safety against the vehicle ahead). Feasible
     merging times form an interval: probes at growing multiples of the requested time find a
-    feasible one, then bisection finds the interval's lower end to ``resolution_s``.
+    feasible one, then bisection finds the interval's lower end to ``resolution_s``. With
+    probes other than the default (`DENSE_PROBES`), when none is accepted, the upper end of
+    the merging times feasible within the limits is found too and tried: a window of accepted
+    times can lie between two probes there.
     """
     D = pz - p0
+    probes_are_dense = probes is not PROBES
 
     def attempt(tm: float) -> Trajectory | None:
         found = solve(t0, p0, v0, tm, pz, limits, v_terminal_max)
@@ -502,16 +578,34 @@ def earliest_feasible(
         return None
     T_request = tm_request - t0
     T_last = D / limits.v_min if limits.v_min > 0 else math.inf
-    probes = [T_request * f for f in (1.02, 1.1, 1.25, 1.5, 2.0, 3.0, 5.0)]
+    probes = [T_request * f for f in probes]
     probes = [T for T in probes if T_last > T]
     if T_last < math.inf and 0.999 * T_last > T_request:
         probes.append(0.999 * T_last)
     low, high = T_request, None
+    within = []  # probes feasible within the limits alone (only for the dense search)
     for T in probes:
         if attempt(t0 + T) is not None:
             high = T
             break
         low = T
+        if probes_are_dense and solve(t0, p0, v0, t0 + T, pz, limits, v_terminal_max):
+            within.append(T)
+    if high is None and within:
+        # The merging times feasible within the limits form an interval, and later ones keep
+        # larger gaps: the accepted ones may be a narrow window just below the interval's
+        # upper end, between two probes. Find that end, and bisect down from there.
+        above = [T for T in (*probes, T_last) if within[-1] < T]
+        ok, bad = within[-1], (above[0] if above else within[-1])
+        while bad - ok > resolution_s:
+            mid = 0.5 * (ok + bad)
+            if solve(t0, p0, v0, t0 + mid, pz, limits, v_terminal_max) is not None:
+                ok = mid
+            else:
+                bad = mid
+        if attempt(t0 + ok) is not None:
+            high = ok
+            low = max([T_request, *(T for T in probes if ok > T)])
     if high is None:
         return None
     while high - low > resolution_s:
@@ -533,6 +627,7 @@ def plan(
     limits: Limits,
     v_terminal_max: float | None = None,
     accept: Callable[[Trajectory], bool] | None = None,
+    probes: tuple[float, ...] = PROBES,
 ) -> Trajectory:
     """The trajectory a CAV drives: optimal for tm_request if feasible, else the earliest later.
 
@@ -540,7 +635,9 @@ def plan(
     (for instance a zone too short to brake to the SRZ limit at u_min, or a request so late
     that even v_min arrives too early).
     """
-    found = earliest_feasible(t0, p0, v0, tm_request, pz, limits, v_terminal_max, accept)
+    found = earliest_feasible(
+        t0, p0, v0, tm_request, pz, limits, v_terminal_max, accept, probes=probes
+    )
     if found is None:
         raise InfeasibleError(
             f"no feasible trajectory from v0={v0:.2f} m/s over {pz - p0:.1f} m "
