@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import json
 import multiprocessing
 import os
 import sys
@@ -31,13 +32,18 @@ from cavcoord.report import markdown_table
 TARGETS = {"low": 0.95, "medium": 0.95, "high": 0.90}
 
 
-def _run(policy: str, volume: str, seed: int, duration: float, folder: str) -> dict:
+def _run(
+    policy: str, volume: str, seed: int, duration: float, folder: str, overrides: dict
+) -> dict:
     from cavcoord.metrics import coverage
     from cavcoord.scenario import load_scenario, scenario_from_dict
     from cavcoord.simulation import RunConfig, simulate
 
     data = load_scenario("mcity").model_dump(mode="json")
     data["coordination"]["policy"] = policy
+    for key, value in overrides.items():
+        section, name = key.split(".")
+        data[section][name] = value
     scenario = scenario_from_dict(data, f"mcity ({policy} policy)")
     config = RunConfig(scenario, volume, 100.0, seed, duration, record_interval_s=10.0)
     result = simulate(config, Path(folder) / f"{policy}-{volume}-{seed}")
@@ -59,17 +65,30 @@ def main() -> None:
     parser.add_argument("--volumes", default="high,medium,low")
     parser.add_argument("--duration", type=float, default=3600.0)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a scenario field (JSON value), e.g. --set merge.ramp_length_m=400",
+    )
     args = parser.parse_args()
     policies = ["full", "legacy"] if args.policy == "both" else [args.policy]
     volumes = args.volumes.split(",")
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     work = tempfile.mkdtemp(prefix="cavcoord-coverage-")
     os.environ.setdefault("CAVCOORD_CACHE", str(Path(work) / "cache"))
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        overrides[key] = json.loads(value)
     jobs = [(p, v, s) for p in policies for v in volumes for s in seeds]
     context = multiprocessing.get_context("spawn")
     results = []
     with cf.ProcessPoolExecutor(args.workers, mp_context=context) as pool:
-        futures = [pool.submit(_run, p, v, s, args.duration, work) for p, v, s in jobs]
+        futures = [
+            pool.submit(_run, p, v, s, args.duration, work, overrides) for p, v, s in jobs
+        ]
         for done, future in enumerate(cf.as_completed(futures), 1):
             results.append(future.result())
             print(f"\r{done}/{len(jobs)} runs", end="", file=sys.stderr, flush=True)

@@ -15,7 +15,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from cavcoord.errors import UserError
-from cavcoord.scenario import load_scenario, scenario_to_toml
+from cavcoord.scenario import load_scenario, scenario_to_toml, with_policy
 
 app = typer.Typer(
     add_completion=False,
@@ -53,6 +53,14 @@ def _fail(message: str) -> None:
 ScenarioOption = Annotated[
     str,
     typer.Option("--scenario", "-s", help="built-in scenario name or path of a TOML file"),
+]
+PolicyOption = Annotated[
+    str | None,
+    typer.Option(
+        "--policy",
+        help="coordination policy: full, or legacy (the rule before full coordination); "
+        "default: the scenario's (coordination.policy)",
+    ),
 ]
 
 
@@ -101,13 +109,14 @@ def run(
         float | None,
         typer.Option(help="trajectory sampling interval [s]; default: every step"),
     ] = None,
+    policy: PolicyOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
 ) -> None:
     """Simulate the corridor once and write a run directory (see the README's output contract)."""
     from cavcoord.simulation import RunConfig, run_to_directory, summary_lines
 
     try:
-        resolved = load_scenario(scenario)
+        resolved = with_policy(load_scenario(scenario), policy)
         config = RunConfig(
             scenario=resolved,
             volume=volume,
@@ -182,6 +191,7 @@ def study(
     ] = None,
     resume: Annotated[bool, typer.Option(help="finish a stopped study in --out")] = False,
     report: Annotated[bool, typer.Option(help="write the report at the end")] = True,
+    policy: PolicyOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
 ) -> None:
     """Run a penetration study (every volume, rate and seed) and write its report."""
@@ -204,7 +214,7 @@ def study(
             "--workers (a local pool) and --dask (a cluster) cannot be combined: give one of them."
         )
     try:
-        store, resolved = prepare_study(out, study_spec, overrides, resume)
+        store, resolved = prepare_study(out, study_spec, overrides, resume, policy)
     except USER_ERRORS as exc:
         _fail(str(exc))
     total = len(resolved.grid())
@@ -266,14 +276,26 @@ def study(
 @app.command("report")
 def report_command(
     folder: Annotated[Path, typer.Argument(help="study directory")],
+    markdown: Annotated[
+        bool,
+        typer.Option(
+            "--markdown",
+            help="also print the main tables (fuel economy, travel time, coverage) as Markdown",
+        ),
+    ] = False,
 ) -> None:
     """Write the tables, figures and report.html of a study directory."""
-    from cavcoord.report import write_report
+    from cavcoord.report import MARKDOWN_TABLES, write_report
 
     try:
         path = write_report(folder)
     except USER_ERRORS as exc:
         _fail(str(exc))
+    if markdown:
+        for name in MARKDOWN_TABLES:
+            table = Path(folder) / "tables" / f"{name}.md"
+            if table.is_file():
+                typer.echo(table.read_text().replace("# ", "### ", 1))
     typer.echo(f"report {path}")
 
 

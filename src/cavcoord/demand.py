@@ -146,15 +146,25 @@ def write_routes(
     demand: pd.DataFrame,
     path: Path,
     as_hdv: bool = False,
+    cav_max_speeds: dict[str, float] | None = None,
 ) -> None:
     """Write a SUMO route file with the vTypes, the routes and every vehicle of the demand.
 
     With ``as_hdv`` every vehicle gets the HDV type (the replay files of a run directory).
+    ``cav_max_speeds`` caps the speed of the CAVs of some routes from their insertion on (a
+    vType "cav_<route>" with that maxSpeed [m/s]): the speed from which they can wait in the
+    control zone of their first zone (the full coordination policy); the control layer lifts
+    the cap when they enter it.
     """
     root = ET.Element("routes")
     types = vehicle_types(scenario)
     ET.SubElement(root, "vType", types.hdv)
     ET.SubElement(root, "vType", types.cav)
+    capped = {} if as_hdv else dict(cav_max_speeds or {})
+    for route, cap in sorted(capped.items()):
+        ET.SubElement(
+            root, "vType", {**types.cav, "id": f"{KIND_CAV}_{route}", "maxSpeed": f"{cap:g}"}
+        )
     for name, edges in network.routes.items():
         ET.SubElement(root, "route", id=name, edges=" ".join(edges))
     depart_speed = scenario.demand.depart_speed
@@ -166,7 +176,9 @@ def write_routes(
             root,
             "vehicle",
             id=vehicle_id,
-            type=KIND_HDV if as_hdv else kind,
+            type=KIND_HDV
+            if as_hdv
+            else (f"{kind}_{route}" if kind == KIND_CAV and route in capped else kind),
             route=route,
             depart=f"{scheduled:.2f}",
             departSpeed=depart_speed,

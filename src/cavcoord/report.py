@@ -22,7 +22,7 @@ from __future__ import annotations
 import base64
 import html
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import matplotlib
@@ -37,6 +37,7 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from cavcoord.metrics import (  # noqa: E402
     CHANGE_COLUMNS,
     changes_against_baseline,
+    coverage,
     run_metrics,
     selected_vehicles,
     speed_profile,
@@ -64,6 +65,8 @@ class StudyResults:
     changes: pd.DataFrame  # volume, penetration, seed, kind + CHANGE_COLUMNS
     profiles: pd.DataFrame  # volume, penetration, seed, kind, position_m, speed_mps
     travel_times: pd.DataFrame  # volume, penetration, seed, kind, travel_time_s
+    # volume, penetration, seed, zone, passages, coordinated, lost_<reason> (metrics.coverage)
+    coverage: pd.DataFrame = field(default_factory=pd.DataFrame)
 
 
 def gather(folder: Path) -> StudyResults:
@@ -74,7 +77,7 @@ def gather(folder: Path) -> StudyResults:
     resolved = store.load_definition()
     manifest = store.read_manifest()
     warmup = resolved.study.warmup_s
-    runs, profiles, times = [], [], []
+    runs, profiles, times, covered = [], [], [], []
     for row in manifest[manifest["status"] == "ok"].itertuples(index=False):
         run_dir = store.resolve(row.run_dir)
         key = {"volume": row.volume, "penetration": row.penetration, "seed": row.seed}
@@ -89,6 +92,7 @@ def gather(folder: Path) -> StudyResults:
             ) from None
         metrics = run_metrics(vehicles, events, warmup)
         runs.append(metrics.assign(**key, collisions=collisions))
+        covered.append(coverage(events).assign(**key))
         trajectories = _read_trajectories(run_dir)
         profiles.append(speed_profile(trajectories, vehicles, warmup, PROFILE_BIN_M).assign(**key))
         done = selected_vehicles(vehicles, warmup)
@@ -105,6 +109,7 @@ def gather(folder: Path) -> StudyResults:
         changes=changes_against_baseline(per_run),
         profiles=pd.concat(profiles, ignore_index=True),
         travel_times=pd.concat(times, ignore_index=True),
+        coverage=pd.concat(covered, ignore_index=True).fillna(0),
     )
 
 
@@ -415,6 +420,43 @@ def figure_f1(results: StudyResults, folder: Path) -> list[Path]:
     return paths
 
 
+def coverage_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The coordination coverage per volume and penetration rate (seeds pooled): the share of
+    CAV zone passages coordinated in each zone and over all zones, and the main reasons of
+    the others, with their counts (`cavcoord.control.layer.LOST_REASONS`); the long form
+    has every count."""
+    table = results.coverage
+    if table.empty or "passages" not in table:
+        return pd.DataFrame(), pd.DataFrame()
+    table = table[table["passages"] > 0]
+    lost = [c for c in table.columns if c.startswith("lost_")]
+    long = (
+        table.groupby(["volume", "penetration", "zone"], sort=False)[
+            ["passages", "coordinated", *lost]
+        ]
+        .sum()
+        .reset_index()
+    )
+    long["coordinated_share"] = long["coordinated"] / long["passages"]
+    zones = [z for z in dict.fromkeys(long["zone"]) if z != "all"] + ["all"]
+    rows = []
+    for volume in _volumes(results):
+        part = long[long["volume"] == volume]
+        for penetration in sorted(part["penetration"].unique()):
+            cell = part[part["penetration"] == penetration].set_index("zone")
+            row = {"volume": volume, "penetration": f"{penetration:g}"}
+            for zone in zones:
+                share = cell["coordinated_share"].get(zone, np.nan)
+                row[zone] = f"{100 * share:.1f}" if np.isfinite(share) else ""
+            causes = cell.loc["all", lost] if "all" in cell.index else pd.Series(dtype=float)
+            causes = causes[causes > 0].sort_values(ascending=False).head(3)
+            row["main causes (passages)"] = ", ".join(
+                f"{c.removeprefix('lost_')} {int(n)}" for c, n in causes.items()
+            )
+            rows.append(row)
+    return pd.DataFrame(rows), long
+
+
 def absolute_table(per_run: pd.DataFrame) -> pd.DataFrame:
     """Per volume, penetration and kind: the run figures' means over seeds; on the "all"
     rows also the total number of collisions over seeds (a run's figure, so it is empty on
@@ -468,6 +510,10 @@ def _shown_absolute(absolute: pd.DataFrame) -> pd.DataFrame:
 # ---------------------------------------------------------------------------------- report
 
 
+MARKDOWN_TABLES = ("fuel_economy_change", "travel_time_change", "coverage")
+"""The tables `cavcoord report --markdown` prints (from tables/*.md)."""
+
+
 def write_report(folder: Path) -> Path:
     """Write tables/, figures/ and report.html for a study directory; return the HTML path."""
     folder = Path(folder)
@@ -498,6 +544,16 @@ def write_report(folder: Path) -> Path:
             who = {"all": "all vehicles", "hdv": "HDVs", "cav": "CAVs"}[kind]
             title = f"{CHANGE_LABELS[column]}, {who}: mean [95 % interval] over seeds"
             table(name, title, _wide(long, volumes), long)
+    shown, long = coverage_table(results)
+    if not long.empty:
+        table(
+            "coverage",
+            "Coordination coverage [%]: CAV zone passages that crossed the merging zone on a "
+            "plan within 0.2 s of its t^m, per zone (seeds pooled), and the main causes of the "
+            "others",
+            shown,
+            long,
+        )
     results.per_run.to_csv(tables / "per_run.csv", index=False)
     results.changes.to_csv(tables / "changes_per_run.csv", index=False)
     absolute = absolute_table(results.per_run)

@@ -529,6 +529,22 @@ def load_scenario(spec: str | Path | None = None) -> Scenario:
     return scenario_from_dict(data, source)
 
 
+POLICIES = ("full", "legacy")
+
+
+def with_policy(scenario: Scenario, policy: str | None) -> Scenario:
+    """The scenario with another coordination policy (``None``: unchanged)."""
+    if policy is None or policy == scenario.coordination.policy:
+        return scenario
+    if policy not in POLICIES:
+        raise ScenarioError(
+            f"unknown coordination policy '{policy}': choose one of {', '.join(POLICIES)}."
+        )
+    data = scenario.model_dump(mode="json")
+    data["coordination"]["policy"] = policy
+    return scenario_from_dict(data, "--policy")
+
+
 def scenario_to_toml(scenario: Scenario) -> str:
     """The resolved scenario as TOML that loads back to an equal scenario."""
     data = scenario.model_dump(mode="json", exclude_none=True)

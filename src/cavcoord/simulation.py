@@ -29,11 +29,17 @@ import pyarrow.parquet as pq
 
 from cavcoord import __version__, sumo_version
 from cavcoord.control.coordinator import Controller
-from cavcoord.control.layer import LOOKAHEAD_M, MODE_DECEL, MODE_RELEASE, build_control_layer
+from cavcoord.control.layer import (
+    LOOKAHEAD_M,
+    MODE_DECEL,
+    MODE_MAX_SPEED,
+    MODE_RELEASE,
+    build_control_layer,
+)
 from cavcoord.demand import KIND_CAV, KIND_HDV, generate_demand, vehicle_types, write_routes
 from cavcoord.errors import UserError
 from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l
-from cavcoord.metrics import run_metrics
+from cavcoord.metrics import coverage, run_metrics
 from cavcoord.network import (
     Corridor,
     NetworkFiles,
@@ -190,7 +196,11 @@ def sumo_arguments(scenario: Scenario, seed: int, duration_s: float) -> list[str
 
 
 def write_sumo_files(
-    config: RunConfig, network: NetworkFiles, demand: pd.DataFrame, folder: Path
+    config: RunConfig,
+    network: NetworkFiles,
+    demand: pd.DataFrame,
+    folder: Path,
+    cav_max_speeds: dict[str, float] | None = None,
 ) -> dict[str, Path]:
     """The run's SUMO inputs: network, routes (with kinds, and all-HDV for replay), .sumocfg."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -198,7 +208,7 @@ def write_sumo_files(
     shutil.copy(network.net_file, net)
     run_routes = folder / "run.rou.xml"
     replay_routes = folder / "replay.rou.xml"
-    write_routes(config.scenario, network, demand, run_routes)
+    write_routes(config.scenario, network, demand, run_routes, cav_max_speeds=cav_max_speeds)
     write_routes(config.scenario, network, demand, replay_routes, as_hdv=True)
     cfg = folder / "replay.sumocfg"
     root = ET.Element("configuration")
@@ -281,7 +291,8 @@ def simulate(
         demand = generate_demand(
             scenario, config.volume, config.penetration_pct, config.seed, config.duration_s
         )
-    files = write_sumo_files(config, network, demand, sumo_folder)
+    layer = build_control_layer(scenario, corridor, demand, controller)
+    files = write_sumo_files(config, network, demand, sumo_folder, layer.entry_caps)
     step_s = scenario.simulation.step_s
     steps = int(round(config.duration_s / step_s))
     record_every = config.record_every_steps
@@ -304,7 +315,7 @@ def simulate(
     set_speed_mode = vehicle.setSpeedMode
     set_decel = vehicle.setDecel
     simulation = libsumo.simulation
-    layer = build_control_layer(scenario, corridor, demand, controller)
+    set_max_speed = vehicle.setMaxSpeed
     controlled: dict[str, int] = {}  # CAVs under our speed commands -> their speed mode
     perf_counter = time.perf_counter
     control_s = 0.0  # wall time in the control layer and its commands [s]
@@ -336,6 +347,7 @@ def simulate(
         ]
     )
     try:
+        layer.cav_max_speed = libsumo.vehicletype.getMaxSpeed(KIND_CAV)  # what a cap lifts to
         ids: tuple[str, ...] = ()
         index = np.empty(0, dtype=np.int32)
         departed: tuple[str, ...] = ()
@@ -398,6 +410,9 @@ def simulate(
                     if mode == MODE_DECEL:
                         set_decel(vid, command)
                         continue
+                    if mode == MODE_MAX_SPEED:
+                        set_max_speed(vid, command)
+                        continue
                     if mode == MODE_RELEASE:
                         controlled.pop(vid, None)
                         set_speed_mode(vid, DEFAULT_SPEED_MODE)
@@ -425,6 +440,7 @@ def simulate(
 
     vehicles = _vehicle_table(demand, depart, arrival, offset, distance, fuel.flush(), corridor)
     trajectories = _trajectory_table(buffer, demand, corridor)
+    events = _event_table(layer.events)
     meta = {
         "format_version": OUTPUT_FORMAT_VERSION,
         **config.identity(),
@@ -445,14 +461,42 @@ def simulate(
         "sumo_step_wall_s": sumo_step_s,
         "vehicle_steps": vehicle_steps,
         "controller": getattr(layer.controller, "name", type(layer.controller).__name__),
+        "coordination_policy": scenario.coordination.policy,
+        "coverage": coverage_summary(events.to_pandas()),
     }
     return RunResult(
         vehicles=vehicles,
         trajectories=trajectories,
-        events=_event_table(layer.events),
+        events=events,
         collisions=_collision_table(list(collisions.values())),
         meta=meta,
     )
+
+
+def coverage_summary(events: pd.DataFrame) -> dict:
+    """The coordination coverage of a run for run.json: over all zones and per zone, the CAV
+    passages counted, the coordinated share and the passages lost to each reason
+    (`cavcoord.metrics.coverage`)."""
+    table = coverage(events)
+    summary: dict = {"zones": {}}
+    for row in table.to_dict("records"):
+        entry = {
+            "passages": int(row["passages"]),
+            "coordinated": int(row["coordinated"]),
+            "coordinated_share": None
+            if math.isnan(row["coordinated_share"])
+            else round(float(row["coordinated_share"]), 6),
+            "lost": {
+                k.removeprefix("lost_"): int(v)
+                for k, v in row.items()
+                if k.startswith("lost_") and v
+            },
+        }
+        if row["zone"] == "all":
+            summary.update(entry)
+        else:
+            summary["zones"][row["zone"]] = entry
+    return summary
 
 
 def _vehicle_table(
@@ -684,13 +728,21 @@ def summary_lines(result: RunResult) -> list[str]:
         f"collisions: {result.meta['collisions']}"
         + (f" ({by_cav} caused by a CAV, {into_cav} HDV into CAV)" if len(collisions) else "")
     )
-    events = result.events.to_pandas()
-    cav_events = events[events["kind"] == "cav"] if len(events) else events
-    if len(cav_events):
-        lines.append(
-            f"CAV zone passages: {len(cav_events)}, switched {int(cav_events['switched'].sum())}"
-            f", without a feasible plan {int((cav_events['plan'] == 'infeasible').sum())}"
+    covered = result.meta.get("coverage", {})
+    if covered.get("passages"):
+        zones = ", ".join(
+            f"{zone} {100 * z['coordinated_share']:.1f} %"
+            for zone, z in covered["zones"].items()
+            if z["coordinated_share"] is not None
         )
+        lines.append(
+            f"CAV zone passages: {covered['passages']}, coordinated "
+            f"{100 * covered['coordinated_share']:.1f} % ({zones}); "
+            f"policy {result.meta.get('coordination_policy', '')}"
+        )
+        lost = sorted(covered["lost"].items(), key=lambda item: -item[1])
+        if lost:
+            lines.append("  not coordinated: " + ", ".join(f"{n} {why}" for why, n in lost))
     lines.append(
         f"wall time {result.meta['wall_s']:.1f} s for {result.meta['simulated_s']:g} s simulated"
     )

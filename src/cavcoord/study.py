@@ -37,6 +37,7 @@ from cavcoord.scenario import (
     load_scenario,
     read_toml_spec,
     validate_model,
+    with_policy,
 )
 from cavcoord.simulation import MAX_SEED, RunConfig, finished_run_meta
 
@@ -180,19 +181,25 @@ def load_study(spec: str | Path | None = None, overrides: dict[str, Any] | None 
     return validate_model(Study, data, source, StudyError)
 
 
-def with_overrides(stored: ResolvedStudy, overrides: dict[str, Any]) -> ResolvedStudy:
+def with_overrides(
+    stored: ResolvedStudy, overrides: dict[str, Any], policy: str | None = None
+) -> ResolvedStudy:
     """A stored study with command-line ``overrides`` applied (for ``--resume`` with options)."""
     given = {k: v for k, v in overrides.items() if v is not None}
     data = {**stored.study.model_dump(mode="json"), **given}
     source = "the stored study with the command-line options"
     study = validate_model(Study, data, source, StudyError)
-    return resolve_study(study, None if "scenario" in given else stored.scenario)
+    return resolve_study(study, None if "scenario" in given else stored.scenario, policy)
 
 
-def resolve_study(study: Study, scenario: Scenario | None = None) -> ResolvedStudy:
-    """Load the study's scenario (unless given) and check the volumes exist in it."""
+def resolve_study(
+    study: Study, scenario: Scenario | None = None, policy: str | None = None
+) -> ResolvedStudy:
+    """Load the study's scenario (unless given), with the coordination ``policy`` if given,
+    and check the volumes exist in it."""
     if scenario is None:
         scenario = load_scenario(study.scenario)
+    scenario = with_policy(scenario, policy)
     missing = [v for v in study.volumes if v not in scenario.demand.volumes]
     if missing:
         raise StudyError(
@@ -393,19 +400,25 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def prepare_study(
-    out: Path, spec: str | Path | None, overrides: dict[str, Any], resume: bool
+    out: Path,
+    spec: str | Path | None,
+    overrides: dict[str, Any],
+    resume: bool,
+    policy: str | None = None,
 ) -> tuple[StudyStore, ResolvedStudy]:
     """What ``cavcoord study`` runs: a new study from ``spec`` (a built-in name or file, with
-    the command-line ``overrides``), or on ``resume`` the stored one. Options given with
-    ``--resume`` apply to the stored study, so only real changes make it a different one."""
+    the command-line ``overrides`` and the coordination ``policy``), or on ``resume`` the
+    stored one. Options given with ``--resume`` apply to the stored study, so only real
+    changes make it a different one."""
     store = StudyStore(out)
     if resume and spec is None:
         stored = store.load_definition() if store.exists() else None
         resolved = None
-        if stored is not None and any(v is not None for v in overrides.values()):
-            resolved = with_overrides(stored, overrides)
+        given = any(v is not None for v in overrides.values()) or policy is not None
+        if stored is not None and given:
+            resolved = with_overrides(stored, overrides, policy)
         return _open_store(store, resolved, resume, stored)
-    return _open_store(store, resolve_study(load_study(spec, overrides)), resume)
+    return _open_store(store, resolve_study(load_study(spec, overrides), policy=policy), resume)
 
 
 def open_study(

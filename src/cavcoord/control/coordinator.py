@@ -154,6 +154,7 @@ class Controller(Protocol):
 
 
 COMMIT_S = 1.0  # a CAV this close to its merging time keeps its place in the order [s]
+RESERVATION_MARGIN_M = 1.0  # a reserved follower's gap kept beyond delta, for prediction errors
 COMMIT_HORIZON_S = 60.0  # the longest a commitment past the merging time is followed [s]
 
 Scheduler = Callable[[ZoneEntry], float]
@@ -218,6 +219,12 @@ class RearEndCheck:
             self.crossed = next(
                 (c for c in reversed(entry.conflict_lane) if c.trajectory is not None), None
             )
+        # full policy: every planned conflicting CAV ahead in the queue, not only the one just
+        # ahead, keeps its slot (after re-plans and estimates the queue's order is not always
+        # the order of the merging times)
+        self.conflicting = ()
+        if entry.through_crossing:
+            self.conflicting = tuple(c for c in entry.conflict_lane if c.trajectory is not None)
 
     def end(self, candidate: Trajectory, own: Trajectory) -> float:
         """Until when the gaps must hold [s]: tm; with ``through_crossing`` the exit from the
@@ -250,11 +257,19 @@ class RearEndCheck:
                 # lane both share too: from where we reach the point where the lanes join
                 v_m = candidate.terminal_state()[1]
                 start = max(start, candidate.tm + entry.join_m / max(v_m, 0.1))
-            slack = _gap_slack(
+            slack = gap_slack(
                 own, self.crossed.trajectory, self._offset(self.crossed), length,
                 gamma, phi, start, end,
             )  # fmt: skip
             if slack < -1e-6:
+                return False
+        zone = entry.zone
+        for c in self.conflicting:
+            h = headway(
+                c, True, entry.v0, zone.merging_length_m, gamma, phi, entry.limits.v_min,
+                length, zone.joins_lane,
+            )  # fmt: skip
+            if candidate.tm < c.tm + h - 1e-6:
                 return False
         if entry.reserved:
             tm, v_m = candidate.tm, candidate.terminal_state()[1]
@@ -268,11 +283,11 @@ class RearEndCheck:
                     follower = reservation.trajectory
                     offset = (reservation.pz + reservation.join_m) - (entry.pz + entry.join_m)
                     start = reservation.arrival + reservation.join_m / max(reservation.v, 0.1)
-                    slack = _gap_slack(
+                    slack = gap_slack(
                         follower, own, offset, length, gamma, phi, start,
                         max(start, reservation.commit_end),
                     )  # fmt: skip
-                    if slack < -1e-6:
+                    if slack < RESERVATION_MARGIN_M:
                         return False
         return all(
             keeps_gap(own, lead.trajectory, lead.offset_m, length, gamma, phi, t0, end)
@@ -286,7 +301,7 @@ class RearEndCheck:
         return (self.entry.pz + self.entry.join_m) - (other.pz + other.join_m)
 
 
-def _gap_slack(
+def gap_slack(
     follower: Trajectory,
     leader: Trajectory,
     offset: float,
@@ -319,15 +334,15 @@ def keeps_gap(
     gap shrink while delta is above it; where it has slowed so that delta is below g0, delta
     is the bound. ``tolerance`` is the slack allowed for round-off [m].
     """
-    g0 = _gap_slack(candidate, leader, offset, length, 0.0, 0.0, start, start)
+    g0 = gap_slack(candidate, leader, offset, length, 0.0, 0.0, start, start)
     if g0 >= delta(candidate.speed_at(start), gamma, phi):
-        return _gap_slack(candidate, leader, offset, length, gamma, phi, start, end) >= -tolerance
+        return gap_slack(candidate, leader, offset, length, gamma, phi, start, end) >= -tolerance
     v_at_g0 = (g0 - gamma) / phi  # phi > 0 (scenario): delta = g0 there
     cuts = [start, *candidate.times_at_speed(v_at_g0, start, end), end]
     for a, b in zip(cuts, cuts[1:], strict=False):
         below = delta(candidate.speed_at(0.5 * (a + b)), gamma, phi) <= g0
         standstill, headway_s = (gamma, phi) if below else (g0, 0.0)
-        slack = _gap_slack(candidate, leader, offset, length, standstill, headway_s, a, b)
+        slack = gap_slack(candidate, leader, offset, length, standstill, headway_s, a, b)
         if slack < -tolerance:
             return False
     return True
@@ -576,8 +591,27 @@ class ZoneCoordinator:
             plan_.vehicle_id, "cav", approach, plan_.tm, plan_.v_m, trajectory, pz, join_m
         )
 
-    def _reserved(self, approach: str, t: float) -> tuple[Reservation, ...]:
-        return () if self.reservations is None else self.reservations(approach, t)
+    def _reserved(
+        self, approach: str, t: float, vehicle_id: str | None = None
+    ) -> tuple[Reservation, ...]:
+        """The reservations a plan of ``approach`` made at t must respect; for a CAV being
+        re-planned (``vehicle_id``) not those its present plan already leaves no room (they
+        appeared after it was made, and it cannot wait so long: the reserved vehicle slows
+        down on its approach instead)."""
+        if self.reservations is None:
+            return ()
+        found = self.reservations(approach, t)
+        record = self._records.get(vehicle_id) if vehicle_id is not None else None
+        if not found or record is None:
+            return found
+        plan_, template = record
+        return tuple(
+            r
+            for r in found
+            if RearEndCheck(replace(template, queue=(), leaders=(), reserved=(r,)))(
+                plan_.trajectory
+            )
+        )
 
     def _entry(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead, join_m):
         return ZoneEntry(
@@ -648,7 +682,7 @@ class ZoneCoordinator:
                     p0=float(p),
                     v0=float(v),
                     queue=tuple(order),
-                    reserved=self._reserved(c.approach, t),
+                    reserved=self._reserved(c.approach, t, c.vehicle_id),
                 )  # fmt: skip
             )
             if new is None:
@@ -688,6 +722,7 @@ class ZoneCoordinator:
         leaders: tuple[Leader, ...] = (),
         later: bool = True,
         accept: Callable[[Plan], bool] | None = None,
+        places: int | None = None,
     ) -> tuple[Plan | None, int]:
         """Plan again for a queued CAV from its state now (t, p, v) [s, m, m/s].
 
@@ -697,8 +732,9 @@ class ZoneCoordinator:
         does not fit before the planned conflicting CAV behind it and ``later`` is set, the
         CAV is moved behind the conflicting CAVs that follow it, one at a time, up to its
         first same-lane successor (which is physically behind it). ``accept`` may refuse a
-        plan (the layer's check for uncoordinated foes). Returns the plan (None if none fits;
-        the queue is then unchanged) and how many places it moved back.
+        plan (the layer's check for uncoordinated foes); ``places`` limits how many places are
+        tried. Returns the plan (None if none fits; the queue is then unchanged) and how many
+        places it moved back.
         """
         template = self._templates.get(vehicle_id)
         index = next((i for i, c in enumerate(self.queue) if c.vehicle_id == vehicle_id), None)
@@ -706,12 +742,14 @@ class ZoneCoordinator:
             return None, 0
         own = self.queue[index]
         others = self.queue[:index] + self.queue[index + 1 :]
-        reserved = self._reserved(own.approach, t)
+        reserved = self._reserved(own.approach, t, vehicle_id)
         last_place = len(others)
         for j in range(index, len(others)):
             if not self.spec.conflicting(others[j].approach, own.approach):
                 last_place = j  # the first same-lane successor: it stays behind us
                 break
+        if places is not None:
+            last_place = min(last_place, index + places - 1)
         for place in range(index, last_place + 1):
             ahead, behind = others[:place], others[place:]
             entry = replace(
@@ -732,6 +770,16 @@ class ZoneCoordinator:
             if not later:
                 break
         return None, 0
+
+    def conflicts_with(self, vehicle_id: str, reservation: Reservation) -> bool:
+        """Whether a planned CAV's plan leaves a reserved vehicle no room."""
+        record = self._records.get(vehicle_id)
+        if record is None:
+            return False
+        plan_, template = record
+        return not RearEndCheck(replace(template, queue=(), leaders=(), reserved=(reservation,)))(
+            plan_.trajectory
+        )
 
     def _leaves_room(self, crossing: Crossing, behind: list[Crossing], template) -> bool:
         """Whether every planned CAV behind a new crossing still merges at least the

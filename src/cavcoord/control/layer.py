@@ -60,12 +60,15 @@ from enum import StrEnum
 import numpy as np
 
 from cavcoord.control.coordinator import (
+    COMMIT_S,
+    RESERVATION_MARGIN_M,
     Controller,
     Leader,
     OptimalCoordination,
     Plan,
     ZoneCoordinator,
     ZoneSpec,
+    gap_slack,
     keeps_gap,
 )
 from cavcoord.control.schedule import Reservation, delta
@@ -80,6 +83,8 @@ MODE_PLAN = 0  # no checks of ours to interfere with the plan; foes already insi
 MODE_GUARD = 1 + 2 + 4  # the creep guard: safe speed, within accel/decel, at a standstill
 MODE_RELEASE = -1  # hand back to the car-following model with SUMO's default checks
 MODE_DECEL = -2  # not a speed command: set the vehicle's deceleration to the value [m/s^2]
+MODE_APPROACH = 31  # slowing before a zone (full policy): all of SUMO's checks stay on
+MODE_MAX_SPEED = -3  # not a speed command: set the vehicle's maximum speed to the value [m/s]
 
 CREEP_SPEED_MPS = 1.0  # a vehicle rolling slower than this close to its leader may be creeping
 CREEP_GAP_M = 1.0  # [m] beyond gamma
@@ -93,6 +98,10 @@ CHECK_TOLERANCE_M = 0.05  # slack of the on-line gap check for tracking round-of
 REGAIN_INTERVAL_S = 1.0  # a CAV without a plan tries to plan again this often [s]
 REGAIN_MIN_TIME_S = 1.0  # ... if it is at least this far (at its speed) from the merging zone
 REGAIN_MARGIN_M = 2.0  # ... and, behind a vehicle that follows no plan, this far beyond delta
+REGAIN_DECEL_FRACTION = 0.5  # ... with a plan that starts braking at most at half |u_min|
+TRUSTED_CHECK_S = 0.45  # a CAV behind a compatible announced plan looks again after this [s]
+APPROACH_INTERVAL_S = 0.5  # how often a CAV before an inflexible zone checks its entry speed
+APPROACH_DECEL_MPS2 = 1.5  # how hard it slows there [m/s^2]
 HOLD_MAX_S = 30.0  # the longest a CAV follows its announced trajectory past its merging zone [s]
 
 
@@ -155,6 +164,7 @@ def approach_of(zone_kind: str, route: str) -> str:
 
 
 YIELD_MARGIN_S = 0.3  # yield if an uncoordinated foe may be this close to our window [s]
+BRAKING_LEADER_MPS2 = 0.5  # a leader braking harder than this is assumed to go on (full) [m/s^2]
 GIVE_WAY_MARGIN_M = 2.0  # a minor-approach driver this far short of stopping still gives way
 
 CONFLICTS = {
@@ -224,6 +234,8 @@ class _Active:
     dependents: set[int] = field(default_factory=set)  # CAVs whose plans rely on this one's
     relies_on: list[_Active] = field(default_factory=list)  # whose plans this one relies on
     next_regain: float = 0.0  # earliest time of its next attempt to plan again [s]
+    next_check: float = 0.0  # when to look at the vehicle ahead again (full policy) [s]
+    regain_attempts: int = 0  # attempts to plan again since it left its plan
     hold_until: float = math.inf  # the latest end of a hold [s]
     to_next_zone: bool = False  # holding on the stretch to the next zone (full policy)
     next_start: float = math.inf  # where that next zone's control zone starts [m]
@@ -255,6 +267,9 @@ class ControlLayer:
     policy: str = "legacy"  # coordination.policy: 'full' or 'legacy'
     # per route, the speed limit after its last zone [m/s] (default: that zone's v_max)
     exit_limits: dict[str, float] = field(default_factory=dict)
+    # the maximum speed of the CAV vType, which an entry cap is lifted to (set by the loop)
+    cav_max_speed: float = 200.0 / 3.6
+    emergency_decel: float = 9.0  # vehicles.emergency_decel_mps2 [m/s^2]
     leader_tolerance_m: float = 0.5  # coordination.leader_tolerance_m
     coordinators: dict[str, ZoneCoordinator] = field(init=False)
     next_boundary: np.ndarray = field(init=False)
@@ -324,8 +339,11 @@ class ControlLayer:
             # the scenario's order puts the merge or the roundabout first on every route, so
             # a CAV starts at its vType's |u_min|
             assert not kinds or kinds[0] != "speed_reduction", route
+            # (with the full policy the exit rule brings a CAV to the SRZ; driving W99 it
+            # decelerates at |u_min| like the HDVs)
+            gentle = self.srz_approach_decel if not self.full else -self.u_min
             self._decel_after[route] = [
-                self.srz_approach_decel if after == "speed_reduction" else -self.u_min
+                gentle if after == "speed_reduction" else -self.u_min
                 for after in [*kinds[1:], None]
             ]
         # full policy: per route and zone, how a plan continues past its merging zone in what
@@ -350,12 +368,41 @@ class ControlLayer:
                 if rz.approach == self.coordinators[rz.name].spec.priority:
                     entry = (routes.index(route), route, rz)
                     self._priority_routes.setdefault(rz.name, []).append(entry)
+        # per priority route, the zones it has priority in (full policy)
+        self._priority: dict[str, list[tuple[int, str, _RouteZone]]] = {}
+        self._seen: set[int] = set()
+        self._upstream_index = None
         if self.full:
             for name, coordinator in self.coordinators.items():
                 if name in self._priority_routes:
                     coordinator.reservations = self._reservation_source(name)
+            for entries in self._priority_routes.values():
+                for entry in entries:
+                    self._priority.setdefault(entry[1], []).append(entry)
+        # the feasibility-enforcement stretches of inflexible priority approaches (full policy)
+        self._approach_routes = (
+            [e for es in self._priority_routes.values() for e in es] if self.full else []
+        )
+        self._approaching: dict[int, float] = {}  # CAVs slowed there, and their entry speed
+        self._next_approach = 0.0
         self._network = (np.empty(0, dtype=np.int64), np.empty(0), np.empty(0))
-        self._slot_now: dict[int, int] = {}  # full policy: slots in this step's arrays
+        self._previous_of = _ByVehicle([], {})  # full policy: the speeds one step earlier
+        self._emergency: set[int] = set()  # full policy: CAVs the braking guard holds
+        # full policy: per route, the speed CAVs are capped at from their insertion to their
+        # first control zone, so that they arrive in a state from which they can wait there
+        self.entry_caps: dict[str, float] = {}
+        if self.full:
+            decel = self.srz_approach_decel or -self.u_min
+            for route, zones in self.route_zones.items():
+                if not zones:
+                    continue
+                rz = zones[0]
+                if rz.approach == self.coordinators[rz.name].spec.priority:
+                    continue  # its vehicles cannot wait anyway: the others leave them room
+                length = rz.merge_start - rz.control_start
+                cap = math.sqrt(rz.limits.v_min**2 + 2.0 * decel * length)
+                if cap < rz.limits.v_max:
+                    self.entry_caps[route] = cap
         self._cursor = np.zeros(count, dtype=np.int64)
         first = {r: (b[0][0] if b else math.inf) for r, b in self._boundaries.items()}
         self.next_boundary = np.array([first[r] for r in self.routes], dtype=float)
@@ -411,19 +458,21 @@ class ControlLayer:
         `MODE_DECEL`) sets its deceleration.
         """
         self._network = (index, positions, speeds)
-        if self.full and index is not self._index_seen:
-            self._slot_now = dict(zip(index.tolist(), range(len(index)), strict=True))
+        if index is not self._index_seen:  # the loop builds a new array when the set changes
+            self._slot = dict(zip(index.tolist(), range(len(index)), strict=True))
+            self._index_seen = index
+        if self.full:
+            self._previous_of = _ByVehicle(previous_speeds.tolist(), self._slot)
         crossed = np.flatnonzero(positions >= self.next_boundary[index])
         for j in crossed:
             self._handle_boundaries(now, int(index[j]), float(positions[j]), float(speeds[j]))
         commands = self._pending
         self._pending = []
         commands += self._creep_guard(index, speeds, leader, previous_speeds)
-        if not self._controlled and not self._regainable:
+        if self.full:
+            commands += self._braking_guard(index, speeds, leader, previous_speeds)
+        if not self._controlled and not self._regainable and not self._approach_routes:
             return commands
-        if index is not self._index_seen:  # the loop builds a new array when the set changes
-            self._slot = dict(zip(index.tolist(), range(len(index)), strict=True))
-            self._index_seen = index
         speed_of = _ByVehicle(speeds.tolist(), self._slot)
         positions_of = _ByVehicle(positions.tolist(), self._slot)
         for k, act in list(self._controlled.items()):
@@ -435,6 +484,11 @@ class ControlLayer:
                 commands.append(command)
         if self._regainable:
             commands += self._regain(now, leader, speed_of, positions_of)
+        if self._approach_routes:
+            commands += self._approach(now)
+        if self._priority and index is not self._upstream_index:
+            self._upstream_index = index
+            self._new_upstream(now, positions_of, speed_of)
         commands += self._pending  # the releases and decelerations of this step's switches
         self._pending = []
         return commands
@@ -468,7 +522,9 @@ class ControlLayer:
                 self._guarded.discard(k)
                 commands.append((vid, -1.0, MODE_RELEASE))
         for k in index[slow[keep]].tolist():
-            if k in self._controlled or k in self._guarded:
+            if k in self._controlled or k in self._guarded or k in self._approaching:
+                continue
+            if k in self._emergency:
                 continue
             vid = self.vehicle_ids[k]
             found = leader(vid)
@@ -476,6 +532,56 @@ class ControlLayer:
                 self._guarded.add(k)
                 commands.append((vid, 0.0, MODE_GUARD))
         return commands
+
+    def _braking_guard(self, index, speeds, leader, previous_speeds):
+        """CAVs driving W99 that cannot stop behind their leader brake at the emergency
+        deceleration (full policy).
+
+        SUMO's W99 is not collision-free: behind a leader that brakes hard it may ask for no
+        more than the vehicle's deceleration (then SUMO brakes at exactly that) and run into
+        it. A CAV braking at its deceleration limit is looked at: if it could not stop behind
+        its leader (assumed to go on braking at its present rate) at |u_min|, it is commanded
+        to brake at the emergency deceleration (no SUMO checks) until it could.
+        """
+        commands = []
+        for k in list(self._emergency):
+            vid = self.vehicle_ids[k]
+            j = self._slot.get(k)
+            if j is None or not self._unsafe(k, vid, float(speeds[j]), leader):
+                self._emergency.discard(k)
+                commands.append((vid, -1.0, MODE_RELEASE))
+                continue
+            v = float(speeds[j])
+            commands.append((vid, max(0.0, v - self.emergency_decel * self.step_s), MODE_PLAN))
+        accel = (speeds - previous_speeds) / self.step_s
+        limit = self._decel[index]
+        braking = np.flatnonzero(self._is_cav[index] & (speeds > 1.0) & (accel <= -0.95 * limit))
+        for j in braking:
+            k = int(index[j])
+            if k in self._controlled or k in self._guarded or k in self._emergency:
+                continue
+            if k in self._approaching:
+                continue
+            vid = self.vehicle_ids[k]
+            v = float(speeds[j])
+            if self._unsafe(k, vid, v, leader):
+                self._emergency.add(k)
+                commands.append((vid, max(0.0, v - self.emergency_decel * self.step_s), MODE_PLAN))
+        return commands
+
+    def _unsafe(self, k: int, vid: str, v: float, leader) -> bool:
+        """Whether a CAV at speed v could not stop behind its leader at |u_min| (the leader
+        assumed to go on braking at its present rate) [m/s]."""
+        found = leader(vid)
+        if found is None:
+            return False
+        leader_k = self._index_of.get(found[0], -1)
+        j = self._slot.get(leader_k)
+        if j is None:
+            return False
+        v_leader = float(self._network[2][j])
+        a_leader = self._acceleration(leader_k, v_leader)
+        return v > self._safe_speed(found[1], v_leader, min(a_leader, -BRAKING_LEADER_MPS2 - 1e-3))
 
     def _command(self, now, k, act, v, leader, speed_of, positions_of):
         """A commanded CAV's command for the next step (None if it left its plan: the release
@@ -493,7 +599,8 @@ class ControlLayer:
         act.last_speed = v
         if mode is Mode.HOLDING and (not act.to_next_zone or now >= act.hold_until):
             return self._hold(now, act, planned, leader, speed_of)
-        found = leader(vid)
+        # (the vehicle ahead was on a compatible plan just now: look again a little later)
+        found = None if now < act.next_check else leader(vid)
         if found is not None:
             gap = found[1]
             leader_k = self._index_of.get(found[0], -1)
@@ -522,6 +629,8 @@ class ControlLayer:
             verdict = _UNPLANNED
             if self.full:
                 verdict = self._verdict(now, act, v, gap, leader_k, leader_act, positions_of)
+                if verdict == _TRUSTED:
+                    act.next_check = now + TRUSTED_CHECK_S
                 if verdict == _CONFLICT and not merging_foe:
                     if mode is Mode.PLANNED and self._plan_behind(
                         now, act, positions_of[k], v, gap, leader_act
@@ -536,8 +645,10 @@ class ControlLayer:
                                      "leader_plan_conflict")  # fmt: skip
                         return None
             if verdict in (_UNPLANNED, _OFF_PLAN) and not merging_foe:
+                v_leader = speed_of.get(leader_k, 0.0)
+                a_leader = self._acceleration(leader_k, v_leader)
                 active = gap <= delta(v, self.gamma, self.phi) or planned > self._safe_speed(
-                    gap, speed_of.get(leader_k, 0.0)
+                    gap, v_leader, a_leader
                 )
                 if active and mode is Mode.HOLDING:
                     self._leave_zone(act, now)
@@ -589,32 +700,159 @@ class ControlLayer:
         found = []
         codes = self._route_code[index]
         for code, route, prz in priority:
-            limits = prz.limits
-            announce = self._announce[(route, prz.name)]
-            commit_end = self._commit_end[(route, prz.name)]
             for j in np.flatnonzero((codes == code) & (positions < prz.control_start)):
-                v, position = float(speeds[j]), float(positions[j])
-                distance = prz.merge_start - position
-                late = now + distance / max(v, limits.v_min)
-                quickest = _fastest(now, position, v, prz.merge_start, limits)
-                early, fastest = quickest.tm, announce(quickest)
-                end = fastest.time_at(
-                    prz.merge_end if commit_end is None else commit_end, early, early + HOLD_MAX_S
-                )
                 found.append(
-                    Reservation(
-                        self.vehicle_ids[index[j]],
-                        prz.approach,
-                        early,
-                        late,
-                        max(v, 0.1),
-                        fastest,
-                        prz.merge_start,
-                        prz.join_m,
-                        end,
-                    )  # fmt: skip
+                    self._reservation(now, int(index[j]), route, prz, positions[j], speeds[j])
                 )
         return tuple(found)
+
+    def _reservation(self, now, k, route, prz: _RouteZone, position, v) -> Reservation:
+        """One upstream vehicle's reservation (`_reservations`)."""
+        limits = prz.limits
+        v, position = float(v), float(position)
+        late = now + (prz.merge_start - position) / max(v, limits.v_min)
+        early = _fastest(now, position, v, prz.merge_start, limits).tm
+        # the most it can do for a CAV merging ahead of it: brake at u_min through its
+        # control zone (then go on as it would announce)
+        # (it is seen in its control zone up to a step after it enters it)
+        start = prz.control_start + v * self.step_s
+        slowest = _slowest(now, position, v, start, prz.merge_start, limits)
+        follower = self._announce[(route, prz.name)](slowest)
+        commit_end = self._commit_end[(route, prz.name)]
+        end = follower.time_at(
+            prz.merge_end if commit_end is None else commit_end,
+            slowest.tm,
+            slowest.tm + HOLD_MAX_S,
+        )
+        return Reservation(
+            self.vehicle_ids[k], prz.approach, early, late, max(v, 0.1),
+            follower, prz.merge_start, prz.join_m, end, slowest.tm,
+        )  # fmt: skip
+
+    def _approach(self, now: float) -> list[tuple[str, float, int]]:
+        """CAVs on the stretch before a zone whose priority approach cannot wait (full policy:
+        the merge's main road at 40 m/s) slow down there when they could not keep delta
+        behind the CAV of the other approach that merges ahead of them: to the highest
+        control-zone entry speed from which they can (`_entry_speed`, every
+        `APPROACH_INTERVAL_S`), braking at `APPROACH_DECEL_MPS2`, with SUMO's checks on.
+        This is the feasibility-enforcement stretch of that approach; the others get their
+        entry speed from their exit rules and the ramp's cap."""
+        commands = []
+        index, positions, speeds = self._network
+        codes = self._route_code[index]
+        evaluate = now >= self._next_approach
+        if evaluate:
+            self._next_approach = now + APPROACH_INTERVAL_S
+        still = set()
+        for code, route, prz in self._approach_routes:
+            mask = (codes == code) & self._is_cav[index] & (positions < prz.control_start)
+            for j in np.flatnonzero(mask):
+                k, v = int(index[j]), float(speeds[j])
+                if k in self._controlled:
+                    continue
+                target = self._approaching.get(k)
+                if evaluate:
+                    # a CAV already slowed may speed up again, up to what still fits
+                    ceiling = prz.limits.v_max if k in self._approaching else v
+                    target = self._entry_speed(now, route, prz, float(positions[j]), v, ceiling)
+                if target is None or (target >= v - 0.05 and k not in self._approaching):
+                    if k in self._approaching:
+                        commands.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
+                    self._approaching.pop(k, None)
+                    continue
+                still.add(k)
+                self._approaching[k] = target
+                commanded = max(target, v - APPROACH_DECEL_MPS2 * self.step_s)
+                commands.append((self.vehicle_ids[k], commanded, MODE_APPROACH))
+        for k in set(self._approaching) - still:  # entered its zone, or left
+            self._approaching.pop(k, None)
+        return commands
+
+    def _entry_speed(self, now, route, prz: _RouteZone, position, v, ceiling) -> float | None:
+        """The highest entry speed into the control zone, up to ``ceiling``, from which a CAV
+        on the stretch before it can still keep delta behind the last planned CAV of the
+        other approach, braking at u_min through the zone if need be (None: ``ceiling``
+        will do)."""
+        coordinator = self.coordinators[prz.name]
+        spec = coordinator.spec
+        earliest = _fastest(now, position, v, prz.merge_start, prz.limits).tm
+        before = [
+            c
+            for c in coordinator.queue
+            if c.trajectory is not None
+            and spec.conflicting(c.approach, prz.approach)
+            and c.tm < earliest
+        ]
+        if not before:
+            return None
+        ahead = max(before, key=lambda c: c.tm)  # the one that will be just ahead of it
+        announce = self._announce[(route, prz.name)]
+        commit_end = self._commit_end[(route, prz.name)]
+        offset = (prz.merge_start + prz.join_m) - (ahead.pz + ahead.join_m)
+        limits = prz.limits
+        start = prz.control_start + v * self.step_s
+
+        def fits(v_entry: float) -> bool:
+            slowest = _slowest(
+                now, position, min(v, v_entry) if v_entry > v else v, start, prz.merge_start,
+                limits, v_entry, APPROACH_DECEL_MPS2,
+            )  # fmt: skip
+            if slowest.tm <= ahead.tm:
+                return True
+            follower = announce(slowest)
+            joined = slowest.tm + prz.join_m / max(slowest.terminal_state()[1], 0.1)
+            end_m = prz.merge_end if commit_end is None else commit_end
+            end = follower.time_at(end_m, slowest.tm, slowest.tm + HOLD_MAX_S)
+            slack = gap_slack(
+                follower, ahead.trajectory, offset, self.vehicle_length, self.gamma,
+                self.phi, joined, max(joined, end),
+            )  # fmt: skip
+            return slack >= RESERVATION_MARGIN_M
+
+        if fits(ceiling):
+            return None
+        low, high = limits.v_min, ceiling
+        if not fits(low):
+            return low
+        for _ in range(6):
+            middle = 0.5 * (low + high)
+            if fits(middle):
+                low = middle
+            else:
+                high = middle
+        return low
+
+    def _new_upstream(self, now: float, positions_of, speed_of) -> None:
+        """A vehicle has appeared upstream on a priority approach (full policy): the planned
+        CAVs of the other approach whose plans leave it no room plan again while they can
+        (their plans were made before it could be seen: from its insertion a main-road
+        vehicle reaches the merge in 10 s, ramp plans look further ahead)."""
+        index = self._network[0]
+        current = set(index.tolist())
+        new = current - self._seen
+        self._seen = current
+        for k in new:
+            route = self.routes[k]
+            for _code, route_name, prz in self._priority.get(route, ()):
+                position = positions_of.get(k)
+                if position is None or position >= prz.control_start:
+                    continue
+                reservation = self._reservation(
+                    now, k, route_name, prz, position, speed_of.get(k, 0.0)
+                )
+                coordinator = self.coordinators[prz.name]
+                for other in list(self._controlled.values()):
+                    rz = other.route_zone
+                    if rz.name != prz.name or rz.approach == prz.approach:
+                        continue
+                    if other.mode is not Mode.PLANNED or other.plan.tm <= now + COMMIT_S:
+                        continue
+                    vid = self.vehicle_ids[other.k]
+                    if not coordinator.conflicts_with(vid, reservation):
+                        continue
+                    p, v = positions_of.get(other.k), speed_of.get(other.k)
+                    if p is not None:
+                        self._take_new_plan(now, other, p, v, ())
 
     def _reservation_source(self, zone: str):
         def reservations(approach: str, now: float) -> tuple[Reservation, ...]:
@@ -668,11 +906,15 @@ class ControlLayer:
         offset = gap + self.vehicle_length + position - announced.position_at(now)
         return self._take_new_plan(now, act, position, v, (Leader(announced, offset),))
 
-    def _take_new_plan(self, now, act, position, v, leaders, accept=None) -> bool:
-        """Ask the coordinator for a new plan from the CAV's state now; adopt it if found."""
+    def _take_new_plan(
+        self, now, act, position, v, leaders, accept=None, places: int | None = None
+    ) -> bool:
+        """Ask the coordinator for a new plan from the CAV's state now; adopt it if found
+        (``places``: how many places in the order to try, from its own on; None: all it may
+        take)."""
         coordinator = self.coordinators[act.route_zone.name]
         new, moved = coordinator.replan(
-            self.vehicle_ids[act.k], now, position, v, leaders, accept=accept
+            self.vehicle_ids[act.k], now, position, v, leaders, accept=accept, places=places
         )
         if new is None:
             return False
@@ -699,7 +941,9 @@ class ControlLayer:
         for k, act in list(self._regainable.items()):
             if now < act.next_regain:
                 continue
-            act.next_regain = now + REGAIN_INTERVAL_S
+            # each failed attempt waits a little longer for the next (up to 3 intervals)
+            act.regain_attempts += 1
+            act.next_regain = now + REGAIN_INTERVAL_S * min(act.regain_attempts, 3)
             position, v = positions_of.get(k), speed_of.get(k)
             if position is None:
                 continue
@@ -725,9 +969,13 @@ class ControlLayer:
                     leaders = (Leader(ahead, gap + self.vehicle_length + position),)
 
             def no_foe(plan: Plan, act=act) -> bool:
+                # a plan that must brake hard at once does not mean the reason is gone (and a
+                # driver behind it, on W99, may not brake in time)
+                if plan.trajectory.arcs[0].u0 < REGAIN_DECEL_FRACTION * self.u_min:
+                    return False
                 return self._yield_foe(now, act, plan, positions_of, speed_of) is None
 
-            if self._take_new_plan(now, act, position, v, leaders, accept=no_foe):
+            if self._take_new_plan(now, act, position, v, leaders, no_foe):
                 commands.append(
                     (
                         self.vehicle_ids[k],
@@ -749,7 +997,8 @@ class ControlLayer:
         found = leader(vid)
         if found is not None:
             leader_k = self._index_of.get(found[0], -1)
-            if speed > self._safe_speed(found[1], speed_of.get(leader_k, 0.0)):
+            v_leader = speed_of.get(leader_k, 0.0)
+            if speed > self._safe_speed(found[1], v_leader, self._acceleration(leader_k, v_leader)):
                 self._leave_zone(act, now)
                 return None
         return vid, speed, MODE_PLAN
@@ -806,11 +1055,13 @@ class ControlLayer:
                 reached = act.announced.time_at(commit_end, plan.tm, plan.tm + HOLD_MAX_S)
                 act.window_end = max(act.window_end, reached)
             self._guarded.discard(k)  # the plan takes over from the creep guard
+            self._emergency.discard(k)
         elif mode in UNPLANNED:
             self._uncoordinated.setdefault(key, {})[k] = act
             self._drop_reliances(act)
             if self.full and self._is_cav[k]:
                 act.next_regain = now + REGAIN_INTERVAL_S
+                act.regain_attempts = 0
                 self._regainable[k] = act
         elif mode is Mode.HOLDING:
             self._drop_reliances(act)
@@ -839,15 +1090,29 @@ class ControlLayer:
         self._decel[k] = decel
         self._pending.append((self.vehicle_ids[k], decel, MODE_DECEL))
 
-    def _safe_speed(self, gap: float, v_leader: float) -> float:
+    def _acceleration(self, k: int, v: float) -> float:
+        """A vehicle's acceleration over the last step [m/s^2] (0 if unknown, or with the
+        legacy policy, which does not use it)."""
+        if not self.full or k < 0:
+            return 0.0
+        previous = self._previous_of.get(k)
+        return 0.0 if previous is None else (v - previous) / self.step_s
+
+    def _safe_speed(self, gap: float, v_leader: float, a_leader: float = 0.0) -> float:
         """Largest speed from which the CAV can brake at u_min to its leader's speed before
         the gap shrinks to gamma, after one step's reaction [m/s].
 
         The leader is assumed to hold its speed (a stopped leader is the worst case of this);
         assuming it may brake to a standstill at any moment (Krauss) would need about 150 m
-        at 40 m/s, far more than delta, and would switch CAVs that are in no danger.
+        at 40 m/s, far more than delta, and would switch CAVs that are in no danger. With the
+        full policy a leader that is braking now (``a_leader`` below -0.5 m/s^2) is assumed to
+        go on braking at that rate to a standstill: the CAV must be able to stop behind it.
         """
         b = -self.u_min
+        if self.full and a_leader < -BRAKING_LEADER_MPS2:
+            stop = v_leader * v_leader / (-2.0 * a_leader)
+            room = max(0.0, gap - self.gamma + stop)
+            return max(0.0, -b * self.step_s + math.sqrt((b * self.step_s) ** 2 + 2 * b * room))
         room = max(0.0, gap - self.gamma - v_leader * self.step_s)
         return v_leader + max(
             0.0, -b * self.step_s + math.sqrt((b * self.step_s) ** 2 + 2 * b * room)
@@ -871,7 +1136,7 @@ class ControlLayer:
                 if position is None:
                     continue
                 speed = speed_of.get(other_k, 0.0)
-                if priority and self._gives_way(other.route_zone, position, speed):
+                if priority and self._gives_way(other_k, other.route_zone, position, speed):
                     continue
                 if window is None:
                     length = self.coordinators[rz.name].spec.merging_length_m + self.vehicle_length
@@ -888,12 +1153,17 @@ class ControlLayer:
                     return other_k
         return None
 
-    def _gives_way(self, rz: _RouteZone, position: float, speed: float) -> bool:
+    def _gives_way(self, k: int, rz: _RouteZone, position: float, speed: float) -> bool:
         """Whether an uncoordinated vehicle of a minor approach (driving W99 under SUMO's
-        right-of-way rules) can still stop before its merging zone at |u_min|, after one
-        step and with a margin: then it gives way to the priority approach."""
+        right-of-way rules) will give way to the priority approach: it can still stop before
+        its merging zone at |u_min| (after one step, with a margin), and it is braking, or
+        still twice that far away. Being able to stop is not enough: SUMO's gap acceptance
+        lets a driver go when it judges the gap before a planned CAV large enough."""
         room = rz.merge_start - position - speed * self.step_s - GIVE_WAY_MARGIN_M
-        return room >= 0.0 and speed * speed <= -2.0 * self.u_min * room
+        if room < 0.0 or speed * speed > -2.0 * self.u_min * room:
+            return False
+        braking = self._acceleration(k, speed) < -BRAKING_LEADER_MPS2
+        return braking or speed * speed <= -self.u_min * room
 
     def _skipped(self, rz: _RouteZone) -> frozenset[str]:
         """For a CAV entering on a zone's priority approach (full policy): the queued
@@ -905,9 +1175,9 @@ class ControlLayer:
         skipped = []
         for foe in self._foes[_key(rz)]:
             for other_k, other in self._uncoordinated.get((rz.name, foe), {}).items():
-                j = self._slot_now.get(other_k)
+                j = self._slot.get(other_k)
                 if j is not None and self._gives_way(
-                    other.route_zone, float(positions[j]), float(speeds[j])
+                    other_k, other.route_zone, float(positions[j]), float(speeds[j])
                 ):
                     skipped.append(self.vehicle_ids[other_k])
         return frozenset(skipped)
@@ -937,6 +1207,10 @@ class ControlLayer:
         previous = self.active.get(k)
         if previous is not None:  # still holding for a CAV behind in the zone before
             self._leave_zone(previous, now)
+        route = self.routes[k]
+        if route in self.entry_caps and rz is self.route_zones[route][0] and self._is_cav[k]:
+            # its entry cap has done its work: its plan (and W99 after it) take over
+            self._pending.append((self.vehicle_ids[k], self.cav_max_speed, MODE_MAX_SPEED))
         coordinator = self.coordinators[rz.name]
         kind = self.kinds[k]
         vid = self.vehicle_ids[k]
@@ -1067,6 +1341,7 @@ class ControlLayer:
     def vehicle_left(self, k: int) -> None:
         """A vehicle left the network: drop it from any zone it was in."""
         self._guarded.discard(k)
+        self._emergency.discard(k)
         act = self.active.get(k)
         if act is not None:
             self._leave_zone(act, math.nan, release=False)
@@ -1108,19 +1383,34 @@ def _fastest(now: float, position: float, v: float, pz: float, limits: Limits) -
 
 
 def _slowest(
-    now: float, position: float, v: float, control_start: float, pz: float, limits: Limits
+    now: float,
+    position: float,
+    v: float,
+    control_start: float,
+    pz: float,
+    limits: Limits,
+    v_entry: float | None = None,
+    decel: float = 0.0,
 ) -> Trajectory:
-    """The slowest way from (position, v) upstream of a control zone to pz: holding its speed
-    to the control zone, then braking at u_min (to v_min at most); its tm is the arrival at
-    pz."""
+    """The slowest way from (position, v) upstream of a control zone to pz: braking at
+    ``decel`` to ``v_entry`` first (if given and lower), holding the speed to the control
+    zone, then braking at u_min (to v_min at most); its tm is the arrival at pz."""
     v = max(min(v, limits.v_max), limits.v_min)
-    b, length = -limits.u_min, pz - control_start
-    pieces = [(max(control_start - position, 0.0) / v, 0.0, 0.0)]
-    if v * v - limits.v_min**2 >= 2.0 * b * length:
-        pieces.append(((v - math.sqrt(v * v - 2.0 * b * length)) / b, -b, 0.0))
+    pieces = []
+    entry = v
+    if v_entry is not None and v_entry < v and decel > 0:
+        entry = max(v_entry, limits.v_min)
+        pieces.append(((v - entry) / decel, -decel, 0.0))
+        position_after = position + (v * v - entry * entry) / (2.0 * decel)
     else:
-        braking = (v - limits.v_min) / b
-        ramp = (v * v - limits.v_min**2) / (2.0 * b)
+        position_after = position
+    b, length = -limits.u_min, pz - control_start
+    pieces.append((max(control_start - position_after, 0.0) / entry, 0.0, 0.0))
+    if entry * entry - limits.v_min**2 >= 2.0 * b * length:
+        pieces.append(((entry - math.sqrt(entry * entry - 2.0 * b * length)) / b, -b, 0.0))
+    else:
+        braking = (entry - limits.v_min) / b
+        ramp = (entry * entry - limits.v_min**2) / (2.0 * b)
         pieces += [(braking, -b, 0.0), ((length - ramp) / limits.v_min, 0.0, 0.0)]
     arcs = chain_arcs(now, position, v, pieces)
     return Trajectory(arcs or (Arc(now, now + 1e-6, position, v, 0.0, 0.0),), "slowest")
@@ -1214,6 +1504,7 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
         hdv_standstill_m=v.w99.cc0_m,
         srz_approach_decel=v.cav_decel_mps2,
         policy=scenario.coordination.policy,
+        emergency_decel=v.emergency_decel_mps2,
         exit_limits={
             route: corridor.route_spans[route][-1].speed_limit_mps for route in corridor.route_zones
         },

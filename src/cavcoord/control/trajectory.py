@@ -151,18 +151,34 @@ class Trajectory:
         return arc.p0 + arc.v0 * tau + 0.5 * arc.u0 * tau**2 + arc.jerk * tau**3 / 6.0
 
     def time_at(self, position: float, start: float, end: float) -> float:
-        """When the trajectory (moving forward) reaches a position, searched in [start, end]
-        to a millisecond; ``end`` if it has not reached it by then [s]."""
+        """When the trajectory (moving forward) reaches a position, at or after ``start``, at
+        most ``end`` (``end`` if it has not reached it by then) [s]: on the arc that holds the
+        position, exactly for a constant-control arc, to 1e-6 s otherwise."""
         if self.position_at(end) < position:
             return end
-        low, high = start, end
-        while high - low > 1e-3:
-            middle = 0.5 * (low + high)
-            if self.position_at(middle) < position:
-                low = middle
-            else:
-                high = middle
-        return high
+        if self.position_at(start) >= position:
+            return start
+        for arc in self.arcs:
+            if arc.t_end <= start:
+                continue
+            p_end = arc.end_state()[0]
+            if p_end < position:
+                continue
+            if arc.jerk == 0.0:
+                roots = [r for r in _quadratic_roots(0.5 * arc.u0, arc.v0, arc.p0 - position)]
+                roots = [r for r in roots if -1e-9 <= r <= arc.duration + 1e-9]
+                if roots:
+                    return min(max(arc.t_start + min(roots), start), end)
+            low, high = max(arc.t_start, start), arc.t_end
+            while high - low > 1e-6:
+                middle = 0.5 * (low + high)
+                if self.position_at(middle) < position:
+                    low = middle
+                else:
+                    high = middle
+            return min(high, end)
+        pm, vm, _ = self.terminal_state()  # past the last arc: cruising
+        return min(max(self.tm + (position - pm) / max(vm, 1e-9), start), end)
 
     def state(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position [m], speed [m/s] and control [m/s^2] at times t (vectorised).
@@ -563,9 +579,14 @@ def earliest_feasible(
     D = pz - p0
     probes_are_dense = probes is not PROBES
 
+    within = []  # probes feasible within the limits alone (only for the dense search)
+
     def attempt(tm: float) -> Trajectory | None:
         found = solve(t0, p0, v0, tm, pz, limits, v_terminal_max)
-        if found is None or (accept is not None and not accept(found)):
+        if found is None:
+            return None
+        if accept is not None and not accept(found):
+            within.append(tm - t0)
             return None
         return found
 
@@ -583,15 +604,13 @@ def earliest_feasible(
     if T_last < math.inf and 0.999 * T_last > T_request:
         probes.append(0.999 * T_last)
     low, high = T_request, None
-    within = []  # probes feasible within the limits alone (only for the dense search)
+    within.clear()
     for T in probes:
         if attempt(t0 + T) is not None:
             high = T
             break
         low = T
-        if probes_are_dense and solve(t0, p0, v0, t0 + T, pz, limits, v_terminal_max):
-            within.append(T)
-    if high is None and within:
+    if high is None and within and probes_are_dense:
         # The merging times feasible within the limits form an interval, and later ones keep
         # larger gaps: the accepted ones may be a narrow window just below the interval's
         # upper end, between two probes. Find that end, and bisect down from there.
