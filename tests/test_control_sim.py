@@ -7,8 +7,9 @@ import pandas as pd
 import pytest
 from helpers import deterministic_drivers, lone_vehicle, with_vehicles
 
-from cavcoord.control.layer import approach_of
+from cavcoord.control.layer import LOST_REASONS, approach_of
 from cavcoord.network import build_network, load_corridor
+from cavcoord.scenario import with_policy
 from cavcoord.simulation import RunConfig, run_to_directory, simulate
 
 pytestmark = pytest.mark.sumo
@@ -40,9 +41,8 @@ def _events(result) -> pd.DataFrame:
 
 
 def _coordinated(events: pd.DataFrame) -> pd.DataFrame:
-    """CAV zone passages that followed a plan up to their merging zone."""
-    cav = events[(events.kind == "cav") & (events.plan != "infeasible")]
-    return cav[~cav.switched & cav.realised_tm_s.notna()]
+    """CAV zone passages that crossed their merging zone on a plan (the event column)."""
+    return events[(events.kind == "cav") & events.coordinated]
 
 
 def _trajectories(result) -> pd.DataFrame:
@@ -64,8 +64,12 @@ def test_unswitched_cavs_reach_the_merging_zone_on_time(full_cav):
     cav = events[events.kind == "cav"]
     # the scheduler's request is recorded, and a plan never merges before it
     assert cav.requested_tm_s.notna().all()
+    # plans made once, on entry, in the FIFO order
     planned = cav[
-        (cav.plan != "infeasible") & (cav.replanned == 0) & ~cav.plan.str.startswith("resequenced")
+        (cav.plan != "infeasible")
+        & (cav.replanned == 0)
+        & (cav.regained == 0)
+        & (cav.order_changes == 0)
     ]
     assert (planned.planned_tm_s >= planned.requested_tm_s - 1e-6).all()
     ok = _coordinated(events)
@@ -98,8 +102,8 @@ def test_the_controlled_vehicle_steps_count_the_planned_and_the_held(
 
     def counting_step(self, *args, **kwargs):
         commands = step(self, *args, **kwargs)
-        counted["planned"] += len(self._controlled)
-        counted["held"] += len(self._guarded)
+        counted["planned"] += len(self._controlled) + len(self._approaching)
+        counted["held"] += len(self._guarded) + len(self._emergency)
         return commands
 
     monkeypatch.setattr(ControlLayer, "step", counting_step)
@@ -175,12 +179,18 @@ def test_coordinated_cavs_keep_delta_in_control_zones(full_cav, scenario):
     t["slack"] = t["gap"] - (v.gamma_m + v.phi_s * t["speed_mps"])
     events = _coordinated(_events(result))
     events = events[events.approach != "circulating"]
-    windows = events[["vehicle_id", "zone", "t0_s", "realised_tm_s"]]
+    # from the start of the plan it crossed on (a CAV may plan again after a switch), and
+    # after the recovery of a short entry gap at u_min
+    start = np.fmax(events["plan_t0_s"], events["recovery_end_s"].fillna(-np.inf))
+    windows = events.assign(start_s=start)[["vehicle_id", "zone", "start_s", "realised_tm_s"]]
     joined = t.merge(windows, on="vehicle_id")
-    in_zone = joined[(joined.time_s >= joined.t0_s) & (joined.time_s < joined.realised_tm_s)]
+    in_zone = joined[(joined.time_s >= joined.start_s) & (joined.time_s < joined.realised_tm_s)]
     in_zone = in_zone[in_zone.gap.notna()]
     assert len(in_zone) > 10_000
-    assert in_zone["slack"].min() >= -0.05, in_zone.nsmallest(3, "slack")
+    # a CAV ahead may fall behind its announced trajectory by the tolerance before the
+    # one behind stops relying on it (coordination.leader_tolerance_m)
+    tolerance = scenario.coordination.leader_tolerance_m + 0.05
+    assert in_zone["slack"].min() >= -tolerance, in_zone.nsmallest(3, "slack")
 
 
 def test_mixed_traffic_has_no_collision_and_logs_switches(mixed):
@@ -273,8 +283,16 @@ def test_a_custom_controller_plugs_in_without_touching_the_loop(scenario, tmp_pa
     assert result.meta["controller"] == "constant_speed"
     events = _events(result)
     cav = events[events.kind == "cav"]
-    assert len(controller.entries) == len(cav) > 10
-    assert set(cav.plan) <= {"constant_speed", "infeasible"}
+    # the controller plans every entry, and again for CAVs that plan again (full policy)
+    firsts = {}
+    for e in controller.entries:
+        firsts.setdefault((e.zone.name, e.vehicle_id), e.t0)
+    assert len(firsts) == len(cav) > 10
+    assert len(controller.entries) >= len(cav)
+    for row in cav.itertuples():
+        assert firsts[(row.zone, row.vehicle_id)] == row.t0_s
+    # (the coordinator may change the order it plans in: "resequenced")
+    assert set(cav.plan) <= {"constant_speed", "resequenced:constant_speed", "infeasible"}
     # what the controller received: the zone, the CAV's state and the queue ahead
     entry = controller.entries[-1]
     assert entry.zone.name in {"merge", "speed_reduction", "roundabout"}
@@ -282,16 +300,16 @@ def test_a_custom_controller_plugs_in_without_touching_the_loop(scenario, tmp_pa
     # the queue ahead holds other vehicles of the same zone that entered earlier
     with_queue = [e for e in controller.entries if e.queue]
     assert with_queue
-    entered = {}
-    for e in controller.entries:
-        entered.setdefault((e.zone.name, e.vehicle_id), e.t0)
+    entered = firsts
     for e in with_queue:
         ids = [c.vehicle_id for c in e.queue]
         assert e.vehicle_id not in ids and len(set(ids)) == len(ids)
         for c in e.queue:
             t_in = entered.get((e.zone.name, c.vehicle_id))
             assert t_in is None or t_in <= e.t0  # CAVs among them entered no later
-    kept = cav[(cav.plan == "constant_speed") & (cav.zone != "speed_reduction") & ~cav.switched]
+    kept = cav[
+        cav.plan.str.endswith("constant_speed") & (cav.zone != "speed_reduction") & ~cav.switched
+    ]
     kept = kept[kept.realised_tm_s.notna()]
     assert len(kept) > 10
     np.testing.assert_allclose(kept.realised_tm_s, kept.planned_tm_s, atol=0.2)
@@ -352,7 +370,8 @@ def test_switched_cavs_keep_the_speed_reduction_limit_too(mixed, scenario):
 def test_switch_gaps_are_bumper_to_bumper_also_when_gamma_is_not_cc0(scenario, tmp_path):
     """SUMO's leader gap leaves out the follower's minGap, which for a CAV is gamma: the gap a
     switch records must equal the bumper gap on the trajectories (gamma 2.5 m, CC0 1.5 m)."""
-    apart = with_vehicles(scenario, gamma_m=2.5)
+    # the legacy policy switches more often: more gaps to compare
+    apart = with_policy(with_vehicles(scenario, gamma_m=2.5), "legacy")
     config = RunConfig(apart, "high", 100, 1, 600.0, record_interval_s=0.1)
     result = simulate(config, tmp_path / "sumo")
     events = _events(result)
@@ -368,3 +387,33 @@ def test_switch_gaps_are_bumper_to_bumper_also_when_gamma_is_not_cc0(scenario, t
     assert len(rows) > 20
     recorded, measured = np.array(rows).T
     np.testing.assert_allclose(recorded, measured, atol=1e-6)
+
+
+def test_the_full_policy_coordinates_more_than_the_legacy_one_and_both_stay_safe(
+    scenario, tmp_path
+):
+    """The old policy stays selectable: on the same seed (high volume, 100 %, 20 minutes)
+    both run without a collision, the full one coordinates more passages, and only the full
+    one plans again after a switch. run.json and the events agree on the coverage."""
+    results = {}
+    for policy in ("full", "legacy"):
+        config = RunConfig(
+            with_policy(scenario, policy), "high", 100, 3, 1200, record_interval_s=1.0
+        )
+        results[policy] = simulate(config, tmp_path / policy)
+    for policy, result in results.items():
+        assert result.meta["collisions"] == 0, policy
+        assert result.meta["coordination_policy"] == policy
+        events = _events(result)
+        counted = events[(events.kind == "cav") & (events.lost_reason != "unfinished")]
+        covered = result.meta["coverage"]
+        assert covered["passages"] == len(counted) > 300
+        assert covered["coordinated_share"] == pytest.approx(counted.coordinated.mean(), abs=1e-6)
+        # coordinated means: on its plan at the merging zone, within 0.2 s of its t^m
+        ok = counted[counted.coordinated]
+        assert (ok.lost_reason == "").all() and (ok.tm_error_s.abs() <= 0.2).all()
+        assert set(counted.lost_reason) <= set(LOST_REASONS)
+    full, legacy = (results[p].meta["coverage"] for p in ("full", "legacy"))
+    assert full["coordinated_share"] > legacy["coordinated_share"] + 0.1
+    assert _events(results["full"]).regained.sum() > 0
+    assert _events(results["legacy"]).regained.sum() == 0

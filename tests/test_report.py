@@ -6,7 +6,13 @@ from types import SimpleNamespace
 
 import pandas as pd
 
-from cavcoord.report import _shown_absolute, absolute_table, critical_penetration, table_t1
+from cavcoord.report import (
+    _shown_absolute,
+    absolute_table,
+    coverage_table,
+    critical_penetration,
+    table_t1,
+)
 
 
 def _results(changes: dict[tuple[str, float], list[float]], volumes=("high",)):
@@ -102,3 +108,27 @@ def test_absolute_table_keeps_collisions_on_the_all_rows_and_lines_up_by_key():
     shown = _shown_absolute(absolute_table(per_run)).set_index(["volume", "penetration"])
     assert len(shown) == len({key[:2] for key in runs})  # the all rows only
     assert shown.loc[("low", "50"), "collisions"] == "7"
+
+
+def test_the_coverage_table_pools_seeds_per_zone_and_names_the_main_causes():
+    rows = []
+    for seed, (merge_ok, merge_lost) in enumerate([(8, 2), (9, 1)], start=1):
+        rows.append(
+            {"volume": "high", "penetration": 100.0, "seed": seed, "zone": "merge",
+             "passages": merge_ok + merge_lost, "coordinated": merge_ok,
+             "lost_infeasible": merge_lost, "lost_yield_to_cav": 0}
+        )  # fmt: skip
+        rows.append(
+            {"volume": "high", "penetration": 100.0, "seed": seed, "zone": "all",
+             "passages": 20, "coordinated": 17 if seed == 1 else 19,
+             "lost_infeasible": merge_lost, "lost_yield_to_cav": 1 if seed == 1 else 0}
+        )  # fmt: skip
+    results = _results({("high", 100.0): [1.0, 2.0]})
+    results.coverage = pd.DataFrame(rows)
+    shown, long = coverage_table(results)
+    row = shown.iloc[0]
+    assert row["merge"] == "85.0"  # 17 of 20 passages over both seeds
+    assert row["all"] == "90.0"  # 36 of 40
+    assert row["main causes (passages)"] == "infeasible 3, yield_to_cav 1"
+    merge = long[long.zone == "merge"].iloc[0]
+    assert merge["passages"] == 20 and merge["lost_infeasible"] == 3

@@ -257,6 +257,10 @@ def test_run_directory_follows_the_output_contract(high_run, scenario):
     assert meta["vehicle_steps"] == int(in_network.sum()) > 0
     for name in ("replay.sumocfg", "corridor.net.xml", "replay.rou.xml"):
         assert (out / "sumo" / name).is_file()
+    # the coverage is over CAV passages: none in this all-human baseline
+    assert meta["coordination_policy"] == "full"
+    assert meta["coverage"]["passages"] == 0 and meta["coverage"]["zones"] == {}
+    assert meta["coverage"]["coordinated_share"] is None
 
 
 def test_replay_configuration_reproduces_the_baseline_traffic(plain_w99_run, tmp_path):
@@ -329,6 +333,7 @@ def test_cli_run_end_to_end_and_bad_input(tmp_path):
         (["--volume", "high"], "already holds a different run"),
         (["--record-interval", "0.25"], "whole multiple of the simulation step 0.1 s"),
         (["--record-interval", "0.05"], "whole multiple of the simulation step 0.1 s"),
+        (["--policy", "greedy"], "unknown coordination policy 'greedy'"),
     ):
         bad = cli("run", "--duration", "120", "--out", str(out), "--quiet", *args)
         assert bad.returncode == 2, bad.stderr

@@ -92,7 +92,7 @@ def test_paper_study_is_the_original_grid():
     study = resolved.study
     assert study.volumes == ["high", "medium", "low"]
     assert study.penetrations_pct == [float(p) for p in range(0, 101, 10)]
-    assert (study.seeds, study.first_seed, study.duration_s) == (5, 1, 3600.0)
+    assert (study.seeds, study.first_seed, study.duration_s) == (5, 11, 3600.0)
     grid = resolved.grid()
     assert len(grid) == 165 and len({p.name for p in grid}) == 165
     assert grid[0].name == "high-p000-s1" and grid[-1].name == "low-p100-s5"

@@ -93,6 +93,8 @@ EVENT_COLUMNS = {
     "switches": pa.int64(),
     "regained": pa.int64(),
     "order_changes": pa.int64(),
+    "plan_t0_s": pa.float64(),
+    "recovery_end_s": pa.float64(),
 }
 
 
@@ -578,6 +580,8 @@ def _event_table(rows: list[dict]) -> pa.Table:
             ("switch_leader", ""),
             ("switch_leader_mode", ""),
             ("switch_phase", ""),
+            ("plan_t0_s", math.nan),
+            ("recovery_end_s", math.nan),
         ):
             row.setdefault(key, empty)
         row.pop("cost_spent", None)

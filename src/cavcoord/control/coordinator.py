@@ -532,7 +532,8 @@ class ZoneCoordinator:
         resequenced: tuple[int, list[Crossing], list[Crossing]] | None = None
         if kind == "cav":
             queue = [c for c in self.queue if c.vehicle_id not in skip] if skip else self.queue
-            ahead = tuple(queue) if queue else ((self.last,) if self.last else ())
+            last = self.last if self.last is not None and self.last.vehicle_id not in skip else None
+            ahead = tuple(queue) if queue else ((last,) if last else ())
             entry = self._entry(
                 vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead, join_m
             )

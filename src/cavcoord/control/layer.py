@@ -409,13 +409,13 @@ class ControlLayer:
 
     def _exit_rule(self, rz: _RouteZone, nxt: _RouteZone | None, v_after: float):
         """How a CAV's announced trajectory continues past zone ``rz`` (`with_exit`): through
-        the merging zone at its terminal speed, then accelerating at u_max / 2 towards the
+        the merging zone at its terminal speed, then accelerating at u_max towards the
         next zone's speed, or braking at the gentle SRZ-approach deceleration so that it
         reaches the next control zone at a speed from which that zone's speed cap is
         reachable at |u_min| / 2 (28.2 m/s for the SRZ). After the last zone, towards
         ``v_after``, the limit of the road after it [m/s]."""
         decel = self.srz_approach_decel or -self.u_min
-        accel = 0.5 * rz.limits.u_max
+        accel = rz.limits.u_max
         if nxt is None:
             v_next, start = v_after, None
         else:
@@ -1046,6 +1046,8 @@ class ControlLayer:
                 act.last_speed = plan.trajectory.arcs[0].v0  # its speed now, for the effort
             act.plan = plan
             act.announced = self.coordinators[act.route_zone.name].announced(plan)
+            act.event["plan_t0_s"] = plan.trajectory.t0
+            act.event["recovery_end_s"] = plan.trajectory.recovery_end or math.nan
             act.trust.clear()
             self._drop_reliances(act)
             crossing = act.route_zone.merge_end - act.route_zone.merge_start

@@ -1,0 +1,292 @@
+"""The full coordination policy without SUMO: the mode table, the switch rule that relies on
+announced plans, the recovery of a short entry gap, the order by earliest arrival at the merge
+and coordination regained after a yield. Each behaviour is also run with the legacy rule,
+which does not have it (so every test here would fail on the legacy rule)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cavcoord.control.coordinator import OptimalCoordination, ZoneCoordinator, ZoneSpec
+from cavcoord.control.layer import (
+    MODE_PLAN,
+    MODE_RELEASE,
+    TRANSITIONS,
+    ControlLayer,
+    Mode,
+    _Active,
+    _RouteZone,
+)
+from cavcoord.control.schedule import delta, headway
+from cavcoord.control.trajectory import Limits
+from cavcoord.metrics import coverage
+
+GAMMA, PHI, LENGTH, U_MIN = 1.5, 1.2, 5.0, -3.0
+LIMITS = Limits(U_MIN, 1.5, 5.0, 40.0)
+# as built for the corridor: the main road (40 m/s) is the merge's priority approach
+MERGE = ZoneSpec(
+    "merge", "merge", 30.0, frozenset({frozenset(("main", "ramp"))}), True, LENGTH, "main"
+)
+SRZ = ZoneSpec("speed_reduction", "speed_reduction", 120.0, vehicle_length_m=LENGTH)
+MAIN = [
+    _RouteZone("merge", "main", 250.0, 400.0, 430.0, LIMITS, None),
+    _RouteZone("speed_reduction", "main", 550.0, 700.0, 820.0, LIMITS, 18.6),
+]
+RAMP = [_RouteZone("merge", "ramp", 83.0, 233.0, 263.0, LIMITS, None)]
+
+
+def _layer(policy, kinds, routes):
+    return ControlLayer(
+        zones=[MERGE, SRZ],
+        route_zones={"main": MAIN, "ramp": RAMP},
+        vehicle_ids=np.array([f"{kind}{i}" for i, kind in enumerate(kinds)]),
+        routes=np.array(routes),
+        kinds=np.array(kinds),
+        step_s=0.1,
+        gamma=GAMMA,
+        phi=PHI,
+        vehicle_length=LENGTH,
+        u_min=U_MIN,
+        srz_approach_decel=2.4,
+        policy=policy,
+    )
+
+
+def _step(layer, now, present, positions, speeds, leaders):
+    """One step with the vehicles ``present`` (demand indices) at those positions [m] and
+    speeds [m/s]; ``leaders`` maps a vehicle id to (leader id, gap)."""
+    index = np.array(present)
+    speeds = np.array(speeds, dtype=float)
+    return layer.step(
+        now, index, np.array(positions, dtype=float), speeds, leaders.get, speeds.copy()
+    )
+
+
+def _commands_of(commands, vid):
+    return [c for c in commands if c[0] == vid]
+
+
+# --------------------------------------------------------------------------- the mode table
+
+
+def test_every_mode_has_its_transitions_and_other_changes_are_refused():
+    assert set(TRANSITIONS) == {None, *Mode}
+    for targets in TRANSITIONS.values():
+        assert targets <= set(Mode)
+    # entering a zone gives a plan or none; a crossing CAV never goes back to a plan
+    assert TRANSITIONS[None] == {Mode.PLANNED, Mode.FREE}
+    assert Mode.PLANNED not in TRANSITIONS[Mode.MERGING] | TRANSITIONS[Mode.HOLDING]
+    layer = _layer("full", ["cav"], ["main"])
+    act = _Active(0, MAIN[0], {}, None, Mode.MERGING)
+    with pytest.raises(ValueError, match="cannot go from mode merging to plan"):
+        layer._move(act, Mode.PLANNED, 0.0)
+    act = _Active(0, MAIN[0], {}, None, None)
+    with pytest.raises(ValueError, match="cannot go from mode None to merging"):
+        layer._move(act, Mode.MERGING, 0.0)
+
+
+# ------------------------------------------------------------------------- the switch rule
+
+
+def _behind_at_delta(policy):
+    """CAV 1 enters the merge's control zone exactly delta behind CAV 0, both at 30 m/s on
+    their plans; returns the layer and CAV 1's command in that step."""
+    layer = _layer(policy, ["cav", "cav"], ["main", "main"])
+    _step(layer, 0.0, [0], [251.0], [30.0], {})
+    gap = delta(30.0, GAMMA, PHI)
+    ahead = 251.0 + 30.0 * 1.4
+    commands = _step(
+        layer, 1.4, [0, 1], [ahead, ahead - LENGTH - gap], [30.0, 30.0], {"cav1": ("cav0", gap)}
+    )
+    return layer, _commands_of(commands, "cav1")
+
+
+def test_a_cav_at_delta_behind_a_planned_cav_keeps_its_plan():
+    layer, commands = _behind_at_delta("full")
+    assert [mode for _, _, mode in commands] == [MODE_PLAN]
+    event = next(e for e in layer.events if e["vehicle_id"] == "cav1")
+    assert not event["switched"] and layer.active[1].mode is Mode.PLANNED
+    # the legacy rule switches it: the gap is at delta
+    layer, commands = _behind_at_delta("legacy")
+    assert (("cav1", -1.0, MODE_RELEASE)) in commands
+    event = next(e for e in layer.events if e["vehicle_id"] == "cav1")
+    assert event["switched"] and event["lost_reason"] == "entered_short"
+
+
+def test_a_cav_behind_a_cav_that_leaves_its_announced_plan_falls_back_to_delta():
+    layer, _ = _behind_at_delta("full")
+    # CAV 0 brakes hard (1 m behind where it announced it would be): when CAV 1 looks again
+    # (0.45 s after it found the plan compatible) it no longer relies on that plan, and at
+    # delta the rear-end constraint is active for it again
+    ahead = 251.0 + 30.0 * 1.9 - 1.0
+    gap = delta(30.0, GAMMA, PHI) - 1.0
+    commands = _step(
+        layer,
+        1.9,
+        [0, 1],
+        [ahead, ahead - LENGTH - gap],
+        [28.0, 30.0],
+        {"cav1": ("cav0", gap)},
+    )
+    assert ("cav1", -1.0, MODE_RELEASE) in commands
+    event = next(e for e in layer.events if e["vehicle_id"] == "cav1")
+    assert event["lost_reason"] == "leader_off_plan"
+
+
+@pytest.mark.parametrize("policy", ["full", "legacy"])
+def test_a_cav_behind_a_human_driver_still_switches_at_delta(policy):
+    layer = _layer(policy, ["cav", "hdv"], ["main", "main"])
+    _step(layer, 0.0, [0], [251.0], [30.0], {})
+    gap = delta(30.0, GAMMA, PHI)  # an HDV ahead at delta: the constraint is active
+    commands = _step(
+        layer, 0.1, [0, 1], [254.0, 254.0 + LENGTH + gap], [30.0, 30.0], {"cav0": ("hdv1", gap)}
+    )
+    assert ("cav0", -1.0, MODE_RELEASE) in commands
+    event = layer.events[0]
+    assert event["switch_reason"] == "rear_end" and event["lost_reason"] == "behind_hdv"
+    assert not event["coordinated"]
+
+
+# --------------------------------------------------------------- a short entry recovers
+
+
+def _short_entry(through_crossing):
+    """CAV b enters 5 m behind CAV a, both at 20 m/s (delta is 25.5 m)."""
+    spec = ZoneSpec("z", "merge", 30.0, frozenset(), True, LENGTH)
+    coordinator = ZoneCoordinator(
+        spec, OptimalCoordination(), GAMMA, PHI, through_crossing=through_crossing
+    )
+    a = coordinator.enter("a", "cav", "main", 0.0, 255.0, 20.0, 400.0, LIMITS)
+    b = coordinator.enter("b", "cav", "main", 0.5, 255.0, 20.0, 400.0, LIMITS)
+    return a.plan.trajectory, b.plan
+
+
+def test_a_cav_entering_short_of_delta_recovers_its_gap_as_soon_as_its_limits_allow():
+    ahead, plan = _short_entry(True)
+    assert plan.case.startswith("recovery:")
+    own = plan.trajectory
+    t = np.arange(own.t0, plan.tm, 0.01)
+    gap = ahead.state(t)[0] - LENGTH - own.state(t)[0]
+    required = delta(own.state(t)[1], GAMMA, PHI)
+    assert gap.min() >= GAMMA  # never closer than gamma on the way
+    recovered = t >= own.recovery_end
+    assert (gap[recovered] >= required[recovered] - 1e-6).all()
+    # as soon as braking at u_min allows: with the leader at 20 m/s, the deficit of 20.5 m
+    # closes when 1.5 tau^2 + 3.6 tau = 20.5, tau = 2.69 s (on a 0.1 s grid)
+    tau = (-3.6 + np.sqrt(3.6**2 + 4 * 1.5 * 20.5)) / 3.0
+    assert own.recovery_end - own.t0 == pytest.approx(tau, abs=0.1)
+    assert own.state(own.t0 + 1.0)[2] == pytest.approx(U_MIN)
+    # the legacy rule's plan only keeps the gap from shrinking: it reaches delta much later
+    _, legacy = _short_entry(False)
+    assert not legacy.case.startswith("recovery")
+    t = np.arange(legacy.trajectory.t0, legacy.tm, 0.01)
+    gap = ahead.state(t)[0] - LENGTH - legacy.trajectory.state(t)[0]
+    short = gap < delta(legacy.trajectory.state(t)[1], GAMMA, PHI) - 1e-6
+    assert short.any() and t[short].max() > own.recovery_end + 2.0
+
+
+# ------------------------------------------------------- the order by earliest arrival
+
+
+def test_a_main_road_cav_that_must_go_first_is_ordered_first_with_the_headways_kept():
+    """A ramp CAV at 20 m/s, then main-road CAVs at 30 and 40 m/s: the recursion's FIFO order
+    would make the second wait longer than it can within 150 m; the coordinator orders the
+    zone by earliest arrival, and the ramp CAV goes last."""
+    spec = ZoneSpec(
+        "merge", "merge", 30.0, frozenset({frozenset(("main", "ramp"))}), True, LENGTH, "main"
+    )
+    coordinator = ZoneCoordinator(spec, OptimalCoordination(), GAMMA, PHI, through_crossing=True)
+    coordinator.enter("R", "cav", "ramp", 0.0, 83.0, 20.0, 233.0, LIMITS)
+    coordinator.enter("M1", "cav", "main", 0.5, 250.0, 30.0, 400.0, LIMITS)
+    fast = coordinator.enter("M2", "cav", "main", 3.5, 250.0, 40.0, 400.0, LIMITS)
+    assert fast.plan is not None
+    assert fast.plan.tm - 3.5 <= 150.0 / 40.0 + 0.8  # within what 40 m/s allows
+    assert [c.vehicle_id for c in coordinator.queue] == ["M1", "M2", "R"]
+    for first, then in zip(coordinator.queue, coordinator.queue[1:], strict=False):
+        conflicting = MERGE.conflicting(first.approach, then.approach)
+        h = headway(first, conflicting, then.v_m, 30.0, GAMMA, PHI, 5.0, LENGTH, True)
+        assert then.tm >= first.tm + h - 1e-6  # the recursion's headways hold
+
+
+def _behind_a_slow_ramp_driver(policy):
+    """A human driver enters the ramp's control zone at 8 m/s (FIFO estimate: 18.75 s to the
+    merge); a main-road CAV at 40 m/s enters its control zone a second later."""
+    layer = _layer(policy, ["hdv", "cav"], ["ramp", "main"])
+    _step(layer, 0.0, [0], [83.5], [8.0], {})
+    _step(layer, 1.0, [0, 1], [91.5, 251.0], [8.0, 40.0], {})
+    return next(e for e in layer.events if e["vehicle_id"] == "cav1")
+
+
+def test_a_fast_main_road_cav_behind_a_slow_ramp_vehicle_gets_a_feasible_plan():
+    event = _behind_a_slow_ramp_driver("full")
+    # the driver can still stop before the merge and gives way by the rules: the CAV does
+    # not wait for it
+    assert event["plan"] == "unconstrained"
+    assert event["planned_tm_s"] == pytest.approx(1.0 + 149.0 / 40.0)
+    # FIFO with the legacy rule: it cannot wait 18 s within 150 m, and a human driver's
+    # estimate cannot be moved
+    event = _behind_a_slow_ramp_driver("legacy")
+    assert event["plan"] == "infeasible" and event["lost_reason"] == "infeasible"
+
+
+# ---------------------------------------------------- coordination regained after a yield
+
+
+def _yield_then_regain(policy):
+    """A main-road CAV yields to a human driver on the ramp whose crossing overlaps its own,
+    slows down to 10 m/s under W99, and plans again once the driver has crossed."""
+    layer = _layer(policy, ["cav", "hdv"], ["main", "ramp"])
+    cav, hdv = (251.0, 20.0), (120.0, 16.0)
+    leaders = {}
+    events = {}
+    for step in range(0, 200):
+        now = round(step * 0.1, 1)
+        if step:
+            p, v = cav
+            v = max(10.0, v - 3.0 * 0.1) if layer.active[0].mode is not Mode.PLANNED else v
+            cav = (p + v * 0.1, v)
+            hdv = (hdv[0] + hdv[1] * 0.1, hdv[1])
+        act = layer.active.get(0)
+        if act is not None and act.mode is Mode.PLANNED:  # fly the plan exactly
+            trajectory = act.plan.trajectory
+            cav = (trajectory.position_at(now), trajectory.speed_at(now))
+        _step(layer, now, [0, 1], [cav[0], hdv[0]], [cav[1], hdv[1]], leaders)
+        if cav[0] >= 430.0:
+            break
+    for e in layer.events:
+        events[e["vehicle_id"]] = e
+    return events["cav0"]
+
+
+def test_a_cav_that_yielded_to_a_human_driver_plans_again_and_keeps_its_new_tm():
+    event = _yield_then_regain("full")
+    assert event["switch_reason"] == "yield" and event["switches"] == 1
+    assert event["regained"] == 1
+    assert event["coordinated"] and event["lost_reason"] == ""
+    assert event["plan_t0_s"] > event["switch_time_s"]
+    assert abs(event["realised_tm_s"] - event["planned_tm_s"]) < 0.2
+    # with the legacy rule it drives W99 for the rest of the zone
+    event = _yield_then_regain("legacy")
+    assert event["switch_reason"] == "yield" and event["regained"] == 0
+    assert not event["coordinated"] and event["lost_reason"] == "yield_to_hdv"
+
+
+# -------------------------------------------------------------------------- the measure
+
+
+def test_coverage_counts_cav_passages_that_crossed_and_gives_the_causes_of_the_others():
+    events = pd.DataFrame(
+        {
+            "kind": ["cav", "cav", "cav", "cav", "hdv"],
+            "zone": ["merge", "merge", "roundabout", "roundabout", "merge"],
+            "coordinated": [True, False, True, False, False],
+            "lost_reason": ["", "infeasible", "", "unfinished", "hdv"],
+        }
+    )
+    table = coverage(events).set_index("zone")
+    assert table.loc["merge", "passages"] == 2 and table.loc["merge", "coordinated_share"] == 0.5
+    assert table.loc["roundabout", "passages"] == 1  # the unfinished one does not count
+    assert table.loc["all", "coordinated"] == 2 and table.loc["all", "lost_infeasible"] == 1
+    assert "lost_unfinished" not in table.columns
