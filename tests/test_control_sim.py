@@ -135,22 +135,21 @@ def _merging_zone_occupancy(trajectories, corridor, zone):
     return pd.concat(rows)
 
 
+@pytest.mark.parametrize("penetration", [100, 50])
 def test_no_two_coordinated_cavs_from_conflicting_approaches_share_a_merging_zone(
-    full_cav, scenario
+    full_cav, mixed, scenario, penetration
 ):
-    _, result = full_cav
+    _, result = full_cav if penetration == 100 else mixed[penetration]
     corridor = load_corridor(scenario, build_network(scenario))
     events = _events(result)
     trajectories = _trajectories(result)
     for zone in ("merge", "roundabout"):
         inside = _merging_zone_occupancy(trajectories, corridor, zone)
-        zone_events = events[
-            (events.zone == zone) & (events.kind == "cav") & (events.plan != "infeasible")
-        ].set_index("vehicle_id")
-        inside = inside[inside.vehicle_id.isin(zone_events.index)]
-        switch = zone_events["switch_time_s"].reindex(inside.vehicle_id).to_numpy()
-        coordinated = inside[~(switch <= inside.time_s.to_numpy())]
-        assert len(coordinated) > 200  # not vacuous
+        # the passages that crossed on their plan (after a regain, on the later plan)
+        crossed = _coordinated(events)
+        crossed = crossed[crossed.zone == zone]
+        coordinated = inside[inside.vehicle_id.isin(crossed.vehicle_id)]
+        assert len(coordinated) > 100  # not vacuous
         approaches = coordinated.groupby("time_s")["approach"].nunique()
         assert (approaches <= 1).all(), approaches[approaches > 1].head()
 
@@ -393,8 +392,8 @@ def test_the_full_policy_coordinates_more_than_the_legacy_one_and_both_stay_safe
     scenario, tmp_path
 ):
     """The old policy stays selectable: on the same seed (high volume, 100 %, 20 minutes)
-    both run without a collision, the full one coordinates more passages, and only the full
-    one plans again after a switch. run.json and the events agree on the coverage."""
+    both run without a collision and the full one coordinates more passages. run.json and
+    the events agree on the coverage."""
     results = {}
     for policy in ("full", "legacy"):
         config = RunConfig(
@@ -415,5 +414,17 @@ def test_the_full_policy_coordinates_more_than_the_legacy_one_and_both_stay_safe
         assert set(counted.lost_reason) <= set(LOST_REASONS)
     full, legacy = (results[p].meta["coverage"] for p in ("full", "legacy"))
     assert full["coordinated_share"] > legacy["coordinated_share"] + 0.1
-    assert _events(results["full"]).regained.sum() > 0
-    assert _events(results["legacy"]).regained.sum() == 0
+    # no human driver forces a CAV off its plan at 100 %: none plans again
+    assert _events(results["full"]).regained.sum() == 0
+
+
+def test_in_mixed_traffic_cavs_forced_off_their_plan_by_a_human_driver_plan_again(mixed):
+    """50 %, high volume: CAVs that switched behind or yielded to a human driver plan again
+    once the driver is out of the way (full policy), and then keep their new t^m."""
+    _, result = mixed[50]
+    events = _events(result)
+    regained = events[(events.kind == "cav") & (events.regained > 0)]
+    assert len(regained) > 10
+    assert (regained.plan_t0_s > regained.switch_time_s).all()
+    crossed = regained[regained.coordinated]
+    assert len(crossed) > 5 and (crossed.tm_error_s.abs() <= 0.2).all()

@@ -95,7 +95,7 @@ def test_paper_study_is_the_original_grid():
     assert (study.seeds, study.first_seed, study.duration_s) == (5, 11, 3600.0)
     grid = resolved.grid()
     assert len(grid) == 165 and len({p.name for p in grid}) == 165
-    assert grid[0].name == "high-p000-s1" and grid[-1].name == "low-p100-s5"
+    assert grid[0].name == "high-p000-s11" and grid[-1].name == "low-p100-s15"
 
 
 def test_overrides_replace_fields_and_the_baseline_is_always_run():

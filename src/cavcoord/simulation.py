@@ -50,7 +50,7 @@ from cavcoord.network import (
 from cavcoord.recorder import TrajectoryBuffer
 from cavcoord.scenario import Scenario
 
-OUTPUT_FORMAT_VERSION = "2"
+OUTPUT_FORMAT_VERSION = "3"
 MAX_SEED = 2**31 - 1  # SUMO takes its seed as a 32-bit signed integer
 DEFAULT_SPEED_MODE = 31  # SUMO's default: all safety checks on
 

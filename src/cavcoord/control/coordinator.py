@@ -28,6 +28,7 @@ import numpy as np
 from cavcoord.control.schedule import (
     Crossing,
     Reservation,
+    Spacing,
     clear_of_reservations,
     delta,
     hdv_estimate,
@@ -183,11 +184,22 @@ def fifo_recursion(entry: ZoneEntry) -> float:
     )
     if not entry.reserved:
         return tm
-    zone = entry.zone
     return clear_of_reservations(
-        tm, entry.t0, entry.v0, entry.pz - entry.p0, entry.reserved, zone.merging_length_m,
-        entry.gamma, entry.phi, entry.limits.v_min, zone.vehicle_length_m, zone.joins_lane,
-    )  # fmt: skip
+        tm, entry.t0, entry.v0, entry.pz - entry.p0, entry.reserved, _spacing(entry)
+    )
+
+
+def _spacing(entry: ZoneEntry) -> Spacing:
+    """The zone constants of an entry's headways."""
+    zone = entry.zone
+    return Spacing(
+        zone.merging_length_m,
+        entry.gamma,
+        entry.phi,
+        entry.limits.v_min,
+        zone.vehicle_length_m,
+        zone.joins_lane,
+    )
 
 
 def rear_end_safe(entry: ZoneEntry, candidate: Trajectory) -> bool:
@@ -274,9 +286,9 @@ class RearEndCheck:
         if entry.reserved:
             tm, v_m = candidate.tm, candidate.terminal_state()[1]
             zone = entry.zone
+            spacing = _spacing(entry)
             for reservation in entry.reserved:
-                if not leaves_slot(tm, v_m, reservation, zone.merging_length_m, gamma, phi,
-                                   entry.limits.v_min, length, zone.joins_lane):  # fmt: skip
+                if not leaves_slot(tm, v_m, reservation, spacing):
                     return False
                 if reservation.trajectory is not None and tm < reservation.early:
                     # it will follow us on the shared lane: its gap to us from where it joins

@@ -25,7 +25,7 @@ Every vehicle in a zone has one `Mode`; `ControlLayer._move` is the one place th
 against the table `TRANSITIONS`, and keeps the layer's sets and the coordinator's queue
 consistent with it.
 
-Two policies (scenario ``coordination.policy``):
+Two policies (scenario ``coordination.policy``; docs/coordination.md has the details):
 
 - ``legacy``: a planned CAV switches for the rest of the zone as soon as the gap to whatever is
   ahead is at most delta (or too short to brake to its speed at u_min).
@@ -34,10 +34,16 @@ Two policies (scenario ``coordination.policy``):
   not switch at delta. It falls back to the delta rule only behind a vehicle that follows no
   plan or has fallen behind its announced trajectory by more than
   ``coordination.leader_tolerance_m``. A plan that conflicts with the announced trajectory
-  ahead (a new plan ahead, or one in another zone) is replaced by a new one that respects it.
-  A CAV that left its merging zone keeps its terminal speed (mode ``hold``) while a planned CAV
-  behind relies on it, so the trajectory it announced stays true. A CAV that had to switch,
-  yield or enter without a feasible plan plans again from its state once the reason is gone.
+  ahead is replaced by a new one that respects it. A CAV announces, and flies (mode ``hold``),
+  its trajectory past its merging zone up to the next control zone (`_exit_rule`), and after
+  its last zone while a CAV behind relies on it. A CAV entering short of delta recovers at
+  u_min first; one that had to switch, yield or enter without a feasible plan plans again from
+  its state once the reason is gone (`_regain`). At a zone whose priority approach cannot wait
+  (the merge's main road), the other approach leaves room for its vehicles upstream
+  (`_reservations`), its CAVs go first where they can and slow before the zone when they could
+  not follow a CAV merging ahead (`_approach`); CAVs of a route whose first zone they must be
+  able to wait at are capped before it (`entry_caps`). CAVs driving W99 that could not stop
+  behind their leader brake at the emergency deceleration (`_braking_guard`).
 
 Speed modes: planned CAVs run with mode 0 (our commands only; foes already inside a junction
 are still regarded), guarded ones with 7, released and switched ones go back to SUMO's default
@@ -96,9 +102,11 @@ ON_TIME_S = 0.2  # a planned CAV reaching its merging zone this close to t^m is 
 # 'full' policy
 CHECK_TOLERANCE_M = 0.05  # slack of the on-line gap check for tracking round-off [m]
 REGAIN_INTERVAL_S = 1.0  # a CAV without a plan tries to plan again this often [s]
+HUMAN_CAUSED = frozenset({"behind_hdv", "yield_to_hdv"})  # ... when it lost it to these
 REGAIN_MIN_TIME_S = 1.0  # ... if it is at least this far (at its speed) from the merging zone
-REGAIN_MARGIN_M = 2.0  # ... and, behind a vehicle that follows no plan, this far beyond delta
+REGAIN_GAP_FACTOR = 2.0  # ... and, behind a vehicle that follows no plan, this many deltas away
 REGAIN_DECEL_FRACTION = 0.5  # ... with a plan that starts braking at most at half |u_min|
+REGAIN_DELAY_S = 1.0  # ... and merges at most this much later than at its present speed [s]
 TRUSTED_CHECK_S = 0.45  # a CAV behind a compatible announced plan looks again after this [s]
 APPROACH_INTERVAL_S = 0.5  # how often a CAV before an inflexible zone checks its entry speed
 APPROACH_DECEL_MPS2 = 1.5  # how hard it slows there [m/s^2]
@@ -318,6 +326,8 @@ class ControlLayer:
         self._index_seen = np.empty(0, dtype=np.int64)
         self._is_cav = np.asarray(self.kinds) == "cav"
         self._any_guard = self.guard_hdvs or bool(self._is_cav.any())
+        # the full policy's per-step work concerns CAVs only: none in an all-human run
+        self.full = self.full and bool(self._is_cav.any())
         # CAVs are held within gamma + 1 m; HDVs only where W99 itself has stopped braking
         # (CC0, plus one slow step), so that their queues keep W99's standstill spacing.
         self._creep_gap = np.where(
@@ -962,16 +972,22 @@ class ControlLayer:
                     offset = gap + self.vehicle_length + position - announced.position_at(now)
                     leaders = (Leader(announced, offset),)
                 else:
-                    if gap < delta(v, self.gamma, self.phi) + REGAIN_MARGIN_M:
+                    # the driver that forced it off its plan must be well ahead by now
+                    if gap < REGAIN_GAP_FACTOR * delta(v, self.gamma, self.phi):
                         continue
                     v_leader = speed_of.get(leader_k, 0.0)
                     ahead = _cruise(now, v_leader)
                     leaders = (Leader(ahead, gap + self.vehicle_length + position),)
 
-            def no_foe(plan: Plan, act=act) -> bool:
-                # a plan that must brake hard at once does not mean the reason is gone (and a
-                # driver behind it, on W99, may not brake in time)
+            own_arrival = now + (rz.merge_start - position) / max(v, rz.limits.v_min)
+
+            def no_foe(plan: Plan, act=act, own_arrival=own_arrival) -> bool:
+                # a plan that must brake hard at once, or wait much longer than the CAV's
+                # own arrival at its speed, does not mean the reason is gone: the CAV would
+                # crawl in front of the drivers behind it (on W99, they may not brake in time)
                 if plan.trajectory.arcs[0].u0 < REGAIN_DECEL_FRACTION * self.u_min:
+                    return False
+                if plan.tm > own_arrival + REGAIN_DELAY_S:
                     return False
                 return self._yield_foe(now, act, plan, positions_of, speed_of) is None
 
@@ -1061,7 +1077,9 @@ class ControlLayer:
         elif mode in UNPLANNED:
             self._uncoordinated.setdefault(key, {})[k] = act
             self._drop_reliances(act)
-            if self.full and self._is_cav[k]:
+            # (only after a human driver forced it off its plan: regaining after a CAV did
+            # feeds the cascades, measured in docs/coordination.md)
+            if self.full and self._is_cav[k] and act.event.get("lost_reason") in HUMAN_CAUSED:
                 act.next_regain = now + REGAIN_INTERVAL_S
                 act.regain_attempts = 0
                 self._regainable[k] = act

@@ -112,28 +112,36 @@ class Reservation(NamedTuple):
     arrival: float = float("nan")
 
 
-def leaves_slot(
-    tm: float,
-    v_m: float,
-    reservation: Reservation,
-    merging_length: float,
-    gamma: float,
-    phi: float,
-    v_min: float,
-    vehicle_length: float = 0.0,
-    joins_lane: bool = False,
-) -> bool:
+class Spacing(NamedTuple):
+    """What the headways of one zone depend on: S, gamma, phi, v_min, l and whether the
+    approaches continue on one lane (the arguments of `headway` besides the vehicles)."""
+
+    merging_length: float
+    gamma: float
+    phi: float
+    v_min: float
+    vehicle_length: float = 0.0
+    joins_lane: bool = False
+
+    def conflict_headway(self, predecessor: Crossing, v0: float) -> float:
+        """`headway` after a predecessor of a conflicting approach [s]."""
+        return headway(predecessor, True, v0, *self)
+
+
+def leaves_slot(tm: float, v_m: float, reservation: Reservation, spacing: Spacing) -> bool:
     """Whether merging at tm with speed v_m leaves a reserved vehicle its slot: we merge a
     conflict headway before its earliest arrival, or one after its latest."""
     ours = Crossing("", "cav", "", tm, v_m)
-    if tm + headway(ours, True, reservation.v, merging_length, gamma, phi, v_min,
-                    vehicle_length, joins_lane) <= reservation.early:  # fmt: skip
+    if tm + spacing.conflict_headway(ours, reservation.v) <= reservation.early:
         return True
-    theirs = Crossing(reservation.vehicle_id, "hdv", reservation.approach, reservation.late,
-                      reservation.v)  # fmt: skip
-    after = headway(theirs, True, v_m, merging_length, gamma, phi, v_min, vehicle_length,
-                    joins_lane)  # fmt: skip
-    return tm >= reservation.late + after - 1e-9
+    return tm >= reservation.late + spacing.conflict_headway(_reserved(reservation), v_m) - 1e-9
+
+
+def _reserved(reservation: Reservation) -> Crossing:
+    """A reserved vehicle as a predecessor crossing at its latest arrival."""
+    return Crossing(
+        reservation.vehicle_id, "hdv", reservation.approach, reservation.late, reservation.v
+    )
 
 
 def clear_of_reservations(
@@ -142,12 +150,7 @@ def clear_of_reservations(
     v0: float,
     distance: float,
     reservations: tuple[Reservation, ...],
-    merging_length: float,
-    gamma: float,
-    phi: float,
-    v_min: float,
-    vehicle_length: float = 0.0,
-    joins_lane: bool = False,
+    spacing: Spacing,
 ) -> float:
     """The earliest merging time at or after tm that leaves every reservation its slot [s].
 
@@ -155,14 +158,10 @@ def clear_of_reservations(
     v(tm) = (3 D / T - v0) / 2, at least v_min (`models.md` 4.1).
     """
     for reservation in sorted(reservations, key=lambda r: r.early):
-        v_m = max(v_min, 0.5 * (3.0 * distance / max(tm - t0, 1e-6) - v0))
-        if leaves_slot(tm, v_m, reservation, merging_length, gamma, phi, v_min,
-                       vehicle_length, joins_lane):  # fmt: skip
+        v_m = max(spacing.v_min, 0.5 * (3.0 * distance / max(tm - t0, 1e-6) - v0))
+        if leaves_slot(tm, v_m, reservation, spacing):
             continue
-        theirs = Crossing(reservation.vehicle_id, "hdv", reservation.approach, reservation.late,
-                          reservation.v)  # fmt: skip
-        tm = reservation.late + headway(theirs, True, min(v0, v_m), merging_length, gamma, phi,
-                                        v_min, vehicle_length, joins_lane)  # fmt: skip
+        tm = reservation.late + spacing.conflict_headway(_reserved(reservation), min(v0, v_m))
     return tm
 
 

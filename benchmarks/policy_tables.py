@@ -1,0 +1,73 @@
+"""The README's comparison of two coordination policies on the same seeds, as Markdown.
+
+Reads two finished study directories of the same grid (for example `cavcoord study --out A`
+and `cavcoord study --out B --policy legacy`) and prints, per measure (fuel-economy change,
+travel-time change against the all-human baseline), the first study's mean [95 % interval] and
+the second's mean per volume and penetration rate, then both studies' coordination coverage at
+100 % per zone, and the collisions of both.
+
+    python benchmarks/policy_tables.py STUDY_DIR OTHER_STUDY_DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pandas as pd
+
+from cavcoord.report import _volumes, change_table, coverage_table, gather, markdown_table
+
+MEASURES = {
+    "fuel_economy_change_pct": "Fuel economy change [%]",
+    "travel_time_change_pct": "Travel-time change [%]",
+}
+
+
+def _policy(results) -> str:
+    return results.resolved.scenario.coordination.policy
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("study", type=Path)
+    parser.add_argument("other", type=Path)
+    args = parser.parse_args()
+    first, second = gather(args.study), gather(args.other)
+    names = _policy(first), _policy(second)
+    volumes = _volumes(first)
+    seeds = sorted(first.per_run["seed"].unique())
+    print(f"seeds {seeds[0]}-{seeds[-1]}; {names[0]}: mean [95 % interval], {names[1]}: mean\n")
+    for column, title in MEASURES.items():
+        a = change_table(first, column).set_index(["volume", "penetration"])
+        b = change_table(second, column).set_index(["volume", "penetration"])
+        rows = []
+        for rate in sorted(a.index.get_level_values("penetration").unique()):
+            row = {"penetration [%]": f"{rate:g}"}
+            for volume in volumes:
+                x, y = a.loc[(volume, rate)], b.loc[(volume, rate)]
+                row[f"{volume}, {names[0]}"] = (
+                    f"{x['mean']:+.2f} [{x['ci_low']:+.2f}, {x['ci_high']:+.2f}]"
+                )
+                row[f"{volume}, {names[1]}"] = f"{y['mean']:+.2f}"
+            rows.append(row)
+        print(f"{title}, test-route vehicles:\n")
+        print(markdown_table(pd.DataFrame(rows)))
+    rows = []
+    for results, name in ((first, names[0]), (second, names[1])):
+        _, long = coverage_table(results)
+        full = long[long["penetration"] == long["penetration"].max()]
+        for volume in volumes:
+            part = full[full["volume"] == volume].set_index("zone")["coordinated_share"]
+            row = {"volume": volume, "policy": name}
+            row.update({zone: f"{100 * share:.1f}" for zone, share in part.items()})
+            rows.append(row)
+    print("Coordination coverage at 100 % CAVs [%] (seeds pooled):\n")
+    print(markdown_table(pd.DataFrame(rows).fillna("")))
+    for results, name in ((first, names[0]), (second, names[1])):
+        collisions = int(results.per_run.loc[results.per_run["kind"] == "all", "collisions"].sum())
+        print(f"collisions in the {len(results.manifest)} runs of the {name} study: {collisions}")
+
+
+if __name__ == "__main__":
+    main()
