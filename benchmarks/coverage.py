@@ -86,9 +86,7 @@ def main() -> None:
     context = multiprocessing.get_context("spawn")
     results = []
     with cf.ProcessPoolExecutor(args.workers, mp_context=context) as pool:
-        futures = [
-            pool.submit(_run, p, v, s, args.duration, work, overrides) for p, v, s in jobs
-        ]
+        futures = [pool.submit(_run, p, v, s, args.duration, work, overrides) for p, v, s in jobs]
         for done, future in enumerate(cf.as_completed(futures), 1):
             results.append(future.result())
             print(f"\r{done}/{len(jobs)} runs", end="", file=sys.stderr, flush=True)

@@ -28,6 +28,7 @@ TINY = {
     "volumes": ["high", "low"],
     "penetrations_pct": [0.0, 50.0, 100.0],
     "seeds": 1,
+    "first_seed": 1,
     "duration_s": 600.0,
     "warmup_s": 60.0,
 }
@@ -37,6 +38,8 @@ TINY_CLI = [
     "--penetrations",
     "0,50,100",
     "--seeds",
+    "1",
+    "--first-seed",
     "1",
     "--duration",
     "600",
@@ -455,7 +458,7 @@ def test_the_log_of_a_rerun_describes_its_latest_attempt(tmp_path):
     import study_runners
 
     out = tmp_path / "rerun"
-    small = {"volumes": ["low"], "penetrations_pct": [50.0], "seeds": 1}
+    small = {"volumes": ["low"], "penetrations_pct": [50.0], "seeds": 1, "first_seed": 1}
     resolved = resolve_study(load_study("paper", {**small, "duration_s": 300.0, "warmup_s": 60.0}))
     store, resolved = open_study(out, resolved, resume=False)
     point = next(p for p in resolved.grid() if p.name == "low-p050-s1")
