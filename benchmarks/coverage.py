@@ -28,6 +28,7 @@ from pathlib import Path
 import pandas as pd
 
 from cavcoord.report import markdown_table
+from cavcoord.scenario import POLICIES, load_scenario, scenario_from_dict, with_policy
 
 TARGETS = {"low": 0.95, "medium": 0.95, "high": 0.90}
 
@@ -36,15 +37,16 @@ def _run(
     policy: str, volume: str, seed: int, duration: float, folder: str, overrides: dict
 ) -> dict:
     from cavcoord.metrics import coverage
-    from cavcoord.scenario import load_scenario, scenario_from_dict
     from cavcoord.simulation import RunConfig, simulate
 
-    data = load_scenario("mcity").model_dump(mode="json")
-    data["coordination"]["policy"] = policy
-    for key, value in overrides.items():
-        section, name = key.split(".")
-        data[section][name] = value
-    scenario = scenario_from_dict(data, f"mcity ({policy} policy)")
+    scenario = load_scenario("mcity")
+    if overrides:
+        data = scenario.model_dump(mode="json")
+        for key, value in overrides.items():
+            section, name = key.split(".")
+            data[section][name] = value
+        scenario = scenario_from_dict(data, "--set")
+    scenario = with_policy(scenario, policy)
     config = RunConfig(scenario, volume, 100.0, seed, duration, record_interval_s=10.0)
     result = simulate(config, Path(folder) / f"{policy}-{volume}-{seed}")
     table = coverage(result.events.to_pandas())
@@ -59,7 +61,7 @@ def _run(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", default="full", choices=["full", "legacy", "both"])
+    parser.add_argument("--policy", default="full", choices=[*POLICIES, "both"])
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--first-seed", type=int, default=1)
     parser.add_argument("--volumes", default="high,medium,low")
@@ -73,7 +75,7 @@ def main() -> None:
         help="override a scenario field (JSON value), e.g. --set merge.ramp_length_m=400",
     )
     args = parser.parse_args()
-    policies = ["full", "legacy"] if args.policy == "both" else [args.policy]
+    policies = list(POLICIES) if args.policy == "both" else [args.policy]
     volumes = args.volumes.split(",")
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     work = tempfile.mkdtemp(prefix="cavcoord-coverage-")

@@ -3,7 +3,8 @@
 Reads two finished study directories of the same grid (for example `cavcoord study --out A`
 and `cavcoord study --out B --policy legacy`) and prints, per measure (fuel-economy change,
 travel-time change against the all-human baseline), the first study's mean [95 % interval] and
-the second's mean per volume and penetration rate, then both studies' coordination coverage at
+the second's mean per volume and penetration rate, in how many cells of the mixed range the
+second's mean lies within the first's interval, then both studies' coordination coverage at
 100 % per zone, and the collisions of both.
 
     python benchmarks/policy_tables.py STUDY_DIR OTHER_STUDY_DIR
@@ -38,10 +39,12 @@ def main() -> None:
     volumes = _volumes(first)
     seeds = sorted(first.per_run["seed"].unique())
     print(f"seeds {seeds[0]}-{seeds[-1]}; {names[0]}: mean [95 % interval], {names[1]}: mean\n")
+    outside, cells = [], 0
     for column, title in MEASURES.items():
         a = change_table(first, column).set_index(["volume", "penetration"])
         b = change_table(second, column).set_index(["volume", "penetration"])
         rows = []
+        top = a.index.get_level_values("penetration").max()
         for rate in sorted(a.index.get_level_values("penetration").unique()):
             row = {"penetration [%]": f"{rate:g}"}
             for volume in volumes:
@@ -50,9 +53,19 @@ def main() -> None:
                     f"{x['mean']:+.2f} [{x['ci_low']:+.2f}, {x['ci_high']:+.2f}]"
                 )
                 row[f"{volume}, {names[1]}"] = f"{y['mean']:+.2f}"
+                if rate < top:  # the mixed range
+                    cells += 1
+                    if not x["ci_low"] <= y["mean"] <= x["ci_high"]:
+                        outside.append(f"{title.split(' [')[0].lower()} {volume} {rate:g} %")
             rows.append(row)
         print(f"{title}, test-route vehicles:\n")
         print(markdown_table(pd.DataFrame(rows)))
+    print(
+        f"mixed range (below {top:g} %): the {names[1]} mean lies within the {names[0]} 95 % "
+        f"interval in {cells - len(outside)} of {cells} cells"
+        + (f"; outside: {', '.join(outside)}" if outside else "")
+        + "\n"
+    )
     rows = []
     for results, name in ((first, names[0]), (second, names[1])):
         _, long = coverage_table(results)

@@ -9,7 +9,7 @@ from helpers import deterministic_drivers, lone_vehicle, with_vehicles
 
 from cavcoord.control.layer import LOST_REASONS, approach_of
 from cavcoord.network import build_network, load_corridor
-from cavcoord.scenario import with_policy
+from cavcoord.scenario import POLICIES, with_policy
 from cavcoord.simulation import RunConfig, run_to_directory, simulate
 
 pytestmark = pytest.mark.sumo
@@ -72,9 +72,11 @@ def test_unswitched_cavs_reach_the_merging_zone_on_time(full_cav):
         & (cav.order_changes == 0)
     ]
     assert (planned.planned_tm_s >= planned.requested_tm_s - 1e-6).all()
+    # every CAV that kept its plan (never switched) reached its merging zone on time
+    kept = cav[(cav.plan != "infeasible") & ~cav.switched & cav.realised_tm_s.notna()]
+    assert len(kept) > 300
+    assert kept["tm_error_s"].abs().max() < 0.2
     ok = _coordinated(events)
-    assert len(ok) > 300
-    assert ok["tm_error_s"].abs().max() < 0.2
     # every CAV of the run had a zone event in every zone it reached
     assert set(ok["zone"]) == {"merge", "speed_reduction", "roundabout"}
 
@@ -149,7 +151,7 @@ def test_no_two_coordinated_cavs_from_conflicting_approaches_share_a_merging_zon
         crossed = _coordinated(events)
         crossed = crossed[crossed.zone == zone]
         coordinated = inside[inside.vehicle_id.isin(crossed.vehicle_id)]
-        assert len(coordinated) > 100  # not vacuous
+        assert len(coordinated) > (200 if penetration == 100 else 100)  # not vacuous
         approaches = coordinated.groupby("time_s")["approach"].nunique()
         assert (approaches <= 1).all(), approaches[approaches > 1].head()
 
@@ -186,10 +188,7 @@ def test_coordinated_cavs_keep_delta_in_control_zones(full_cav, scenario):
     in_zone = joined[(joined.time_s >= joined.start_s) & (joined.time_s < joined.realised_tm_s)]
     in_zone = in_zone[in_zone.gap.notna()]
     assert len(in_zone) > 10_000
-    # a CAV ahead may fall behind its announced trajectory by the tolerance before the
-    # one behind stops relying on it (coordination.leader_tolerance_m)
-    tolerance = scenario.coordination.leader_tolerance_m + 0.05
-    assert in_zone["slack"].min() >= -tolerance, in_zone.nsmallest(3, "slack")
+    assert in_zone["slack"].min() >= -0.05, in_zone.nsmallest(3, "slack")
 
 
 def test_mixed_traffic_has_no_collision_and_logs_switches(mixed):
@@ -287,7 +286,9 @@ def test_a_custom_controller_plugs_in_without_touching_the_loop(scenario, tmp_pa
     for e in controller.entries:
         firsts.setdefault((e.zone.name, e.vehicle_id), e.t0)
     assert len(firsts) == len(cav) > 10
-    assert len(controller.entries) >= len(cav)
+    # every plan taken after entry came from the controller too
+    later = (cav.replanned + cav.regained).sum()
+    assert len(controller.entries) - len(firsts) >= later
     for row in cav.itertuples():
         assert firsts[(row.zone, row.vehicle_id)] == row.t0_s
     # (the coordinator may change the order it plans in: "resequenced")
@@ -299,12 +300,11 @@ def test_a_custom_controller_plugs_in_without_touching_the_loop(scenario, tmp_pa
     # the queue ahead holds other vehicles of the same zone that entered earlier
     with_queue = [e for e in controller.entries if e.queue]
     assert with_queue
-    entered = firsts
     for e in with_queue:
         ids = [c.vehicle_id for c in e.queue]
         assert e.vehicle_id not in ids and len(set(ids)) == len(ids)
         for c in e.queue:
-            t_in = entered.get((e.zone.name, c.vehicle_id))
+            t_in = firsts.get((e.zone.name, c.vehicle_id))
             assert t_in is None or t_in <= e.t0  # CAVs among them entered no later
     kept = cav[
         cav.plan.str.endswith("constant_speed") & (cav.zone != "speed_reduction") & ~cav.switched
@@ -369,22 +369,23 @@ def test_switched_cavs_keep_the_speed_reduction_limit_too(mixed, scenario):
 def test_switch_gaps_are_bumper_to_bumper_also_when_gamma_is_not_cc0(scenario, tmp_path):
     """SUMO's leader gap leaves out the follower's minGap, which for a CAV is gamma: the gap a
     switch records must equal the bumper gap on the trajectories (gamma 2.5 m, CC0 1.5 m)."""
-    # the legacy policy switches more often: more gaps to compare
-    apart = with_policy(with_vehicles(scenario, gamma_m=2.5), "legacy")
-    config = RunConfig(apart, "high", 100, 1, 600.0, record_interval_s=0.1)
-    result = simulate(config, tmp_path / "sumo")
-    events = _events(result)
-    t = _trajectories(result).set_index(["vehicle_id", "time_s"])
-    switched = events[(events.switch_reason == "rear_end") & events.switch_leader.str.len().gt(0)]
     rows = []
-    for e in switched.itertuples():
-        own = t.loc[(e.vehicle_id, e.switch_time_s)]
-        key = (e.switch_leader, e.switch_time_s)
-        if key in t.index and t.loc[key, "route"] == own.route == "main":
-            measured = t.loc[key, "position_m"] - apart.vehicles.length_m - own.position_m
-            rows.append((e.switch_gap_m, measured))
-    assert len(rows) > 20
-    recorded, measured = np.array(rows).T
+    for policy in POLICIES:  # (the full policy switches less often: both are pooled)
+        apart = with_policy(with_vehicles(scenario, gamma_m=2.5), policy)
+        config = RunConfig(apart, "high", 100, 1, 600.0, record_interval_s=0.1)
+        result = simulate(config, tmp_path / policy)
+        events = _events(result)
+        t = _trajectories(result).set_index(["vehicle_id", "time_s"])
+        rear_end = events.switch_reason == "rear_end"
+        switched = events[rear_end & events.switch_leader.str.len().gt(0)]
+        for e in switched.itertuples():
+            own = t.loc[(e.vehicle_id, e.switch_time_s)]
+            key = (e.switch_leader, e.switch_time_s)
+            if key in t.index and t.loc[key, "route"] == own.route == "main":
+                measured = t.loc[key, "position_m"] - apart.vehicles.length_m - own.position_m
+                rows.append((policy, e.switch_gap_m, measured))
+    assert len(rows) > 20 and {r[0] for r in rows} == set(POLICIES)
+    recorded, measured = np.array([r[1:] for r in rows]).T
     np.testing.assert_allclose(recorded, measured, atol=1e-6)
 
 
@@ -408,23 +409,32 @@ def test_the_full_policy_coordinates_more_than_the_legacy_one_and_both_stay_safe
         covered = result.meta["coverage"]
         assert covered["passages"] == len(counted) > 300
         assert covered["coordinated_share"] == pytest.approx(counted.coordinated.mean(), abs=1e-6)
-        # coordinated means: on its plan at the merging zone, within 0.2 s of its t^m
-        ok = counted[counted.coordinated]
-        assert (ok.lost_reason == "").all() and (ok.tm_error_s.abs() <= 0.2).all()
-        assert set(counted.lost_reason) <= set(LOST_REASONS)
+        assert set(counted.lost_reason) <= set(LOST_REASONS)  # every cause is documented
     full, legacy = (results[p].meta["coverage"] for p in ("full", "legacy"))
     assert full["coordinated_share"] > legacy["coordinated_share"] + 0.1
     # no human driver forces a CAV off its plan at 100 %: none plans again
     assert _events(results["full"]).regained.sum() == 0
 
 
-def test_in_mixed_traffic_cavs_forced_off_their_plan_by_a_human_driver_plan_again(mixed):
+def test_in_mixed_traffic_cavs_forced_off_their_plan_by_a_human_driver_plan_again(mixed, corridor):
     """50 %, high volume: CAVs that switched behind or yielded to a human driver plan again
-    once the driver is out of the way (full policy), and then keep their new t^m."""
+    once the driver is out of the way (full policy), and then keep their new t^m: measured
+    on the trajectories (the first record past the merging-zone entry, 0.1 s apart)."""
     _, result = mixed[50]
     events = _events(result)
     regained = events[(events.kind == "cav") & (events.regained > 0)]
     assert len(regained) > 10
     assert (regained.plan_t0_s > regained.switch_time_s).all()
     crossed = regained[regained.coordinated]
-    assert len(crossed) > 5 and (crossed.tm_error_s.abs() <= 0.2).all()
+    assert len(crossed) > 5
+    t = _trajectories(result).set_index("vehicle_id")
+    starts = {
+        (route, z.name): z.merge_start_m
+        for route, zones in corridor.route_zones.items()
+        for z in zones
+    }
+    for row in crossed.itertuples():
+        own = t.loc[row.vehicle_id]
+        pz = starts[(own.route.iloc[0], row.zone)]
+        measured = own.time_s[own.position_m >= pz].min()
+        assert row.planned_tm_s - 0.2 <= measured <= row.planned_tm_s + 0.2 + 0.1, row

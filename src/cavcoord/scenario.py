@@ -17,7 +17,7 @@ import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Literal, TypeVar
+from typing import Literal, TypeVar, get_args
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -293,10 +293,14 @@ class Fuel(_Frozen):
     c2_ml_s3_per_m3: float = Field(1.075e-3, description="c2 [mL s^3/m^3]")
 
 
+Policy = Literal["full", "legacy"]
+"""The coordination policies (`Coordination.policy`)."""
+
+
 class Coordination(_Frozen):
     """How CAVs are coordinated in their control zones (README, "Coordination")."""
 
-    policy: Literal["full", "legacy"] = Field(
+    policy: Policy = Field(
         "full",
         description="'full': a planned CAV behind a CAV on a compatible plan keeps its plan, "
         "CAVs that left a plan plan again when they can, the crossing order changes instead of "
@@ -529,7 +533,7 @@ def load_scenario(spec: str | Path | None = None) -> Scenario:
     return scenario_from_dict(data, source)
 
 
-POLICIES = ("full", "legacy")
+POLICIES: tuple[str, ...] = get_args(Policy)
 
 
 def with_policy(scenario: Scenario, policy: str | None) -> Scenario:

@@ -1,9 +1,13 @@
 """The full coordination policy without SUMO: the mode table, the switch rule that relies on
-announced plans, the recovery of a short entry gap, the order by earliest arrival at the merge
-and coordination regained after a yield. Each behaviour is also run with the legacy rule,
-which does not have it (so every test here would fail on the legacy rule)."""
+announced plans, the recovery of a short entry gap, the order by earliest arrival at the merge,
+the slow-down before the merge and coordination regained after a yield. The behaviours the
+full policy adds are also run with the legacy rule, which does not have them; what both
+policies share (the delta rule behind a human driver) is run with both, and the coverage
+measure is checked on a table."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -11,6 +15,7 @@ import pytest
 
 from cavcoord.control.coordinator import OptimalCoordination, ZoneCoordinator, ZoneSpec
 from cavcoord.control.layer import (
+    MODE_APPROACH,
     MODE_PLAN,
     MODE_RELEASE,
     TRANSITIONS,
@@ -37,7 +42,7 @@ MAIN = [
 RAMP = [_RouteZone("merge", "ramp", 83.0, 233.0, 263.0, LIMITS, None)]
 
 
-def _layer(policy, kinds, routes):
+def _layer(policy, kinds, routes, controller=None):
     return ControlLayer(
         zones=[MERGE, SRZ],
         route_zones={"main": MAIN, "ramp": RAMP},
@@ -51,6 +56,7 @@ def _layer(policy, kinds, routes):
         u_min=U_MIN,
         srz_approach_decel=2.4,
         policy=policy,
+        controller=controller or OptimalCoordination(),
     )
 
 
@@ -77,6 +83,9 @@ def test_every_mode_has_its_transitions_and_other_changes_are_refused():
         assert targets <= set(Mode)
     # entering a zone gives a plan or none; a crossing CAV never goes back to a plan
     assert TRANSITIONS[None] == {Mode.PLANNED, Mode.FREE}
+    # only a CAV that left its plan plans again; one without a plan on entry keeps none
+    assert TRANSITIONS[Mode.FREE] == frozenset()
+    assert Mode.PLANNED in TRANSITIONS[Mode.FOLLOWING] & TRANSITIONS[Mode.YIELDING]
     assert Mode.PLANNED not in TRANSITIONS[Mode.MERGING] | TRANSITIONS[Mode.HOLDING]
     layer = _layer("full", ["cav"], ["main"])
     act = _Active(0, MAIN[0], {}, None, Mode.MERGING)
@@ -229,6 +238,65 @@ def test_a_fast_main_road_cav_behind_a_slow_ramp_vehicle_gets_a_feasible_plan():
     # estimate cannot be moved
     event = _behind_a_slow_ramp_driver("legacy")
     assert event["plan"] == "infeasible" and event["lost_reason"] == "infeasible"
+
+
+# ------------------------------------------------------------ the slow-down before the merge
+
+
+@dataclass
+class _NoPlanFor(OptimalCoordination):
+    """The study's controller, except that it leaves one CAV without a plan."""
+
+    refused: str = ""
+
+    def plan(self, entry):
+        return None if entry.vehicle_id == self.refused else super().plan(entry)
+
+
+def _main_road_cav_behind_a_ramp_cav(controller=None):
+    """A ramp CAV plans at 20 m/s; 0.5 s later a main-road CAV 150 m before its control zone
+    at 40 m/s would arrive too close behind it (it merges first): it slows before the zone."""
+    layer = _layer("full", ["cav", "cav"], ["ramp", "main"], controller)
+    _step(layer, 0.0, [0], [83.5], [20.0], {})
+    commands = _step(layer, 0.5, [0, 1], [93.5, 100.0], [20.0, 40.0], {})
+    return layer, _commands_of(commands, "cav1")
+
+
+def test_a_cav_slowed_before_the_merge_is_let_go_when_it_enters_without_a_plan():
+    layer, commands = _main_road_cav_behind_a_ramp_cav(_NoPlanFor(refused="cav1"))
+    [(_, speed, mode)] = commands
+    target = layer._approaching[1][0]
+    assert mode == MODE_APPROACH and target < 40.0 - 1.0
+    assert speed == pytest.approx(40.0 - 1.5 * 0.1)  # braking at 1.5 m/s^2 towards it
+    # between two evaluations it goes on braking towards the same target
+    commands = _step(layer, 0.6, [0, 1], [95.5, 103.99], [20.0, 39.85], {})
+    assert _commands_of(commands, "cav1") == [("cav1", pytest.approx(39.7), MODE_APPROACH)]
+    # it enters the control zone and gets no plan: back to W99, not held at its target
+    commands = _step(layer, 4.0, [0, 1], [163.5, 251.0], [20.0, 37.0], {})
+    assert _commands_of(commands, "cav1") == [("cav1", -1.0, MODE_RELEASE)]
+    assert layer.active[1].mode is Mode.FREE and 1 not in layer._approaching
+
+
+def test_a_cav_slowed_before_the_merge_is_taken_over_by_its_plan_on_entry():
+    layer, _ = _main_road_cav_behind_a_ramp_cav()
+    commands = _step(layer, 4.0, [0, 1], [163.5, 251.0], [20.0, 37.0], {})
+    assert [mode for _, _, mode in _commands_of(commands, "cav1")] == [MODE_PLAN]
+    assert layer.active[1].mode is Mode.PLANNED and 1 not in layer._approaching
+
+
+def test_the_slow_down_before_the_merge_leaves_a_cav_under_emergency_braking_alone():
+    layer = _layer("full", ["cav", "cav"], ["ramp", "main"])
+    _step(layer, 0.0, [0], [83.5], [20.0], {})
+    _step(layer, 0.4, [0, 1], [91.5, 100.0], [20.0, 40.0], {})  # (no evaluation yet)
+    layer._emergency.add(1)  # the braking guard holds it
+    layer._next_approach = 0.0
+    assert _commands_of(layer._approach(0.4), "cav1") == []
+    assert 1 not in layer._approaching
+    # once the guard lets it go, it is slowed like any other
+    layer._emergency.discard(1)
+    layer._next_approach = 0.0
+    [(_, _, mode)] = _commands_of(layer._approach(0.4), "cav1")
+    assert mode == MODE_APPROACH and 1 in layer._approaching
 
 
 # ---------------------------------------------------- coordination regained after a yield

@@ -156,7 +156,9 @@ class Controller(Protocol):
 
 COMMIT_S = 1.0  # a CAV this close to its merging time keeps its place in the order [s]
 RESERVATION_MARGIN_M = 1.0  # a reserved follower's gap kept beyond delta, for prediction errors
-COMMIT_HORIZON_S = 60.0  # the longest a commitment past the merging time is followed [s]
+# the longest a CAV flies its announced trajectory past its merging time (a hold), and so the
+# longest the rear-end checks of a commitment look ahead [s]
+COMMIT_HORIZON_S = 30.0
 
 Scheduler = Callable[[ZoneEntry], float]
 Planner = Callable[[ZoneEntry, float], Trajectory]
@@ -225,6 +227,7 @@ class RearEndCheck:
 
     def __init__(self, entry: ZoneEntry) -> None:
         self.entry = entry
+        self.spacing = _spacing(entry)
         self.ahead = next((c for c in reversed(entry.same_lane) if c.trajectory is not None), None)
         self.crossed = None
         if entry.zone.joins_lane:
@@ -275,20 +278,13 @@ class RearEndCheck:
             )  # fmt: skip
             if slack < -1e-6:
                 return False
-        zone = entry.zone
         for c in self.conflicting:
-            h = headway(
-                c, True, entry.v0, zone.merging_length_m, gamma, phi, entry.limits.v_min,
-                length, zone.joins_lane,
-            )  # fmt: skip
-            if candidate.tm < c.tm + h - 1e-6:
+            if candidate.tm < c.tm + self.spacing.conflict_headway(c, entry.v0) - 1e-6:
                 return False
         if entry.reserved:
             tm, v_m = candidate.tm, candidate.terminal_state()[1]
-            zone = entry.zone
-            spacing = _spacing(entry)
             for reservation in entry.reserved:
-                if not leaves_slot(tm, v_m, reservation, spacing):
+                if not leaves_slot(tm, v_m, reservation, self.spacing):
                     return False
                 if reservation.trajectory is not None and tm < reservation.early:
                     # it will follow us on the shared lane: its gap to us from where it joins
@@ -614,17 +610,9 @@ class ZoneCoordinator:
         if self.reservations is None:
             return ()
         found = self.reservations(approach, t)
-        record = self._records.get(vehicle_id) if vehicle_id is not None else None
-        if not found or record is None:
+        if vehicle_id is None:
             return found
-        plan_, template = record
-        return tuple(
-            r
-            for r in found
-            if RearEndCheck(replace(template, queue=(), leaders=(), reserved=(r,)))(
-                plan_.trajectory
-            )
-        )
+        return tuple(r for r in found if not self.conflicts_with(vehicle_id, r))
 
     def _entry(self, vehicle_id, approach, t0, p0, v0, pz, limits, v_terminal_max, ahead, join_m):
         return ZoneEntry(
@@ -733,21 +721,18 @@ class ZoneCoordinator:
         p: float,
         v: float,
         leaders: tuple[Leader, ...] = (),
-        later: bool = True,
         accept: Callable[[Plan], bool] | None = None,
-        places: int | None = None,
     ) -> tuple[Plan | None, int]:
         """Plan again for a queued CAV from its state now (t, p, v) [s, m, m/s].
 
         The plan goes after the queue ahead of the CAV and must leave every planned CAV
         behind it its merging time (the recursion's headway after the new one); ``leaders``
         are vehicles ahead outside the queue whose announced motion it must respect. If it
-        does not fit before the planned conflicting CAV behind it and ``later`` is set, the
-        CAV is moved behind the conflicting CAVs that follow it, one at a time, up to its
-        first same-lane successor (which is physically behind it). ``accept`` may refuse a
-        plan (the layer's check for uncoordinated foes); ``places`` limits how many places are
-        tried. Returns the plan (None if none fits; the queue is then unchanged) and how many
-        places it moved back.
+        does not fit before the planned conflicting CAV behind it, the CAV is moved behind
+        the conflicting CAVs that follow it, one at a time, up to its first same-lane
+        successor (which is physically behind it). ``accept`` may refuse a plan (the layer's
+        check for uncoordinated foes). Returns the plan (None if none fits; the queue is then
+        unchanged) and how many places it moved back.
         """
         template = self._templates.get(vehicle_id)
         index = next((i for i, c in enumerate(self.queue) if c.vehicle_id == vehicle_id), None)
@@ -761,8 +746,6 @@ class ZoneCoordinator:
             if not self.spec.conflicting(others[j].approach, own.approach):
                 last_place = j  # the first same-lane successor: it stays behind us
                 break
-        if places is not None:
-            last_place = min(last_place, index + places - 1)
         for place in range(index, last_place + 1):
             ahead, behind = others[:place], others[place:]
             entry = replace(
@@ -770,8 +753,6 @@ class ZoneCoordinator:
             )
             new = self.controller.plan(entry)
             if new is None:
-                if not later:
-                    break
                 continue
             crossing = self._crossing(new, own.approach, own.pz, own.join_m)
             if self._leaves_room(crossing, behind, template) and (accept is None or accept(new)):
@@ -780,8 +761,6 @@ class ZoneCoordinator:
                 if self.last is not None and self.last.vehicle_id == vehicle_id:
                     self.last = crossing
                 return new, place - index
-            if not later:
-                break
         return None, 0
 
     def conflicts_with(self, vehicle_id: str, reservation: Reservation) -> bool:
@@ -800,17 +779,8 @@ class ZoneCoordinator:
         for c in behind:
             if c.trajectory is None:
                 continue  # no plan to keep: the layer's yield check looks after those
-            h = headway(
-                crossing,
-                self.spec.conflicting(c.approach, crossing.approach),
-                c.v_m,
-                self.spec.merging_length_m,
-                self.gamma,
-                self.phi,
-                template.limits.v_min,
-                self.spec.vehicle_length_m,
-                self.spec.joins_lane,
-            )
+            conflicting = self.spec.conflicting(c.approach, crossing.approach)
+            h = headway(crossing, conflicting, c.v_m, *_spacing(template))
             if c.tm < crossing.tm + h - 1e-6:
                 return False
         return True

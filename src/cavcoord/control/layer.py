@@ -37,12 +37,13 @@ Two policies (scenario ``coordination.policy``; docs/coordination.md has the det
   ahead is replaced by a new one that respects it. A CAV announces, and flies (mode ``hold``),
   its trajectory past its merging zone up to the next control zone (`_exit_rule`), and after
   its last zone while a CAV behind relies on it. A CAV entering short of delta recovers at
-  u_min first; one that had to switch, yield or enter without a feasible plan plans again from
-  its state once the reason is gone (`_regain`). At a zone whose priority approach cannot wait
-  (the merge's main road), the other approach leaves room for its vehicles upstream
-  (`_reservations`), its CAVs go first where they can and slow before the zone when they could
-  not follow a CAV merging ahead (`_approach`); CAVs of a route whose first zone they must be
-  able to wait at are capped before it (`entry_caps`). CAVs driving W99 that could not stop
+  u_min first; one that had to switch behind or yield to a human driver plans again from its
+  state once the reason is gone (`_regain`; one without a feasible plan on entry does not).
+  At a zone whose priority approach cannot wait (the merge's main road), the other approach
+  leaves room for its vehicles upstream (`_reservations`), its CAVs go first where they can
+  and slow before the zone when they could not follow a CAV merging ahead (`_approach`); CAVs
+  of a route whose first zone they must be able to wait at are capped before it
+  (`entry_caps`). CAVs driving W99 that could not stop
   behind their leader brake at the emergency deceleration (`_braking_guard`).
 
 Speed modes: planned CAVs run with mode 0 (our commands only; foes already inside a junction
@@ -59,13 +60,14 @@ may brake up to the emergency deceleration when its leader forces it to.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
 
 from cavcoord.control.coordinator import (
+    COMMIT_HORIZON_S,
     COMMIT_S,
     RESERVATION_MARGIN_M,
     Controller,
@@ -80,6 +82,7 @@ from cavcoord.control.coordinator import (
 from cavcoord.control.schedule import Reservation, delta
 from cavcoord.control.trajectory import Arc, Limits, Trajectory, chain_arcs, with_exit
 from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT
+from cavcoord.scenario import POLICIES
 
 ENTER_CONTROL, ENTER_MERGING, EXIT_MERGING = 0, 1, 2
 
@@ -110,7 +113,6 @@ REGAIN_DELAY_S = 1.0  # ... and merges at most this much later than at its prese
 TRUSTED_CHECK_S = 0.45  # a CAV behind a compatible announced plan looks again after this [s]
 APPROACH_INTERVAL_S = 0.5  # how often a CAV before an inflexible zone checks its entry speed
 APPROACH_DECEL_MPS2 = 1.5  # how hard it slows there [m/s^2]
-HOLD_MAX_S = 30.0  # the longest a CAV follows its announced trajectory past its merging zone [s]
 
 
 class Mode(StrEnum):
@@ -134,15 +136,16 @@ TRANSITIONS: dict[Mode | None, frozenset[Mode]] = {
     Mode.HOLDING: frozenset(),
     Mode.FOLLOWING: frozenset({Mode.PLANNED}),
     Mode.YIELDING: frozenset({Mode.PLANNED}),
-    Mode.FREE: frozenset({Mode.PLANNED}),
+    Mode.FREE: frozenset(),
 }
 """The allowed mode changes. Leaving the zone (past the merging zone, the end of a hold, or out
-of the network) is allowed from every mode. PLANNED -> PLANNED is a new plan; FOLLOWING,
-YIELDING and FREE -> PLANNED is coordination regained (a CAV only; 'full' policy)."""
+of the network) is allowed from every mode. PLANNED -> PLANNED is a new plan; FOLLOWING and
+YIELDING -> PLANNED is coordination regained (a CAV that a human driver forced off its plan;
+'full' policy). A vehicle without a plan on entry (FREE) keeps none in that zone."""
 
 LOST_REASONS = {
     "": "coordinated: crossed the merging zone on a plan within 0.2 s of its t^m",
-    "infeasible": "no feasible plan on entry, and none later",
+    "infeasible": "no feasible plan on entry (it drives W99 through the zone)",
     "entered_short": "switched at its entry step: it entered closer than delta to the vehicle "
     "ahead",
     "behind_hdv": "switched behind a human driver (the rear-end constraint became active)",
@@ -190,12 +193,13 @@ _UNPLANNED, _OFF_PLAN, _TRUSTED, _CONFLICT = range(4)
 
 class _ByVehicle:
     """Read one of the loop's per-step arrays by vehicle index, without building a dict
-    each step: the values as Python floats, and the vehicles' slots in them (rebuilt only
-    when the set of vehicles in the network changes)."""
+    each step: the values (as a list of Python floats where many are read, else the array
+    itself), and the vehicles' slots in them (rebuilt only when the set of vehicles in the
+    network changes)."""
 
     __slots__ = ("values", "slot")
 
-    def __init__(self, values: list[float], slot: dict[int, int]) -> None:
+    def __init__(self, values: Sequence[float], slot: dict[int, int]) -> None:
         self.values = values
         self.slot = slot
 
@@ -240,14 +244,14 @@ class _Active:
     # per vehicle ahead: its plan this vehicle's plan was checked against, and the verdict
     trust: dict[int, tuple[Plan, int]] = field(default_factory=dict)
     dependents: set[int] = field(default_factory=set)  # CAVs whose plans rely on this one's
-    relies_on: list[_Active] = field(default_factory=list)  # whose plans this one relies on
+    relies_on: set[_Active] = field(default_factory=set)  # whose plans this one relies on
     next_regain: float = 0.0  # earliest time of its next attempt to plan again [s]
     next_check: float = 0.0  # when to look at the vehicle ahead again (full policy) [s]
     regain_attempts: int = 0  # attempts to plan again since it left its plan
     hold_until: float = math.inf  # the latest end of a hold [s]
-    to_next_zone: bool = False  # holding on the stretch to the next zone (full policy)
-    next_start: float = math.inf  # where that next zone's control zone starts [m]
-    decel_after: float | None = None  # the deceleration to set when it leaves the zone
+    # full policy: where the next zone's control zone starts on its route, up to which it
+    # flies its announced trajectory past this zone (None after its last zone) [m]
+    commit_end: float | None = None
 
 
 @dataclass
@@ -300,7 +304,7 @@ class ControlLayer:
     _guarded: set[int] = field(init=False, default_factory=set)  # held by the creep guard
 
     def __post_init__(self) -> None:
-        if self.policy not in ("full", "legacy"):
+        if self.policy not in POLICIES:
             raise ValueError(f"unknown coordination policy {self.policy!r}")
         self.full = self.policy == "full"
         self.coordinators = {
@@ -393,11 +397,14 @@ class ControlLayer:
         self._approach_routes = (
             [e for es in self._priority_routes.values() for e in es] if self.full else []
         )
-        self._approaching: dict[int, float] = {}  # CAVs slowed there, and their entry speed
+        # CAVs slowed there: their entry speed and where their control zone starts [m/s, m]
+        self._approaching: dict[int, tuple[float, float]] = {}
         self._next_approach = 0.0
         self._network = (np.empty(0, dtype=np.int64), np.empty(0), np.empty(0))
         self._previous_of = _ByVehicle([], {})  # full policy: the speeds one step earlier
         self._emergency: set[int] = set()  # full policy: CAVs the braking guard holds
+        # full policy: per (zone, approach), the reservations of the present step
+        self._reserved: dict[tuple[str, str], tuple[float, tuple[Reservation, ...]]] = {}
         # full policy: per route, the speed CAVs are capped at from their insertion to their
         # first control zone, so that they arrive in a state from which they can wait there
         self.entry_caps: dict[str, float] = {}
@@ -472,7 +479,7 @@ class ControlLayer:
             self._slot = dict(zip(index.tolist(), range(len(index)), strict=True))
             self._index_seen = index
         if self.full:
-            self._previous_of = _ByVehicle(previous_speeds.tolist(), self._slot)
+            self._previous_of = _ByVehicle(previous_speeds, self._slot)
         crossed = np.flatnonzero(positions >= self.next_boundary[index])
         for j in crossed:
             self._handle_boundaries(now, int(index[j]), float(positions[j]), float(speeds[j]))
@@ -481,7 +488,11 @@ class ControlLayer:
         commands += self._creep_guard(index, speeds, leader, previous_speeds)
         if self.full:
             commands += self._braking_guard(index, speeds, leader, previous_speeds)
-        if not self._controlled and not self._regainable and not self._approach_routes:
+        approach_due = bool(self._approach_routes) and (
+            bool(self._approaching) or now >= self._next_approach
+        )
+        upstream_due = bool(self._priority) and index is not self._upstream_index
+        if not (self._controlled or self._regainable or approach_due or upstream_due):
             return commands
         speed_of = _ByVehicle(speeds.tolist(), self._slot)
         positions_of = _ByVehicle(positions.tolist(), self._slot)
@@ -494,9 +505,9 @@ class ControlLayer:
                 commands.append(command)
         if self._regainable:
             commands += self._regain(now, leader, speed_of, positions_of)
-        if self._approach_routes:
+        if approach_due:
             commands += self._approach(now)
-        if self._priority and index is not self._upstream_index:
+        if upstream_due:
             self._upstream_index = index
             self._new_upstream(now, positions_of, speed_of)
         commands += self._pending  # the releases and decelerations of this step's switches
@@ -532,9 +543,7 @@ class ControlLayer:
                 self._guarded.discard(k)
                 commands.append((vid, -1.0, MODE_RELEASE))
         for k in index[slow[keep]].tolist():
-            if k in self._controlled or k in self._guarded or k in self._approaching:
-                continue
-            if k in self._emergency:
+            if self._held(k):
                 continue
             vid = self.vehicle_ids[k]
             found = leader(vid)
@@ -554,23 +563,20 @@ class ControlLayer:
         to brake at the emergency deceleration (no SUMO checks) until it could.
         """
         commands = []
-        for k in list(self._emergency):
+        for k in list(self._emergency):  # (`vehicle_left` drops those out of the network)
             vid = self.vehicle_ids[k]
-            j = self._slot.get(k)
-            if j is None or not self._unsafe(k, vid, float(speeds[j]), leader):
+            v = float(speeds[self._slot[k]])
+            if not self._unsafe(k, vid, v, leader):
                 self._emergency.discard(k)
                 commands.append((vid, -1.0, MODE_RELEASE))
                 continue
-            v = float(speeds[j])
             commands.append((vid, max(0.0, v - self.emergency_decel * self.step_s), MODE_PLAN))
         accel = (speeds - previous_speeds) / self.step_s
         limit = self._decel[index]
         braking = np.flatnonzero(self._is_cav[index] & (speeds > 1.0) & (accel <= -0.95 * limit))
         for j in braking:
             k = int(index[j])
-            if k in self._controlled or k in self._guarded or k in self._emergency:
-                continue
-            if k in self._approaching:
+            if self._held(k):
                 continue
             vid = self.vehicle_ids[k]
             v = float(speeds[j])
@@ -578,6 +584,16 @@ class ControlLayer:
                 self._emergency.add(k)
                 commands.append((vid, max(0.0, v - self.emergency_decel * self.step_s), MODE_PLAN))
         return commands
+
+    def _held(self, k: int) -> bool:
+        """Whether a vehicle is under one of our speed commands already: a plan or a hold, a
+        guard, or the slow-down before an inflexible zone (each holds it until it lets go)."""
+        return (
+            k in self._controlled
+            or k in self._guarded
+            or k in self._emergency
+            or k in self._approaching
+        )
 
     def _unsafe(self, k: int, vid: str, v: float, leader) -> bool:
         """Whether a CAV at speed v could not stop behind its leader at |u_min| (the leader
@@ -607,7 +623,7 @@ class ControlLayer:
         else:
             planned = act.plan.v_m
         act.last_speed = v
-        if mode is Mode.HOLDING and (not act.to_next_zone or now >= act.hold_until):
+        if mode is Mode.HOLDING and (act.commit_end is None or now >= act.hold_until):
             return self._hold(now, act, planned, leader, speed_of)
         # (the vehicle ahead was on a compatible plan just now: look again a little later)
         found = None if now < act.next_check else leader(vid)
@@ -617,25 +633,8 @@ class ControlLayer:
             leader_act = self.active.get(leader_k)
             # study.md 4.5: the rear-end constraint is active (gap <= delta); so that a
             # switch always comes in time, a gap too short to brake to the leader's speed at
-            # u_min counts as active too. Before the merging zone, a coordinated vehicle of
-            # the conflicting approach seen ahead through the junction is not on our lane
-            # yet: the schedule keeps us apart there (the lateral constraint).
-            merging_foe = (
-                mode is Mode.PLANNED
-                and leader_act is not None
-                and leader_act.mode in (Mode.PLANNED, Mode.MERGING)
-                and _conflicting(leader_act, act)
-            )
-            if self.full and not merging_foe:
-                # with the full policy also in the merging zone up to where the lanes join
-                rz = act.route_zone
-                merging_foe = (
-                    mode is Mode.MERGING
-                    and leader_act is not None
-                    and leader_act.mode in COMMANDED
-                    and _conflicting(leader_act, act)
-                    and positions_of[k] < rz.merge_start + rz.join_m
-                )
+            # u_min counts as active too; not towards a merging foe (`_merging_foe`).
+            merging_foe = self._merging_foe(act, leader_act, positions_of[k])
             verdict = _UNPLANNED
             if self.full:
                 verdict = self._verdict(now, act, v, gap, leader_k, leader_act, positions_of)
@@ -677,6 +676,22 @@ class ControlLayer:
                 return None
         return vid, max(0.0, planned), MODE_PLAN
 
+    def _merging_foe(self, act: _Active, leader_act: _Active | None, position: float) -> bool:
+        """Whether the vehicle seen ahead is a coordinated CAV of the conflicting approach that
+        is not on our lane yet: before our merging zone (with the full policy also in it, up
+        to where the lanes join) the schedule keeps us apart (the lateral constraint)."""
+        if leader_act is None or not _conflicting(leader_act, act):
+            return False
+        if act.mode is Mode.PLANNED:
+            return leader_act.mode in (Mode.PLANNED, Mode.MERGING)
+        rz = act.route_zone
+        return (
+            self.full
+            and act.mode is Mode.MERGING
+            and leader_act.mode in COMMANDED
+            and position < rz.merge_start + rz.join_m
+        )
+
     def _record_switch(self, act: _Active, gap: float, leader_id: str, leader_act) -> None:
         """The switch columns of the event: the first switch of the passage."""
         if act.event["switched"]:
@@ -703,9 +718,12 @@ class ControlLayer:
         (full policy), with the window in which they can reach the merging zone: a CAV of the
         other approach leaves them room (the order by earliest arrival: a main-road vehicle
         at 40 m/s can lose less than a second within the 150 m of its control zone)."""
-        priority = self._priority_routes.get(zone)
-        if not self.full or not priority or approach == priority[0][2].approach:
+        priority = self._priority_routes[zone]  # (the coordinators of these zones ask)
+        if approach == priority[0][2].approach:
             return ()
+        cached = self._reserved.get((zone, approach))
+        if cached is not None and cached[0] == now:  # the network's state is the step's
+            return cached[1]
         index, positions, speeds = self._network
         found = []
         codes = self._route_code[index]
@@ -714,6 +732,7 @@ class ControlLayer:
                 found.append(
                     self._reservation(now, int(index[j]), route, prz, positions[j], speeds[j])
                 )
+        self._reserved[(zone, approach)] = (now, tuple(found))
         return tuple(found)
 
     def _reservation(self, now, k, route, prz: _RouteZone, position, v) -> Reservation:
@@ -727,17 +746,20 @@ class ControlLayer:
         # (it is seen in its control zone up to a step after it enters it)
         start = prz.control_start + v * self.step_s
         slowest = _slowest(now, position, v, start, prz.merge_start, limits)
-        follower = self._announce[(route, prz.name)](slowest)
-        commit_end = self._commit_end[(route, prz.name)]
-        end = follower.time_at(
-            prz.merge_end if commit_end is None else commit_end,
-            slowest.tm,
-            slowest.tm + HOLD_MAX_S,
-        )
+        follower, end = self._committed(route, prz, slowest)
         return Reservation(
             self.vehicle_ids[k], prz.approach, early, late, max(v, 0.1),
             follower, prz.merge_start, prz.join_m, end, slowest.tm,
         )  # fmt: skip
+
+    def _committed(self, route: str, prz: _RouteZone, trajectory: Trajectory):
+        """A trajectory to zone ``prz`` continued as the CAV would announce it, and when that
+        reaches the end of its commitment (the next control zone, or its merging-zone exit
+        after its last zone) [s]."""
+        announced = self._announce[(route, prz.name)](trajectory)
+        commit_end = self._commit_end[(route, prz.name)]
+        end_m = prz.merge_end if commit_end is None else commit_end
+        return announced, announced.time_at(end_m, trajectory.tm, trajectory.tm + COMMIT_HORIZON_S)
 
     def _approach(self, now: float) -> list[tuple[str, float, int]]:
         """CAVs on the stretch before a zone whose priority approach cannot wait (full policy:
@@ -749,33 +771,33 @@ class ControlLayer:
         entry speed from their exit rules and the ramp's cap."""
         commands = []
         index, positions, speeds = self._network
-        codes = self._route_code[index]
-        evaluate = now >= self._next_approach
-        if evaluate:
+        if now >= self._next_approach:
             self._next_approach = now + APPROACH_INTERVAL_S
-        still = set()
-        for code, route, prz in self._approach_routes:
-            mask = (codes == code) & self._is_cav[index] & (positions < prz.control_start)
-            for j in np.flatnonzero(mask):
-                k, v = int(index[j]), float(speeds[j])
-                if k in self._controlled:
-                    continue
-                target = self._approaching.get(k)
-                if evaluate:
+            codes = self._route_code[index]
+            for code, route, prz in self._approach_routes:
+                mask = (codes == code) & self._is_cav[index] & (positions < prz.control_start)
+                for j in np.flatnonzero(mask):
+                    k, v = int(index[j]), float(speeds[j])
+                    slowed = k in self._approaching
+                    if not slowed and self._held(k):
+                        continue
                     # a CAV already slowed may speed up again, up to what still fits
-                    ceiling = prz.limits.v_max if k in self._approaching else v
+                    ceiling = prz.limits.v_max if slowed else v
                     target = self._entry_speed(now, route, prz, float(positions[j]), v, ceiling)
-                if target is None or (target >= v - 0.05 and k not in self._approaching):
-                    if k in self._approaching:
+                    if target is not None and (slowed or target < v - 0.05):
+                        self._approaching[k] = (target, prz.control_start)
+                    elif slowed:
+                        del self._approaching[k]
                         commands.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
-                    self._approaching.pop(k, None)
-                    continue
-                still.add(k)
-                self._approaching[k] = target
-                commanded = max(target, v - APPROACH_DECEL_MPS2 * self.step_s)
-                commands.append((self.vehicle_ids[k], commanded, MODE_APPROACH))
-        for k in set(self._approaching) - still:  # entered its zone, or left
-            self._approaching.pop(k, None)
+        for k, (target, control_start) in list(self._approaching.items()):
+            j = self._slot[k]  # (`vehicle_left` drops those out of the network)
+            if positions[j] >= control_start:  # in its zone: its plan takes over, or W99
+                del self._approaching[k]
+                if k not in self._controlled:
+                    commands.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
+                continue
+            commanded = max(target, float(speeds[j]) - APPROACH_DECEL_MPS2 * self.step_s)
+            commands.append((self.vehicle_ids[k], commanded, MODE_APPROACH))
         return commands
 
     def _entry_speed(self, now, route, prz: _RouteZone, position, v, ceiling) -> float | None:
@@ -796,8 +818,6 @@ class ControlLayer:
         if not before:
             return None
         ahead = max(before, key=lambda c: c.tm)  # the one that will be just ahead of it
-        announce = self._announce[(route, prz.name)]
-        commit_end = self._commit_end[(route, prz.name)]
         offset = (prz.merge_start + prz.join_m) - (ahead.pz + ahead.join_m)
         limits = prz.limits
         start = prz.control_start + v * self.step_s
@@ -809,10 +829,8 @@ class ControlLayer:
             )  # fmt: skip
             if slowest.tm <= ahead.tm:
                 return True
-            follower = announce(slowest)
+            follower, end = self._committed(route, prz, slowest)
             joined = slowest.tm + prz.join_m / max(slowest.terminal_state()[1], 0.1)
-            end_m = prz.merge_end if commit_end is None else commit_end
-            end = follower.time_at(end_m, slowest.tm, slowest.tm + HOLD_MAX_S)
             slack = gap_slack(
                 follower, ahead.trajectory, offset, self.vehicle_length, self.gamma,
                 self.phi, joined, max(joined, end),
@@ -884,7 +902,7 @@ class ControlLayer:
         if cached is not None and cached[0] is leader_act.plan:
             return cached[1]
         own = act.announced
-        offset = gap + self.vehicle_length + own.position_at(now) - announced.position_at(now)
+        offset = self._leader(now, gap, own.position_at(now), announced).offset_m
         start = max(now, own.recovery_end or now)  # the recovery itself was checked by the planner
         if _conflicting(leader_act, act):
             # a CAV of the other approach is on our lane once we reach the point where the
@@ -906,28 +924,35 @@ class ControlLayer:
         act.trust[leader_k] = (leader_act.plan, verdict)
         if ok:
             leader_act.dependents.add(act.k)
-            act.relies_on.append(leader_act)
+            act.relies_on.add(leader_act)
         return verdict
 
     def _plan_behind(self, now, act, position, v, gap, leader_act) -> bool:
         """Plan again behind a vehicle whose announced trajectory conflicts with our plan
         (full policy); True if a plan was found and taken."""
-        announced = leader_act.announced
-        offset = gap + self.vehicle_length + position - announced.position_at(now)
-        return self._take_new_plan(now, act, position, v, (Leader(announced, offset),))
+        leaders = (self._leader(now, gap, position, leader_act.announced),)
+        return self._take_new_plan(now, act, position, v, leaders)
 
-    def _take_new_plan(
-        self, now, act, position, v, leaders, accept=None, places: int | None = None
-    ) -> bool:
-        """Ask the coordinator for a new plan from the CAV's state now; adopt it if found
-        (``places``: how many places in the order to try, from its own on; None: all it may
-        take)."""
+    def _leader(self, now: float, gap: float, position: float, trajectory: Trajectory) -> Leader:
+        """The vehicle a net ``gap`` ahead of a CAV at ``position`` now, moving on
+        ``trajectory`` (in its own route coordinates), as a `Leader` in the CAV's [m]."""
+        offset = gap + self.vehicle_length + position - trajectory.position_at(now)
+        return Leader(trajectory, offset)
+
+    def _take_new_plan(self, now, act, position, v, leaders, accept=None) -> bool:
+        """Ask the coordinator for a new plan from the CAV's state now; adopt it if found."""
         coordinator = self.coordinators[act.route_zone.name]
         new, moved = coordinator.replan(
-            self.vehicle_ids[act.k], now, position, v, leaders, accept=accept, places=places
+            self.vehicle_ids[act.k], now, position, v, leaders, accept=accept
         )
         if new is None:
             return False
+        self._adopt(act, new, now, moved)
+        return True
+
+    def _adopt(self, act: _Active, new: Plan, now: float, moved: int) -> None:
+        """A CAV takes a new plan (re-planned, or coordination regained): the plan columns of
+        its event follow it; ``moved``: how many places it moved in the crossing order."""
         event = act.event
         _spend(act, now)
         event["planned_cost"] = event.get("cost_spent", 0.0) + new.cost()
@@ -935,12 +960,8 @@ class ControlLayer:
         event["planned_vm_mps"] = new.v_m
         event["plan"] = new.case
         event["order_changes"] += moved
-        if act.mode is Mode.PLANNED:
-            event["replanned"] += 1
-        else:
-            event["regained"] += 1
+        event["replanned" if act.mode is Mode.PLANNED else "regained"] += 1
         self._move(act, Mode.PLANNED, now, plan=new)
-        return True
 
     def _regain(self, now, leader, speed_of, positions_of) -> list[tuple[str, float, int]]:
         """CAVs that left their plan (or had none) plan again from their state once the
@@ -968,16 +989,12 @@ class ControlLayer:
                 leader_k = self._index_of.get(found[0], -1)
                 leader_act = self.active.get(leader_k)
                 if leader_act is not None and leader_act.mode in COMMANDED:
-                    announced = leader_act.announced
-                    offset = gap + self.vehicle_length + position - announced.position_at(now)
-                    leaders = (Leader(announced, offset),)
+                    ahead = leader_act.announced
+                elif gap < REGAIN_GAP_FACTOR * delta(v, self.gamma, self.phi):
+                    continue  # the driver that forced it off its plan must be well ahead by now
                 else:
-                    # the driver that forced it off its plan must be well ahead by now
-                    if gap < REGAIN_GAP_FACTOR * delta(v, self.gamma, self.phi):
-                        continue
-                    v_leader = speed_of.get(leader_k, 0.0)
-                    ahead = _cruise(now, v_leader)
-                    leaders = (Leader(ahead, gap + self.vehicle_length + position),)
+                    ahead = _cruise(now, speed_of.get(leader_k, 0.0))
+                leaders = (self._leader(now, gap, position, ahead),)
 
             own_arrival = now + (rz.merge_start - position) / max(v, rz.limits.v_min)
 
@@ -1007,7 +1024,7 @@ class ControlLayer:
         it there at a speed from which that zone's plans are feasible), and after its last
         zone while a CAV behind relies on it; unless its own leader makes that unsafe."""
         vid = self.vehicle_ids[act.k]
-        if (not act.dependents and not act.to_next_zone) or now >= act.hold_until:
+        if (not act.dependents and act.commit_end is None) or now >= act.hold_until:
             self._leave_zone(act, now)
             return None
         found = leader(vid)
@@ -1068,9 +1085,9 @@ class ControlLayer:
             self._drop_reliances(act)
             crossing = act.route_zone.merge_end - act.route_zone.merge_start
             act.window_end = plan.tm + crossing / max(plan.v_m, 0.1)
-            commit_end = self._commit_end.get((self.routes[k], act.route_zone.name))
-            if commit_end is not None:  # it flies its announced trajectory on to that point
-                reached = act.announced.time_at(commit_end, plan.tm, plan.tm + HOLD_MAX_S)
+            if act.commit_end is not None:  # it flies its announced trajectory on to that point
+                horizon = plan.tm + COMMIT_HORIZON_S
+                reached = act.announced.time_at(act.commit_end, plan.tm, horizon)
                 act.window_end = max(act.window_end, reached)
             self._guarded.discard(k)  # the plan takes over from the creep guard
             self._emergency.discard(k)
@@ -1084,11 +1101,10 @@ class ControlLayer:
                 act.regain_attempts = 0
                 self._regainable[k] = act
         elif mode is Mode.HOLDING:
+            # (it relies on the vehicle ahead up to the window end set with its plan)
             self._drop_reliances(act)
             act.trust.clear()
-            act.hold_until = now + HOLD_MAX_S
-            if act.to_next_zone:  # it relies on the vehicle ahead up to the next zone
-                act.window_end = act.announced.time_at(act.next_start, now, act.hold_until)
+            act.hold_until = act.plan.tm + COMMIT_HORIZON_S
         if mode in COMMANDED:
             self._controlled[k] = act
         elif old in COMMANDED:
@@ -1116,7 +1132,7 @@ class ControlLayer:
         if not self.full or k < 0:
             return 0.0
         previous = self._previous_of.get(k)
-        return 0.0 if previous is None else (v - previous) / self.step_s
+        return 0.0 if previous is None else (v - float(previous)) / self.step_s
 
     def _safe_speed(self, gap: float, v_leader: float, a_leader: float = 0.0) -> float:
         """Largest speed from which the CAV can brake at u_min to its leader's speed before
@@ -1215,9 +1231,7 @@ class ControlLayer:
             elif kind == ENTER_MERGING:
                 self._reach_merging(now, k, position, speed, at)
             else:
-                zones = self.route_zones[route]
-                next_zone = zones[zone_i + 1] if zone_i + 1 < len(zones) else None
-                self._exit(now, k, self._decel_after[route][zone_i], next_zone)
+                self._exit(now, k, self._decel_after[route][zone_i])
             self._cursor[k] += 1
         self.next_boundary[k] = (
             points[self._cursor[k]][0] if self._cursor[k] < len(points) else math.inf
@@ -1234,6 +1248,7 @@ class ControlLayer:
         coordinator = self.coordinators[rz.name]
         kind = self.kinds[k]
         vid = self.vehicle_ids[k]
+        commit_end = self._commit_end.get((route, rz.name))
         crossing, plan, replans, requested = coordinator.enter(
             vid,
             kind,
@@ -1245,23 +1260,14 @@ class ControlLayer:
             rz.limits,
             rz.v_terminal_max,
             rz.join_m,
-            announce=self._announce.get((self.routes[k], rz.name)) if kind == "cav" else None,
-            commit_end_m=self._commit_end.get((self.routes[k], rz.name)),
+            announce=self._announce.get((route, rz.name)) if kind == "cav" else None,
+            commit_end_m=commit_end,
             skip=self._skipped(rz) if kind == "cav" else frozenset(),
         )
-        for other_id, new in replans.items():
+        for other_id, new in replans.items():  # (planned CAVs not yet committed to their t^m)
             other = self.active.get(self._index_of[other_id])
-            if other is None or other.plan is None:
-                continue
-            spent = other.plan.trajectory.cost_until(now)
-            other.event["planned_cost"] = other.event.get("cost_spent", 0.0) + spent + new.cost()
-            other.event["cost_spent"] = other.event.get("cost_spent", 0.0) + spent
-            other.event["planned_tm_s"] = new.tm
-            other.event["planned_vm_mps"] = new.v_m
-            other.event["replanned"] += 1
-            other.event["order_changes"] += 1
-            other.event["plan"] = new.case
-            self._move(other, Mode.PLANNED, now, plan=new)
+            if other is not None and other.mode is Mode.PLANNED:
+                self._adopt(other, new, now, 1)
         case = "estimate"
         if kind == "cav":
             case = plan.case if plan is not None else "infeasible"
@@ -1292,7 +1298,7 @@ class ControlLayer:
             "order_changes": 1 if plan is not None and plan.case.startswith("resequenced") else 0,
         }
         self.events.append(event)
-        act = _Active(k, rz, event, None, None, last_speed=speed)
+        act = _Active(k, rz, event, None, None, last_speed=speed, commit_end=commit_end)
         self.active[k] = act
         if plan is not None:
             self._move(act, Mode.PLANNED, now, plan=plan)
@@ -1321,23 +1327,17 @@ class ControlLayer:
         elif act.mode in UNPLANNED:
             self._regainable.pop(k, None)
 
-    def _exit(
-        self, now: float, k: int, decel_after: float | None, next_zone: _RouteZone | None
-    ) -> None:
+    def _exit(self, now: float, k: int, decel_after: float | None) -> None:
         """A vehicle left its merging zone: released (or, with the full policy, following
-        its announced trajectory on to the next zone, ``next_zone``, or while a CAV behind
+        its announced trajectory on to the next zone, or while a CAV behind
         relies on it: `_hold`), and with the deceleration of the stretch ahead (the gentler
         one on the way to an SRZ, where a CAV must arrive in a state its plan can brake
         from)."""
         act = self.active.get(k)
-        if act is not None and act.mode is Mode.MERGING and self.full:
-            self._drop_reliances(act)
-            act.to_next_zone = next_zone is not None
-            act.next_start = math.inf if next_zone is None else next_zone.control_start
-            if act.dependents or next_zone is not None:
-                act.decel_after = decel_after
-                self._move(act, Mode.HOLDING, now)
-                return
+        holds = act is not None and act.mode is Mode.MERGING and self.full
+        if holds and (act.dependents or act.commit_end is not None):
+            self._move(act, Mode.HOLDING, now)
+            return
         if act is not None:
             self._leave_zone(act, now)
         self._set_decel(k, decel_after)
@@ -1355,13 +1355,14 @@ class ControlLayer:
         act.dependents.clear()
         if self._controlled.pop(k, None) is not None and release:
             self._pending.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
-            if act.mode is Mode.HOLDING:
-                self._set_decel(k, act.decel_after)
+            if act.mode is Mode.HOLDING:  # (the full policy's stretches all have |u_min|)
+                self._set_decel(k, -self.u_min)
 
     def vehicle_left(self, k: int) -> None:
         """A vehicle left the network: drop it from any zone it was in."""
         self._guarded.discard(k)
         self._emergency.discard(k)
+        self._approaching.pop(k, None)
         act = self.active.get(k)
         if act is not None:
             self._leave_zone(act, math.nan, release=False)
