@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 from scipy.optimize import minimize
 
 from cavcoord.control.trajectory import (
+    DENSE_PROBES,
     InfeasibleError,
     Limits,
     _capped_braking,
@@ -247,6 +248,27 @@ def test_delayed_when_the_requested_time_is_too_early():
     trajectory = plan(0.0, 0.0, 25.0, 6.0, 150.0, limits, v_terminal_max=18.6)
     assert trajectory.tm > 6.0 and trajectory.case.startswith("delayed")
     assert not trajectory.violations(limits, 18.6)
+
+
+@pytest.mark.parametrize("t0", [0.0, 1158.0, 3599.9])
+def test_the_dense_search_finds_a_window_below_the_latest_feasible_time_at_any_clock(t0):
+    # A 40 m/s main-road CAV 146.9 m before the merge (seed 1, medium volume, t = 1158 s):
+    # merging times up to 4.398 s away are feasible within the limits, and the rear-end check
+    # behind a slow ramp CAV accepts only those past 4.3 s, between the probes 4.22 and 4.41 s.
+    # At t0 = 1158 s the round-off of tm - t0 once ended the search at the 4.22 s probe.
+    limits = Limits(-3.0, 1.5, 5.0, 40.0)
+    p0 = 253.1
+    pz = p0 + 146.9
+
+    def accept(candidate):
+        return candidate.tm - t0 > 4.3
+
+    found = earliest_feasible(
+        t0, p0, 40.0, t0 + 3.6725, pz, limits, None, accept, probes=DENSE_PROBES
+    )
+    assert found is not None
+    assert 4.3 < found.tm - t0 < 4.302
+    assert not found.violations(limits)
 
 
 @settings(max_examples=50, deadline=None)

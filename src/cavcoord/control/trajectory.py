@@ -614,7 +614,9 @@ def earliest_feasible(
         # The merging times feasible within the limits form an interval, and later ones keep
         # larger gaps: the accepted ones may be a narrow window just below the interval's
         # upper end, between two probes. Find that end, and bisect down from there.
-        above = [T for T in (*probes, T_last) if within[-1] < T]
+        # (within holds tm - t0, which differs from its probe by round-off at a large t0:
+        # without the margin that probe itself counted as above, and the search ended there)
+        above = [T for T in (*probes, T_last) if within[-1] + resolution_s < T]
         ok, bad = within[-1], (above[0] if above else within[-1])
         while bad - ok > resolution_s:
             mid = 0.5 * (ok + bad)
