@@ -113,6 +113,7 @@ REGAIN_DELAY_S = 1.0  # ... and merges at most this much later than at its prese
 TRUSTED_CHECK_S = 0.45  # a CAV behind a compatible announced plan looks again after this [s]
 APPROACH_INTERVAL_S = 0.5  # how often a CAV before an inflexible zone checks its entry speed
 APPROACH_DECEL_MPS2 = 1.5  # how hard it slows there [m/s^2]
+CEILING_MARGIN_MPS = 0.5  # a CAV driving W99 this close to the SRZ-approach profile is capped
 
 
 class Mode(StrEnum):
@@ -399,6 +400,19 @@ class ControlLayer:
         )
         # CAVs slowed there: their entry speed and where their control zone starts [m/s, m]
         self._approaching: dict[int, tuple[float, float]] = {}
+        # full policy: per route, the stretches before a speed cap (from the merging-zone exit
+        # of the zone before the SRZ to its control zone: route code, start, end [m], arrival
+        # speed [m/s]) where CAVs driving W99 get a falling maximum speed (`_ceiling`), and
+        # the CAVs that have one now (with the end of their stretch)
+        self._ceilings: list[tuple[int, float, float, float]] = []
+        if self.full:
+            for route, zones in self.route_zones.items():
+                for rz, nxt in zip(zones, zones[1:], strict=False):
+                    if nxt.v_terminal_max is not None and nxt.control_start > rz.merge_end:
+                        code = routes.index(route)
+                        arrival = self._arrival_speed(nxt)
+                        self._ceilings.append((code, rz.merge_end, nxt.control_start, arrival))
+        self._capped: dict[int, float] = {}
         self._next_approach = 0.0
         self._network = (np.empty(0, dtype=np.int64), np.empty(0), np.empty(0))
         self._previous_of = _ByVehicle([], {})  # full policy: the speeds one step earlier
@@ -436,19 +450,23 @@ class ControlLayer:
         if nxt is None:
             v_next, start = v_after, None
         else:
-            v_next, start = nxt.limits.v_max, nxt.control_start
-            if nxt.v_terminal_max is not None:
-                # reachable at half the braking limit: the plans' control is linear in time,
-                # so braking to the cap at 2.4 m/s^2 over the whole zone leaves them only a
-                # narrow window of merging times (they need close to u_min throughout)
-                length = nxt.merge_start - nxt.control_start
-                room = -self.u_min * length
-                v_next = min(v_next, math.sqrt(nxt.v_terminal_max**2 + room))
+            v_next, start = self._arrival_speed(nxt), nxt.control_start
 
         def extend(trajectory: Trajectory) -> Trajectory:
             return with_exit(trajectory, rz.merge_end, start, v_next, decel, -self.u_min, accel)
 
         return extend
+
+    def _arrival_speed(self, nxt: _RouteZone) -> float:
+        """The highest speed a CAV should enter zone ``nxt``'s control zone with (full
+        policy): its limit; before a speed cap (the SRZ) the speed from which the cap is
+        reachable at half the braking limit, 28.2 m/s for the SRZ: the plans' control is
+        linear in time, so braking to the cap at 2.4 m/s^2 over the whole zone leaves them
+        only a narrow window of merging times (they need close to u_min throughout)."""
+        if nxt.v_terminal_max is None:
+            return nxt.limits.v_max
+        room = -self.u_min * (nxt.merge_start - nxt.control_start)
+        return min(nxt.limits.v_max, math.sqrt(nxt.v_terminal_max**2 + room))
 
     # ----------------------------------------------------------------------- the step
 
@@ -488,6 +506,8 @@ class ControlLayer:
         commands += self._creep_guard(index, speeds, leader, previous_speeds)
         if self.full:
             commands += self._braking_guard(index, speeds, leader, previous_speeds)
+            if self._ceilings:
+                commands += self._ceiling()
         approach_due = bool(self._approach_routes) and (
             bool(self._approaching) or now >= self._next_approach
         )
@@ -512,6 +532,37 @@ class ControlLayer:
             self._new_upstream(now, positions_of, speed_of)
         commands += self._pending  # the releases and decelerations of this step's switches
         self._pending = []
+        return commands
+
+    def _ceiling(self) -> list[tuple[str, float, int]]:
+        """Arrive coordinable without a plan (full policy): a CAV that drives W99 on the
+        stretch before a speed reduction zone (it lost its plan in the zone before, or a hold
+        handed it back) gets, as its maximum speed, the exit rule's braking profile at the
+        SRZ-approach deceleration down to the arrival speed at the control zone (28.2 m/s),
+        once it is that fast; W99 still follows its leader under that ceiling. Without it
+        such a CAV reached the SRZ at up to 35 m/s, with no feasible plan from there. Its
+        maximum speed is given back where the stretch ends."""
+        commands = []
+        index, positions, speeds = self._network
+        codes = self._route_code[index]
+        decel = self.srz_approach_decel or -self.u_min
+        on_stretch = set()
+        for code, start, end, arrival in self._ceilings:
+            mask = (codes == code) & self._is_cav[index] & (positions >= start) & (positions < end)
+            for j in np.flatnonzero(mask):
+                k = int(index[j])
+                if k in self._controlled:
+                    continue
+                p, v = float(positions[j]), float(speeds[j])
+                ceiling = math.sqrt(arrival**2 + 2.0 * decel * max(end - p - v * self.step_s, 0.0))
+                if k in self._capped or v > ceiling - CEILING_MARGIN_MPS:
+                    on_stretch.add(k)
+                    self._capped[k] = end
+                    commands.append((self.vehicle_ids[k], ceiling, MODE_MAX_SPEED))
+        for k in [k for k in self._capped if k not in on_stretch]:
+            del self._capped[k]
+            if k in self._slot:
+                commands.append((self.vehicle_ids[k], self.cav_max_speed, MODE_MAX_SPEED))
         return commands
 
     def _creep_guard(self, index, speeds, leader, previous_speeds) -> list[tuple[str, float, int]]:
@@ -1363,6 +1414,7 @@ class ControlLayer:
         self._guarded.discard(k)
         self._emergency.discard(k)
         self._approaching.pop(k, None)
+        self._capped.pop(k, None)
         act = self.active.get(k)
         if act is not None:
             self._leave_zone(act, math.nan, release=False)
