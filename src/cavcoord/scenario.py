@@ -314,6 +314,15 @@ class Coordination(_Frozen):
         description="how far a CAV may fall behind the trajectory it announced before the CAV "
         "behind it stops relying on that trajectory ('full' policy) [m]",
     )
+    crossing_speed_mps: float | None = Field(
+        20.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="the speed a CAV crosses a merging zone without a speed cap (the merge, the "
+        "roundabout) with at least, where its limits allow: a plan whose energy-optimal "
+        "free terminal speed is lower ends at this speed instead ('full' policy; empty: the "
+        "study's free terminal speed everywhere) [m/s]",
+    )
 
 
 class Scenario(_Frozen):

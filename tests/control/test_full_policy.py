@@ -16,6 +16,7 @@ import pytest
 from cavcoord.control.coordinator import OptimalCoordination, ZoneCoordinator, ZoneSpec
 from cavcoord.control.layer import (
     MODE_APPROACH,
+    MODE_MAX_SPEED,
     MODE_PLAN,
     MODE_RELEASE,
     TRANSITIONS,
@@ -297,6 +298,91 @@ def test_the_slow_down_before_the_merge_leaves_a_cav_under_emergency_braking_alo
     layer._next_approach = 0.0
     [(_, _, mode)] = _commands_of(layer._approach(0.4), "cav1")
     assert mode == MODE_APPROACH and 1 in layer._approaching
+
+
+# ------------------------------------------------- arriving coordinable without a plan
+
+
+def _unplanned_cav_towards_the_srz(policy):
+    """A CAV without a plan at the merge (the controller refuses it) drives W99 on to the
+    SRZ at 35 m/s; returns the layer and its commands at 450 m (on the stretch) and at
+    551 m (in the SRZ's control zone)."""
+    layer = _layer(policy, ["cav"], ["main"], _NoPlanFor(refused="cav0"))
+    _step(layer, 0.0, [0], [251.0], [35.0], {})
+    _step(layer, 5.5, [0], [440.0], [35.0], {})  # past the merging zone: between zones
+    on_stretch = _commands_of(_step(layer, 5.8, [0], [450.0], [35.0], {}), "cav0")
+    in_zone = _commands_of(_step(layer, 8.8, [0], [551.0], [28.0], {}), "cav0")
+    return layer, on_stretch, in_zone
+
+
+def test_a_cav_driving_w99_towards_the_srz_is_capped_at_the_exit_rules_braking_profile():
+    layer, on_stretch, in_zone = _unplanned_cav_towards_the_srz("full")
+    # the arrival speed from which 18.6 m/s is reachable at |u_min| / 2 over the SRZ's 150 m
+    arrival = np.sqrt(18.6**2 + 3.0 * 150.0)
+    assert arrival == pytest.approx(28.21, abs=0.01)
+    # at 450 m: the profile at 2.4 m/s^2 down to that speed at 550 m, one step ahead
+    ceiling = np.sqrt(arrival**2 + 2.0 * 2.4 * (550.0 - 450.0 - 35.0 * 0.1))
+    assert ceiling < 35.0 + 0.5
+    assert on_stretch == [("cav0", pytest.approx(ceiling), MODE_MAX_SPEED)]
+    # in the SRZ's control zone its maximum speed is given back (its plan takes over)
+    assert ("cav0", layer.cav_max_speed, MODE_MAX_SPEED) in in_zone
+    assert 0 not in layer._capped
+    # the legacy rule has no ceiling
+    _, on_stretch, in_zone = _unplanned_cav_towards_the_srz("legacy")
+    assert not [c for c in on_stretch + in_zone if c[2] == MODE_MAX_SPEED]
+
+
+def test_a_cav_slower_than_the_profile_or_on_its_plan_gets_no_ceiling():
+    layer = _layer("full", ["cav"], ["main"], _NoPlanFor(refused="cav0"))
+    _step(layer, 0.0, [0], [251.0], [35.0], {})
+    _step(layer, 5.5, [0], [440.0], [30.0], {})
+    # 30 m/s at 450 m is well below the profile there (35.5 m/s): W99 alone
+    assert _commands_of(_step(layer, 5.8, [0], [450.0], [30.0], {}), "cav0") == []
+    assert layer._capped == {}
+
+
+def test_a_driver_waiting_at_its_yield_line_gives_way_to_the_priority_approach():
+    layer = _layer("full", ["cav", "cav"], ["main", "ramp"])
+    ramp = RAMP[0]
+    # stopped 0.5 m before its merging zone: it waits for SUMO's gap acceptance
+    assert layer._gives_way(1, ramp, ramp.merge_start - 0.5, 0.0)
+    # rolling there it cannot stop any more at |u_min| with the margin, and may go
+    assert not layer._gives_way(1, ramp, ramp.merge_start - 0.5, 2.0)
+    # inside its merging zone it is going, stopped or not
+    assert not layer._gives_way(1, ramp, ramp.merge_start + 0.5, 0.0)
+
+
+def _ramp_cav_behind_a_slow_one(crossing_speed, v_ahead=15.0):
+    """Ramp CAV 'a' enters at 15 m/s and crosses at that speed; 'r' enters 3 s later at
+    24 m/s and must wait for it. Returns r's plan."""
+    coordinator = ZoneCoordinator(MERGE, OptimalCoordination(), GAMMA, PHI, through_crossing=True)
+    if crossing_speed is not None:
+        coordinator.crossing_speed_mps["ramp"] = crossing_speed
+    coordinator.enter("a", "cav", "ramp", 0.0, 84.0, v_ahead, 234.0, LIMITS)
+    _, plan, _, _ = coordinator.enter("r", "cav", "ramp", 3.0, 84.0, 24.0, 234.0, LIMITS)
+    return plan
+
+
+def test_a_delayed_crossing_keeps_the_crossing_speed_where_the_limits_allow():
+    free = _ramp_cav_behind_a_slow_one(None)
+    kept = _ramp_cav_behind_a_slow_one(16.0)
+    # the free terminal speed falls with the wait: (3 D / T - v0) / 2
+    assert free.v_m == pytest.approx((3.0 * 150.0 / (free.tm - 3.0) - 24.0) / 2.0)
+    assert free.v_m < 13.0
+    # with the crossing speed: the optimal trajectory with v(tm) fixed at 16 m/s, which also
+    # keeps delta to 'a' a little sooner
+    assert kept.case == "delayed:crossing_speed" and kept.v_m == pytest.approx(16.0)
+    assert kept.tm <= free.tm
+    assert kept.trajectory.position_at(kept.tm) == pytest.approx(234.0)
+    assert not kept.trajectory.violations(LIMITS)
+    # 'a' itself is not asked to speed up to it (it crosses at its entry speed), and where
+    # the limits do not allow it (18 m/s would need more than u_max at the end) the plan is
+    # the free one
+    assert _ramp_cav_behind_a_slow_one(18.0).trajectory == free.trajectory
+    # an unhurried CAV is not touched
+    assert _ramp_cav_behind_a_slow_one(16.0, v_ahead=20.0).trajectory == (
+        _ramp_cav_behind_a_slow_one(None, v_ahead=20.0).trajectory
+    )
 
 
 # ---------------------------------------------------- coordination regained after a yield

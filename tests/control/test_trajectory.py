@@ -328,3 +328,29 @@ def test_the_exact_headway_slack_is_the_least_of_a_dense_sampling(
     # between two samples the slack cannot fall below them by more than one step's change
     step = float(np.abs(np.diff(sampled)).max()) if len(sampled) > 1 else 0.0
     assert slack >= sampled.min() - step - 1e-9
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(8.0, 30.0), st.floats(60.0, 300.0), st.floats(1.0, 3.0), st.floats(5.0, 30.0))
+def test_a_crossing_speed_changes_the_shape_never_the_feasibility(v0, D, stretch, floor):
+    limits = Limits(-3.0, 1.5, 5.0, 40.0)
+    tm = stretch * D / v0
+    free = solve(0.0, 0.0, v0, tm, D, limits)
+    kept = solve(0.0, 0.0, v0, tm, D, limits, v_terminal_min=floor)
+    assert (free is None) == (kept is None)
+    assume(free is not None)
+    target = min(floor, v0)  # never faster than it entered
+    if free.terminal_state()[1] >= target - 1e-9:
+        assert kept.arcs == free.arcs
+    elif kept.case.endswith("crossing_speed"):
+        # the fixed-terminal-speed optimum at that speed: both ends met, within the limits,
+        # and at least the free optimum's cost
+        assert kept.terminal_state()[1] == pytest.approx(target)
+        assert kept.position_at(tm) == pytest.approx(D)
+        assert not kept.violations(limits)
+        assert kept.cost() >= free.cost() - 1e-9
+        if kept.case == "crossing_speed":
+            fixed = unconstrained_fixed(0.0, 0.0, v0, tm, D, target)
+            assert kept.cost() == pytest.approx(fixed.cost())
+    else:
+        assert kept.arcs == free.arcs  # not feasible at that speed: the free optimum

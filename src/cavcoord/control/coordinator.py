@@ -104,6 +104,9 @@ class ZoneEntry:
     # and up to where it is committed to that [m]: the rear-end checks hold that far
     exit_rule: Callable[[Trajectory], Trajectory] | None = None
     commit_end_m: float | None = None
+    # the speed to cross the merging zone with at least, where the limits allow (the 'full'
+    # policy, `ZoneCoordinator.crossing_speed_mps`) [m/s]
+    v_terminal_min: float | None = None
 
     @property
     def predecessor(self) -> Crossing | None:
@@ -374,6 +377,7 @@ def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
             rest = plan(
                 t1, p1, v1, max(tm, earliest), entry.pz, entry.limits, entry.v_terminal_max,
                 accept=RearEndCheck(later), probes=DENSE_PROBES,
+                v_terminal_min=entry.v_terminal_min,
             )  # fmt: skip
             return Trajectory(arcs + rest.arcs, f"recovery:{rest.case}", recovery_end=t1)
     return plan(
@@ -386,6 +390,7 @@ def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
         entry.v_terminal_max,
         accept=check,
         probes=DENSE_PROBES if entry.through_crossing else PROBES,
+        v_terminal_min=entry.v_terminal_min,
     )
 
 
@@ -486,6 +491,9 @@ class ZoneCoordinator:
     # the vehicles of the priority approach still upstream that a CAV of the given approach
     # must leave room for at the given time (`ZoneEntry.reserved`; the 'full' policy)
     reservations: Callable[[str, float], tuple[Reservation, ...]] | None = None
+    # per approach, the speed its CAVs cross the merging zone with at least where the limits
+    # allow (the 'full' policy; absent: free terminal speed) [m/s]
+    crossing_speed_mps: dict[str, float] = field(default_factory=dict)
     # per CAV in the zone: how its trajectory continues past its merging time in what it
     # announces (the queue's crossings carry that); absent: it cruises at v_m
     _exits: dict[str, Announce] = field(default_factory=dict)
@@ -631,6 +639,7 @@ class ZoneCoordinator:
             join_m,
             through_crossing=self.through_crossing,
             reserved=self._reserved(approach, t0),
+            v_terminal_min=self.crossing_speed_mps.get(approach),
         )
 
     def _insert_earlier(self, entry: ZoneEntry):

@@ -177,6 +177,7 @@ def approach_of(zone_kind: str, route: str) -> str:
 
 YIELD_MARGIN_S = 0.3  # yield if an uncoordinated foe may be this close to our window [s]
 BRAKING_LEADER_MPS2 = 0.5  # a leader braking harder than this is assumed to go on (full) [m/s^2]
+WAITING_SPEED_MPS = 0.1  # ... and one slower than this before its merging zone waits there
 GIVE_WAY_MARGIN_M = 2.0  # a minor-approach driver this far short of stopping still gives way
 
 CONFLICTS = {
@@ -284,6 +285,8 @@ class ControlLayer:
     cav_max_speed: float = 200.0 / 3.6
     emergency_decel: float = 9.0  # vehicles.emergency_decel_mps2 [m/s^2]
     leader_tolerance_m: float = 0.5  # coordination.leader_tolerance_m
+    # coordination.crossing_speed_mps [m/s]: None keeps the free terminal speed everywhere
+    crossing_speed: float | None = None
     coordinators: dict[str, ZoneCoordinator] = field(init=False)
     next_boundary: np.ndarray = field(init=False)
     _cursor: np.ndarray = field(init=False)
@@ -413,6 +416,14 @@ class ControlLayer:
                         arrival = self._arrival_speed(nxt)
                         self._ceilings.append((code, rz.merge_end, nxt.control_start, arrival))
         self._capped: dict[int, float] = {}
+        # full policy: where no speed cap ends the zone, plans that would cross slower than
+        # crossing_speed end at that speed if the limits allow (`trajectory.solve`)
+        if self.full and self.crossing_speed is not None:
+            for zones in self.route_zones.values():
+                for rz in zones:
+                    if rz.v_terminal_max is None:
+                        floors = self.coordinators[rz.name].crossing_speed_mps
+                        floors[rz.approach] = min(self.crossing_speed, rz.limits.v_max)
         self._next_approach = 0.0
         self._network = (np.empty(0, dtype=np.int64), np.empty(0), np.empty(0))
         self._previous_of = _ByVehicle([], {})  # full policy: the speeds one step earlier
@@ -1246,6 +1257,8 @@ class ControlLayer:
         its merging zone at |u_min| (after one step, with a margin), and it is braking, or
         still twice that far away. Being able to stop is not enough: SUMO's gap acceptance
         lets a driver go when it judges the gap before a planned CAV large enough."""
+        if speed < WAITING_SPEED_MPS and position < rz.merge_start:
+            return True  # waiting at its yield line: it goes only when SUMO judges the gap
         room = rz.merge_start - position - speed * self.step_s - GIVE_WAY_MARGIN_M
         if room < 0.0 or speed * speed > -2.0 * self.u_min * room:
             return False
@@ -1582,4 +1595,5 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
             route: corridor.route_spans[route][-1].speed_limit_mps for route in corridor.route_zones
         },
         leader_tolerance_m=scenario.coordination.leader_tolerance_m,
+        crossing_speed=scenario.coordination.crossing_speed_mps,
     )

@@ -527,8 +527,14 @@ def solve(
     pz: float,
     limits: Limits,
     v_terminal_max: float | None = None,
+    v_terminal_min: float | None = None,
 ) -> Trajectory | None:
-    """The optimal feasible trajectory reaching pz exactly at tm, or None if there is none."""
+    """The optimal feasible trajectory reaching pz exactly at tm, or None if there is none.
+
+    ``v_terminal_min``: a crossing speed to keep if the limits allow, up to the entry speed
+    v0 (a CAV is not asked to speed up for it). Where the optimum would cross slower, the
+    optimal trajectory with v(tm) fixed at that speed is returned instead if one is feasible
+    (the optimum otherwise): feasibility does not change, only the shape."""
     if tm - t0 <= 0:
         return None
     best: Trajectory | None = None
@@ -538,7 +544,18 @@ def solve(
         if best is None or candidate.cost() < best.cost() - 1e-12:
             best = Trajectory(candidate.arcs, name)
         if name == "unconstrained":
-            return best  # the unconstrained optimum is the optimum when it is feasible
+            break  # the unconstrained optimum is the optimum when it is feasible
+    floor = None if v_terminal_min is None else min(v_terminal_min, v0, limits.v_max)
+    if best is not None and floor is not None and best.terminal_state()[1] < floor - TOL:
+        kept = None
+        for name, candidate in _terminal_candidates(t0, p0, v0, tm, pz, limits, floor):
+            if candidate is None or candidate.violations(limits, v_terminal_max):
+                continue
+            if kept is None or candidate.cost() < kept.cost() - 1e-12:
+                kept = Trajectory(candidate.arcs, name.replace("terminal_speed", "crossing_speed"))
+        return kept or best
+    if best is not None and best.case == "unconstrained":
+        return best
     if best is None and v_terminal_max is not None:
         for name, candidate in _terminal_candidates(t0, p0, v0, tm, pz, limits, v_terminal_max):
             if candidate is None or candidate.violations(limits, v_terminal_max):
@@ -566,6 +583,7 @@ def earliest_feasible(
     accept: Callable[[Trajectory], bool] | None = None,
     resolution_s: float = 1e-3,
     probes: tuple[float, ...] = PROBES,
+    v_terminal_min: float | None = None,
 ) -> Trajectory | None:
     """The feasible trajectory with the earliest merging time at or after ``tm_request``.
 
@@ -582,13 +600,19 @@ def earliest_feasible(
     within = []  # probes feasible within the limits alone (only for the dense search)
 
     def attempt(tm: float) -> Trajectory | None:
-        found = solve(t0, p0, v0, tm, pz, limits, v_terminal_max)
+        found = solve(t0, p0, v0, tm, pz, limits, v_terminal_max, v_terminal_min)
         if found is None:
             return None
-        if accept is not None and not accept(found):
-            within.append(tm - t0)
-            return None
-        return found
+        if accept is None or accept(found):
+            return found
+        if found.case.endswith("crossing_speed"):
+            # the crossing speed is a preference: where it is refused (a slower vehicle
+            # just ahead), the free terminal speed may still be accepted at this time
+            free = solve(t0, p0, v0, tm, pz, limits, v_terminal_max)
+            if free is not None and accept(free):
+                return free
+        within.append(tm - t0)
+        return None
 
     direct = attempt(tm_request)
     if direct is not None:
@@ -649,6 +673,7 @@ def plan(
     v_terminal_max: float | None = None,
     accept: Callable[[Trajectory], bool] | None = None,
     probes: tuple[float, ...] = PROBES,
+    v_terminal_min: float | None = None,
 ) -> Trajectory:
     """The trajectory a CAV drives: optimal for tm_request if feasible, else the earliest later.
 
@@ -657,7 +682,16 @@ def plan(
     that even v_min arrives too early).
     """
     found = earliest_feasible(
-        t0, p0, v0, tm_request, pz, limits, v_terminal_max, accept, probes=probes
+        t0,
+        p0,
+        v0,
+        tm_request,
+        pz,
+        limits,
+        v_terminal_max,
+        accept,
+        probes=probes,
+        v_terminal_min=v_terminal_min,
     )
     if found is None:
         raise InfeasibleError(
