@@ -285,6 +285,21 @@ def test_a_cav_slowed_before_the_merge_is_taken_over_by_its_plan_on_entry():
     assert layer.active[1].mode is Mode.PLANNED and 1 not in layer._approaching
 
 
+def test_a_cav_before_the_merge_slows_down_behind_a_slow_planned_cav_of_its_own_lane():
+    # CAV 0 entered the main road's control zone at 20 m/s; CAV 1, 150 m behind at 40 m/s,
+    # could not keep delta behind it within the zone even braking at u_min: it slows before
+    layer = _layer("full", ["cav", "cav"], ["main", "main"])
+    _step(layer, 0.0, [0], [251.0], [20.0], {})
+    commands = _step(layer, 0.5, [0, 1], [261.0, 110.0], [20.0, 40.0], {"cav1": ("cav0", 146.0)})
+    [(_, speed, mode)] = _commands_of(commands, "cav1")
+    target = layer._approaching[1][0]
+    assert mode == MODE_APPROACH and target < 40.0 - 1.0
+    assert speed == pytest.approx(40.0 - 1.5 * 0.1)
+    # alone on its lane, at 40 m/s, it is left alone
+    layer = _layer("full", ["cav"], ["main"])
+    assert _commands_of(_step(layer, 0.5, [0], [110.0], [40.0], {}), "cav0") == []
+
+
 def test_the_slow_down_before_the_merge_leaves_a_cav_under_emergency_braking_alone():
     layer = _layer("full", ["cav", "cav"], ["ramp", "main"])
     _step(layer, 0.0, [0], [83.5], [20.0], {})

@@ -865,8 +865,9 @@ class ControlLayer:
     def _entry_speed(self, now, route, prz: _RouteZone, position, v, ceiling) -> float | None:
         """The highest entry speed into the control zone, up to ``ceiling``, from which a CAV
         on the stretch before it can still keep delta behind the last planned CAV of the
-        other approach, braking at u_min through the zone if need be (None: ``ceiling``
-        will do)."""
+        other approach, and behind the last planned CAV of its own lane (a CAV ahead that
+        waits for the other approach is slow too), braking at u_min through the zone if need
+        be (None: ``ceiling`` will do)."""
         coordinator = self.coordinators[prz.name]
         spec = coordinator.spec
         earliest = _fastest(now, position, v, prz.merge_start, prz.limits).tm
@@ -877,27 +878,37 @@ class ControlLayer:
             and spec.conflicting(c.approach, prz.approach)
             and c.tm < earliest
         ]
-        if not before:
+        lane = [
+            c for c in coordinator.queue if c.trajectory is not None and c.approach == prz.approach
+        ]
+        if not before and not lane:
             return None
-        ahead = max(before, key=lambda c: c.tm)  # the one that will be just ahead of it
-        offset = (prz.merge_start + prz.join_m) - (ahead.pz + ahead.join_m)
+        ahead = max(before, key=lambda c: c.tm) if before else None  # just ahead of it
+        same = lane[-1] if lane else None  # the last of its lane to enter: physically ahead
         limits = prz.limits
         start = prz.control_start + v * self.step_s
 
-        def fits(v_entry: float) -> bool:
-            slowest = _slowest(
-                now, position, min(v, v_entry) if v_entry > v else v, start, prz.merge_start,
-                limits, v_entry, APPROACH_DECEL_MPS2,
-            )  # fmt: skip
-            if slowest.tm <= ahead.tm:
-                return True
-            follower, end = self._committed(route, prz, slowest)
-            joined = slowest.tm + prz.join_m / max(slowest.terminal_state()[1], 0.1)
+        def keeps(follower, leader, from_s, end) -> bool:
+            offset = (prz.merge_start + prz.join_m) - (leader.pz + leader.join_m)
             slack = gap_slack(
-                follower, ahead.trajectory, offset, self.vehicle_length, self.gamma,
-                self.phi, joined, max(joined, end),
+                follower, leader.trajectory, offset, self.vehicle_length, self.gamma,
+                self.phi, from_s, max(from_s, end),
             )  # fmt: skip
             return slack >= RESERVATION_MARGIN_M
+
+        def fits(v_entry: float) -> bool:
+            slowest = _slowest(
+                now, position, v, start, prz.merge_start, limits, v_entry, APPROACH_DECEL_MPS2
+            )
+            follower, end = self._committed(route, prz, slowest)
+            if same is not None:
+                entered = follower.time_at(start, now, slowest.tm)
+                if not keeps(follower, same, entered, end):
+                    return False
+            if ahead is None or slowest.tm <= ahead.tm:
+                return True
+            joined = slowest.tm + prz.join_m / max(slowest.terminal_state()[1], 0.1)
+            return keeps(follower, ahead, joined, end)
 
         if fits(ceiling):
             return None
