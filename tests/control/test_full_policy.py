@@ -325,7 +325,7 @@ def _unplanned_cav_towards_the_srz(policy):
     layer = _layer(policy, ["cav"], ["main"], _NoPlanFor(refused="cav0"))
     _step(layer, 0.0, [0], [251.0], [35.0], {})
     _step(layer, 5.5, [0], [440.0], [35.0], {})  # past the merging zone: between zones
-    on_stretch = _commands_of(_step(layer, 5.8, [0], [450.0], [35.0], {}), "cav0")
+    on_stretch = _commands_of(_step(layer, 6.0, [0], [450.0], [35.0], {}), "cav0")
     in_zone = _commands_of(_step(layer, 8.8, [0], [551.0], [28.0], {}), "cav0")
     return layer, on_stretch, in_zone
 
@@ -352,7 +352,7 @@ def test_a_cav_slower_than_the_profile_or_on_its_plan_gets_no_ceiling():
     _step(layer, 0.0, [0], [251.0], [35.0], {})
     _step(layer, 5.5, [0], [440.0], [30.0], {})
     # 30 m/s at 450 m is well below the profile there (35.5 m/s): W99 alone
-    assert _commands_of(_step(layer, 5.8, [0], [450.0], [30.0], {}), "cav0") == []
+    assert _commands_of(_step(layer, 6.0, [0], [450.0], [30.0], {}), "cav0") == []
     assert layer._capped == {}
 
 

@@ -38,6 +38,7 @@ from cavcoord.control.schedule import (
 )
 from cavcoord.control.trajectory import (
     DENSE_PROBES,
+    DENSE_RESOLUTION_S,
     PROBES,
     Arc,
     InfeasibleError,
@@ -377,7 +378,7 @@ def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
             rest = plan(
                 t1, p1, v1, max(tm, earliest), entry.pz, entry.limits, entry.v_terminal_max,
                 accept=RearEndCheck(later), probes=DENSE_PROBES,
-                v_terminal_min=entry.v_terminal_min,
+                v_terminal_min=entry.v_terminal_min, resolution_s=DENSE_RESOLUTION_S,
             )  # fmt: skip
             return Trajectory(arcs + rest.arcs, f"recovery:{rest.case}", recovery_end=t1)
     return plan(
@@ -391,6 +392,7 @@ def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
         accept=check,
         probes=DENSE_PROBES if entry.through_crossing else PROBES,
         v_terminal_min=entry.v_terminal_min,
+        resolution_s=DENSE_RESOLUTION_S if entry.through_crossing else 1e-3,
     )
 
 

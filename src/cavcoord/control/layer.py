@@ -114,6 +114,7 @@ TRUSTED_CHECK_S = 0.45  # a CAV behind a compatible announced plan looks again a
 APPROACH_INTERVAL_S = 0.5  # how often a CAV before an inflexible zone checks its entry speed
 APPROACH_DECEL_MPS2 = 1.5  # how hard it slows there [m/s^2]
 CEILING_MARGIN_MPS = 0.5  # a CAV driving W99 this close to the SRZ-approach profile is capped
+CEILING_INTERVAL_S = 0.5  # how often CAVs on that stretch are looked at
 
 
 class Mode(StrEnum):
@@ -415,7 +416,8 @@ class ControlLayer:
                         code = routes.index(route)
                         arrival = self._arrival_speed(nxt)
                         self._ceilings.append((code, rz.merge_end, nxt.control_start, arrival))
-        self._capped: dict[int, float] = {}
+        self._capped: dict[int, tuple[float, float]] = {}
+        self._next_ceiling = 0.0
         # full policy: where no speed cap ends the zone, plans that would cross slower than
         # crossing_speed end at that speed if the limits allow (`trajectory.solve`)
         if self.full and self.crossing_speed is not None:
@@ -518,7 +520,7 @@ class ControlLayer:
         if self.full:
             commands += self._braking_guard(index, speeds, leader, previous_speeds)
             if self._ceilings:
-                commands += self._ceiling()
+                commands += self._ceiling(now)
         approach_due = bool(self._approach_routes) and (
             bool(self._approaching) or now >= self._next_approach
         )
@@ -545,7 +547,7 @@ class ControlLayer:
         self._pending = []
         return commands
 
-    def _ceiling(self) -> list[tuple[str, float, int]]:
+    def _ceiling(self, now: float) -> list[tuple[str, float, int]]:
         """Arrive coordinable without a plan (full policy): a CAV that drives W99 on the
         stretch before a speed reduction zone (it lost its plan in the zone before, or a hold
         handed it back) gets, as its maximum speed, the exit rule's braking profile at the
@@ -555,25 +557,32 @@ class ControlLayer:
         maximum speed is given back where the stretch ends."""
         commands = []
         index, positions, speeds = self._network
-        codes = self._route_code[index]
         decel = self.srz_approach_decel or -self.u_min
-        on_stretch = set()
-        for code, start, end, arrival in self._ceilings:
-            mask = (codes == code) & self._is_cav[index] & (positions >= start) & (positions < end)
-            for j in np.flatnonzero(mask):
-                k = int(index[j])
-                if k in self._controlled:
-                    continue
-                p, v = float(positions[j]), float(speeds[j])
-                ceiling = math.sqrt(arrival**2 + 2.0 * decel * max(end - p - v * self.step_s, 0.0))
-                if k in self._capped or v > ceiling - CEILING_MARGIN_MPS:
-                    on_stretch.add(k)
-                    self._capped[k] = end
-                    commands.append((self.vehicle_ids[k], ceiling, MODE_MAX_SPEED))
-        for k in [k for k in self._capped if k not in on_stretch]:
-            del self._capped[k]
-            if k in self._slot:
-                commands.append((self.vehicle_ids[k], self.cav_max_speed, MODE_MAX_SPEED))
+        if now >= self._next_ceiling:  # new candidates every CEILING_INTERVAL_S
+            self._next_ceiling = now + CEILING_INTERVAL_S
+            codes = self._route_code[index]
+            for code, start, end, arrival in self._ceilings:
+                mask = (codes == code) & self._is_cav[index]
+                mask &= (positions >= start) & (positions < end)
+                for j in np.flatnonzero(mask):
+                    k = int(index[j])
+                    if k in self._capped or k in self._controlled:
+                        continue
+                    p, v = float(positions[j]), float(speeds[j])
+                    if v > _ceiling_speed(arrival, decel, end - p - v * self.step_s) - (
+                        CEILING_MARGIN_MPS
+                    ):
+                        self._capped[k] = (end, arrival)
+        for k, (end, arrival) in list(self._capped.items()):
+            j = self._slot.get(k)
+            if j is None or k in self._controlled or positions[j] >= end:
+                del self._capped[k]
+                if j is not None:
+                    commands.append((self.vehicle_ids[k], self.cav_max_speed, MODE_MAX_SPEED))
+                continue
+            p, v = float(positions[j]), float(speeds[j])
+            ceiling = _ceiling_speed(arrival, decel, end - p - v * self.step_s)
+            commands.append((self.vehicle_ids[k], ceiling, MODE_MAX_SPEED))
         return commands
 
     def _creep_guard(self, index, speeds, leader, previous_speeds) -> list[tuple[str, float, int]]:
@@ -1511,6 +1520,11 @@ def _slowest(
         pieces += [(braking, -b, 0.0), ((length - ramp) / limits.v_min, 0.0, 0.0)]
     arcs = chain_arcs(now, position, v, pieces)
     return Trajectory(arcs or (Arc(now, now + 1e-6, position, v, 0.0, 0.0),), "slowest")
+
+
+def _ceiling_speed(arrival: float, decel: float, room: float) -> float:
+    """The braking profile's speed ``room`` metres before the end of the stretch [m/s]."""
+    return math.sqrt(arrival * arrival + 2.0 * decel * max(room, 0.0))
 
 
 def _cruise(now: float, v: float) -> Trajectory:

@@ -570,6 +570,9 @@ PROBES = (1.02, 1.1, 1.25, 1.5, 2.0, 3.0, 5.0)
 DENSE_PROBES = (1.02, 1.05, 1.1, 1.15, 1.2, 1.25, 1.3, 1.4, 1.5, 1.65, 1.8, 2.0, 2.5, 3.0, 4.0, 5.0)
 """Finer probes: where feasible merging times form a narrow window (braking from a high speed
 to a speed cap, a slot between reserved crossings), coarse probes can miss it."""
+DENSE_RESOLUTION_S = 0.01
+"""How close to the earliest accepted merging time the full policy's search ends [s]: each
+halving costs a trajectory and its rear-end checks, and coverage allows 0.2 s."""
 
 
 def earliest_feasible(
@@ -674,6 +677,7 @@ def plan(
     accept: Callable[[Trajectory], bool] | None = None,
     probes: tuple[float, ...] = PROBES,
     v_terminal_min: float | None = None,
+    resolution_s: float = 1e-3,
 ) -> Trajectory:
     """The trajectory a CAV drives: optimal for tm_request if feasible, else the earliest later.
 
@@ -692,6 +696,7 @@ def plan(
         accept,
         probes=probes,
         v_terminal_min=v_terminal_min,
+        resolution_s=resolution_s,
     )
     if found is None:
         raise InfeasibleError(
