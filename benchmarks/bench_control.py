@@ -16,6 +16,10 @@ times `floor_loop.py` on the same replay files: libsumo stepping and reading eve
 speed and odometer each step, the least any per-step Python controller pays.
 
     python benchmarks/bench_control.py [--repeats 3] [--duration 3600] [--penetrations 0,50,100]
+                                       [--policy full|legacy|both]
+
+With ``--policy both`` the two coordination policies alternate too (the issue of full
+coordination asks that the full policy be no slower at 100 % than the legacy one).
 """
 
 from __future__ import annotations
@@ -44,14 +48,17 @@ def main() -> None:
     parser.add_argument("--volume", default="high")
     parser.add_argument("--record-interval", type=float, default=1.0)
     parser.add_argument("--penetrations", default="0,50,100", help="comma-separated [%%]")
+    parser.add_argument("--policy", default="full", choices=["full", "legacy", "both"])
     args = parser.parse_args()
     penetrations = [float(p) for p in args.penetrations.split(",")]
+    policies = ["full", "legacy"] if args.policy == "both" else [args.policy]
+    cases = [(policy, p) for policy in policies for p in penetrations]
 
     work = Path(tempfile.mkdtemp(prefix="cavcoord-bench-control-"))
 
-    def cavcoord(penetration: float, out: Path) -> list[str]:
+    def cavcoord(penetration: float, out: Path, policy: str = "full") -> list[str]:
         return [
-            *(sys.executable, "-m", "cavcoord.cli", "run", "--quiet"),
+            *(sys.executable, "-m", "cavcoord.cli", "run", "--quiet", "--policy", policy),
             *("--volume", args.volume, "--penetration", f"{penetration:g}"),
             *("--duration", f"{args.duration:g}", "--record-interval", f"{args.record_interval:g}"),
             *("--out", str(out)),
@@ -59,11 +66,11 @@ def main() -> None:
 
     try:
         timed(cavcoord(penetrations[0], work / "warm"))  # warm the network cache
-        runs: dict[float, list[dict]] = {p: [] for p in penetrations}
+        runs: dict[tuple[str, float], list[dict]] = {case: [] for case in cases}
         for k in range(args.repeats):
-            for p in penetrations:  # interleaved: a noisy machine hits every case alike
-                out = work / f"p{p:g}-{k}"
-                wall, memory = timed(cavcoord(p, out))
+            for policy, p in cases:  # interleaved: a noisy machine hits every case alike
+                out = work / f"{policy}-p{p:g}-{k}"
+                wall, memory = timed(cavcoord(p, out, policy))
                 meta = json.loads((out / "run.json").read_text())
                 replay = out / "sumo" / "replay.sumocfg"
                 tripinfo = work / f"bare-p{p:g}-{k}.xml"
@@ -74,7 +81,7 @@ def main() -> None:
                     ]
                 )
                 floor, _ = timed([sys.executable, str(FLOOR_LOOP), str(replay)])
-                runs[p].append(
+                runs[(policy, p)].append(
                     {
                         "wall": wall,
                         "floor": floor,
@@ -97,10 +104,11 @@ def main() -> None:
         f"ratios are medians of per-pair ratios"
     )
     print(
-        f"{'CAV %':>5} {'veh':>6} {'whole s':>8} {'sim s':>7} {'sumo s':>7} {'whole/x':>8} "
+        f"{'policy':>6} {'CAV %':>5} {'veh':>6} {'whole s':>8} {'sim s':>7} {'sumo s':>7} "
+        f"{'whole/x':>8} "
         f"{'sim/x':>6} {'peak MB':>8} {'sumo MB':>8} {'us/ctl-step':>11} {'ctrl %':>7}"
     )
-    for p, rows in runs.items():
+    for (policy, p), rows in runs.items():
         whole = [r["wall"] / r["bare"] for r in rows]
         inner = [r["wall_s"] / r["bare"] for r in rows]
         costs = [
@@ -111,16 +119,18 @@ def main() -> None:
         cost = f"{median(costs):11.2f}" if costs else f"{'n/a':>11}"
         share = median(r["control_wall_s"] / r["wall_s"] * 100.0 for r in rows)
         print(
-            f"{p:5g} {rows[0]['vehicles_scheduled']:6d} {median(r['wall'] for r in rows):8.2f} "
+            f"{policy:>6} {p:5g} {rows[0]['vehicles_scheduled']:6d} "
+            f"{median(r['wall'] for r in rows):8.2f} "
             f"{median(r['wall_s'] for r in rows):7.2f} {median(r['bare'] for r in rows):7.2f} "
             f"{median(whole):8.2f} {median(inner):6.2f} {max(r['mem'] for r in rows):8.0f} "
             f"{max(r['bare_mem'] for r in rows):8.0f} {cost} {share:7.1f}"
         )
     print(
-        f"\n{'CAV %':>5} {'traffic x':>9} {'us/veh-step in our steps':>25} {'bare whole':>10} "
+        f"\n{'policy':>6} {'CAV %':>5} {'traffic x':>9} {'us/veh-step in our steps':>25} "
+        f"{'bare whole':>10} "
         f"{'whole / (sumo x traffic)':>25} {'floor / sumo':>12} {'whole / floor':>13}"
     )
-    for p, rows in runs.items():
+    for (policy, p), rows in runs.items():
         factor = [r["vehicle_steps"] / r["bare_vehicle_steps"] for r in rows]
         ours = [r["sumo_step_wall_s"] / r["vehicle_steps"] * 1e6 for r in rows]
         theirs = [r["bare"] / r["bare_vehicle_steps"] * 1e6 for r in rows]
@@ -128,13 +138,22 @@ def main() -> None:
         floor = [r["floor"] / r["bare"] for r in rows]
         over_floor = [r["wall"] / r["floor"] for r in rows]
         print(
-            f"{p:5g} {median(factor):9.2f} {median(ours):25.2f} {median(theirs):10.2f} "
+            f"{policy:>6} {p:5g} {median(factor):9.2f} {median(ours):25.2f} {median(theirs):10.2f} "
             f"{median(equal):25.2f} {median(floor):12.2f} {median(over_floor):13.2f}"
         )
-    if 100.0 in runs:
-        ratio = median(r["wall"] / r["bare"] for r in runs[100.0])
-        verdict = "met" if ratio <= 2.0 else "NOT met"
-        print(f"target (whole command at most 2x bare SUMO at 100 %): {ratio:.2f} x, {verdict}")
+    for policy in policies:
+        if (policy, 100.0) in runs:
+            ratio = median(r["wall"] / r["bare"] for r in runs[(policy, 100.0)])
+            verdict = "met" if ratio <= 2.0 else "NOT met"
+            print(
+                f"target (whole command at most 2x bare SUMO at 100 %), {policy}: "
+                f"{ratio:.2f} x, {verdict}"
+            )
+    if len(policies) == 2 and ("full", 100.0) in runs:
+        pairs = zip(runs[("full", 100.0)], runs[("legacy", 100.0)], strict=True)
+        slower = median(f["wall"] / g["wall"] for f, g in pairs)
+        verdict = "met" if slower <= 1.0 else "NOT met"
+        print(f"full against legacy at 100 % (no slower, issue 11): {slower:.2f} x, {verdict}")
 
 
 def vehicle_steps(tripinfo: Path, step_s: float) -> int:

@@ -99,6 +99,10 @@ BAD_FILES = {
         ["SRZ control zone"],
     ),
     "malformed toml": ("[merge\nx = 1\n", ["not valid TOML"]),
+    "negative crossing speed": (
+        "[coordination]\ncrossing_speed_mps = -1.0\n",
+        ["coordination.crossing_speed_mps", "-1.0", "at least 0"],
+    ),
     "SRZ approach harsher than u_min": (
         "[vehicles]\ncav_decel_mps2 = 3.5\n",
         ["vehicles", "cav_decel_mps2 = 3.5", "|u_min_mps2| = 3"],

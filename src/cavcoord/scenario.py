@@ -316,11 +316,11 @@ class Coordination(_Frozen):
     )
     crossing_speed_mps: float | None = Field(
         20.0,
-        gt=0,
+        ge=0,
         allow_inf_nan=False,
         description="the speed a CAV crosses a merging zone without a speed cap (the merge, the "
         "roundabout) with at least, where its limits allow: a plan whose energy-optimal "
-        "free terminal speed is lower ends at this speed instead ('full' policy; empty: the "
+        "free terminal speed is lower ends at this speed instead ('full' policy; 0: the "
         "study's free terminal speed everywhere) [m/s]",
     )
 

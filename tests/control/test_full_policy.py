@@ -43,7 +43,7 @@ MAIN = [
 RAMP = [_RouteZone("merge", "ramp", 83.0, 233.0, 263.0, LIMITS, None)]
 
 
-def _layer(policy, kinds, routes, controller=None):
+def _layer(policy, kinds, routes, controller=None, **options):
     return ControlLayer(
         zones=[MERGE, SRZ],
         route_zones={"main": MAIN, "ramp": RAMP},
@@ -58,6 +58,7 @@ def _layer(policy, kinds, routes, controller=None):
         srz_approach_decel=2.4,
         policy=policy,
         controller=controller or OptimalCoordination(),
+        **options,
     )
 
 
@@ -365,6 +366,17 @@ def test_a_driver_waiting_at_its_yield_line_gives_way_to_the_priority_approach()
     assert not layer._gives_way(1, ramp, ramp.merge_start - 0.5, 2.0)
     # inside its merging zone it is going, stopped or not
     assert not layer._gives_way(1, ramp, ramp.merge_start + 0.5, 0.0)
+
+
+def test_the_crossing_speed_applies_where_no_speed_cap_ends_the_zone_and_0_turns_it_off():
+    layer = _layer("full", ["cav"], ["main"], crossing_speed=20.0)
+    assert layer.coordinators["merge"].crossing_speed_mps == {"main": 20.0, "ramp": 20.0}
+    assert layer.coordinators["speed_reduction"].crossing_speed_mps == {}
+    for off in (0.0, None):
+        layer = _layer("full", ["cav"], ["main"], crossing_speed=off)
+        assert layer.coordinators["merge"].crossing_speed_mps == {}
+    layer = _layer("legacy", ["cav"], ["main"], crossing_speed=20.0)
+    assert layer.coordinators["merge"].crossing_speed_mps == {}
 
 
 def _ramp_cav_behind_a_slow_one(crossing_speed, v_ahead=15.0):

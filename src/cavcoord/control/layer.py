@@ -420,7 +420,7 @@ class ControlLayer:
         self._next_ceiling = 0.0
         # full policy: where no speed cap ends the zone, plans that would cross slower than
         # crossing_speed end at that speed if the limits allow (`trajectory.solve`)
-        if self.full and self.crossing_speed is not None:
+        if self.full and self.crossing_speed:  # (None or 0: the free terminal speed)
             for zones in self.route_zones.values():
                 for rz in zones:
                     if rz.v_terminal_max is None:
