@@ -6,13 +6,21 @@ import numpy as np
 import pandas as pd
 import pytest
 from helpers import deterministic_drivers, lone_vehicle
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.integrate import quad
 
 from cavcoord.fuel import (
+    SEGMENT_M,
     FuelMeter,
+    RoutePieces,
+    cruise_rate,
     fuel_economy_km_per_l,
     fuel_rate,
     km_per_l_to_mpg,
     step_fuel_ml,
+    step_fuel_parts_ml,
+    traction_rate,
 )
 from cavcoord.scenario import Fuel
 
@@ -86,6 +94,56 @@ def test_meter_batches_sum_like_single_steps():
     np.testing.assert_allclose(meter.flush(), expected, rtol=1e-12)
 
 
+@settings(max_examples=100, deadline=None)
+@given(st.floats(0.0, 40.0), st.floats(-9.0, 3.0), st.floats(0.05, 5.0), st.booleans())
+def test_cruise_and_traction_are_the_exact_integrals_of_their_terms(v0, u, dt, gated):
+    model = GATED if gated else UNGATED
+    v1 = max(v0 + u * dt, 0.0)
+    u = (v1 - v0) / dt
+    cruise, traction = step_fuel_parts_ml(v0, v1, dt, model)
+    # against a numerical integral of each term along the linear speed
+    expected_cruise = quad(lambda t: float(cruise_rate(v0 + u * t, model)), 0.0, dt)[0]
+    expected_traction = quad(lambda t: float(traction_rate(v0 + u * t, u, model)), 0.0, dt)[0]
+    assert cruise == pytest.approx(expected_cruise, rel=1e-9, abs=1e-12)
+    assert traction == pytest.approx(expected_traction, rel=1e-9, abs=1e-12)
+    assert cruise + traction == pytest.approx(float(step_fuel_ml(v0, v1, dt, model)), rel=1e-12)
+    if gated and u <= 0:
+        assert traction == 0.0
+
+
+def test_the_meter_splits_fuel_into_pieces_that_add_up_to_each_vehicle():
+    # two routes: 0 cut at 50 m steps and a zone at 120-150-160 m, 1 at 50 m steps only
+    pieces = RoutePieces(
+        np.array([0, 1, 0]),
+        {0: np.array([0.0, 50.0, 100.0, 120.0, 150.0, 160.0, 200.0]), 1: np.array([0, 50, 100.0])},
+        {0: [("", "")] * 6, 1: [("", "")] * 2},
+    )
+    assert pieces.count == 6
+    np.testing.assert_array_equal(
+        pieces.locate(np.array([0, 0, 0, 1, 1]), np.array([0.0, 49.9, 155.0, 75.0, 130.0])),
+        [0, 0, 4, 1, 1],  # past the last cut: the last piece
+    )
+    meter = FuelMeter(3, 0.1, GATED, batch_rows=5, pieces=pieces)
+    rng = np.random.default_rng(7)
+    position = np.zeros(3)
+    speed = np.array([20.0, 10.0, 30.0])
+    for _ in range(60):
+        new = np.clip(speed + rng.uniform(-0.3, 0.15, 3), 0, None)
+        position += 0.5 * (speed + new) * 0.1
+        meter.add(np.arange(3), speed, new, position.copy())
+        speed = new
+    meter.flush()
+    np.testing.assert_allclose(
+        meter.piece_cruise_ml.sum(axis=1) + meter.piece_traction_ml.sum(axis=1),
+        meter.total_ml,
+        rtol=1e-12,
+    )
+    # vehicle 2 drove about 170 m: its fuel lies in the pieces it passed, none beyond
+    used = np.flatnonzero(meter.piece_cruise_ml[2] > 0)
+    assert used[0] == 0 and used[-1] == pieces.locate(np.array([2]), position[2:] - 1.0)[0]
+    assert SEGMENT_M == 50.0
+
+
 def test_fuel_economy_units():
     assert fuel_economy_km_per_l(10_000.0, 1_000.0) == pytest.approx(10.0)  # 10 km on 1 L
     assert np.isnan(fuel_economy_km_per_l(100.0, 0.0))
@@ -125,3 +183,21 @@ def test_high_volume_fuel_columns(high_run):
     main = served[(served["route"] == "main") & (served["status"] == "arrived")]
     economy = main["distance_m"].sum() / main["fuel_ml"].sum()
     assert 5.0 < economy < 20.0
+    # cruise + traction is each vehicle's fuel, and its pieces add up to it
+    np.testing.assert_allclose(
+        served["fuel_cruise_ml"] + served["fuel_traction_ml"], served["fuel_ml"], rtol=1e-12
+    )
+    assert (served["fuel_traction_ml"] >= 0).all()
+    pieces = result.fuel_segments.to_pandas()
+    summed = pieces.groupby("vehicle_id")[["fuel_cruise_ml", "fuel_traction_ml"]].sum()
+    per_vehicle = served.set_index("vehicle_id")
+    np.testing.assert_allclose(
+        summed.sum(axis=1).reindex(per_vehicle.index), per_vehicle["fuel_ml"], rtol=1e-9
+    )
+    # pieces lie on their routes, within one 50 m segment, and name the zone part they are in
+    assert (pieces["start_m"] >= pieces["segment_m"]).all()
+    assert (pieces["end_m"] <= pieces["segment_m"] + 50.0 + 1e-9).all()
+    merging = pieces[(pieces["zone"] == "merge") & (pieces["part"] == "merging")]
+    on_main = merging[merging["route"] == "main"]
+    assert not on_main.empty and on_main["start_m"].min() >= 400.0 - 1e-9
+    assert on_main["end_m"].max() <= 430.0 + 1e-9

@@ -46,8 +46,15 @@ TINY_CLI = [
     "--warmup",
     "60",
 ]
-TABLES = ["T1", "T2", "fuel_economy_change", "travel_time_change", "average_speed_change"]
-FIGURES = ["F1", "F2", "F3", "F4", "F5", "F6", "travel_time_distribution"]
+TABLES = [
+    "T1",
+    "T2",
+    "fuel_economy_change",
+    "travel_time_change",
+    "average_speed_change",
+    "fuel_places",
+]
+FIGURES = ["F1", "F2", "F3", "F4", "F5", "F6", "F7", "travel_time_distribution"]
 
 
 def _tiny():
@@ -62,7 +69,7 @@ def _run_study(out: Path, workers: int = 2, **kwargs):
 def _tables_of(run_dir: Path) -> dict[str, pd.DataFrame]:
     return {
         name: pq.read_table(run_dir / f"{name}.parquet").to_pandas()
-        for name in ("vehicles", "events", "trajectories", "collisions")
+        for name in ("vehicles", "events", "trajectories", "collisions", "fuel_segments")
     }
 
 
@@ -273,6 +280,27 @@ def test_report_tables_match_the_runs(tiny_study):
     expected = 100 * (economy("high-p100-s1") / economy("high-p000-s1") - 1)
     assert row["mean"] == pytest.approx(expected, rel=1e-9)
     assert row["seeds"] == 1
+
+
+@pytest.mark.sumo
+def test_where_the_fuel_goes_adds_up_to_each_runs_fuel_per_vehicle(tiny_study):
+    """The per-place means of fuel_places pool the runs' pieces: over the segments (and over
+    the zone parts) they add up to the test route's mean fuel per arrived vehicle."""
+    out, _ = tiny_study
+    places = pd.read_csv(out / "tables" / "fuel_places.csv")
+    v = pq.read_table(out / "runs" / "high-p100-s1" / "vehicles.parquet").to_pandas()
+    v = v[(v["route"] == "main") & (v["scheduled_s"] >= 60) & (v["status"] == "arrived")]
+    mine = places[(places["volume"] == "high") & (places["penetration"] == 100)]
+    mine = mine[mine["kind"] == "all"]
+    for place in ("segment", "zone"):
+        rows = mine[mine["place"] == place]
+        total = rows["fuel_cruise_ml_per_vehicle"] + rows["fuel_traction_ml_per_vehicle"]
+        assert total.sum() == pytest.approx(v["fuel_ml"].mean(), rel=1e-9)
+        traction = rows["fuel_traction_ml_per_vehicle"].sum()
+        assert traction == pytest.approx(v["fuel_traction_ml"].mean(), rel=1e-9)
+    zones = set(mine.loc[mine["place"] == "zone", "zone"])
+    assert zones == {"merge", "speed_reduction", "roundabout", "between"}
+    assert sorted(mine.loc[mine["place"] == "segment", "segment_m"])[:2] == [0.0, 50.0]
 
 
 @pytest.mark.sumo

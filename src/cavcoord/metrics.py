@@ -215,6 +215,39 @@ COVERAGE_EXCLUDED = ("unfinished", "hdv")
 that had not crossed their merging zone when the run ended."""
 
 
+def fuel_by_segment(
+    vehicles: pd.DataFrame,
+    segments: pd.DataFrame,
+    warmup_s: float = 0.0,
+    route: str = ROUTE_MAIN,
+) -> pd.DataFrame:
+    """Where the fuel goes: per vehicle kind ("all", "hdv", "cav") and place, the cruise and
+    traction fuel (metres of its route) summed over the arrived vehicles of ``route``
+    scheduled at or after the warm-up, with their number, so that means pool over runs.
+
+    A place is a 50 m segment (``place`` = 'segment', ``segment_m`` its start) or a part of a
+    zone (``place`` = 'zone', ``zone`` and ``part`` = 'control' or 'merging'; between zones:
+    zone 'between')."""
+    chosen = selected_vehicles(vehicles, warmup_s, route)
+    chosen = chosen[chosen["status"] == "arrived"]
+    ids = set(chosen["vehicle_id"].astype(str))
+    pieces = segments[segments["vehicle_id"].astype(str).isin(ids)]
+    parts = ["fuel_cruise_ml", "fuel_traction_ml"]
+    rows = []
+    for kind in KINDS:
+        mine = _of_kind(pieces, kind)
+        count = len(_of_kind(chosen, kind))
+        by_segment = mine.groupby("segment_m")[parts].sum().reset_index()
+        by_segment = by_segment.assign(place="segment", zone="", part="")
+        zones = mine.assign(zone=mine["zone"].replace("", "between"))
+        by_zone = zones.groupby(["zone", "part"])[parts].sum().reset_index()
+        by_zone = by_zone.assign(place="zone", segment_m=np.nan)
+        both = pd.concat([by_segment, by_zone], ignore_index=True)
+        rows.append(both.assign(kind=kind, vehicles=count))
+    columns = ["kind", "place", "segment_m", "zone", "part", "vehicles", *parts]
+    return pd.concat(rows, ignore_index=True)[columns]
+
+
 def coverage(events: pd.DataFrame) -> pd.DataFrame:
     """The coordination coverage of a run: per zone (and "all"), the CAV zone passages that
     count, the share of them that were coordinated (crossed the merging zone on a plan within

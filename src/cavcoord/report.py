@@ -34,10 +34,12 @@ import pandas as pd  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 
+from cavcoord.fuel import SEGMENT_M  # noqa: E402
 from cavcoord.metrics import (  # noqa: E402
     CHANGE_COLUMNS,
     changes_against_baseline,
     coverage,
+    fuel_by_segment,
     run_metrics,
     selected_vehicles,
     speed_profile,
@@ -67,6 +69,8 @@ class StudyResults:
     travel_times: pd.DataFrame  # volume, penetration, seed, kind, travel_time_s
     # volume, penetration, seed, zone, passages, coordinated, lost_<reason> (metrics.coverage)
     coverage: pd.DataFrame = field(default_factory=pd.DataFrame)
+    # volume, penetration, seed + metrics.fuel_by_segment columns (runs that have the table)
+    fuel_places: pd.DataFrame = field(default_factory=pd.DataFrame)
 
 
 def gather(folder: Path) -> StudyResults:
@@ -77,7 +81,7 @@ def gather(folder: Path) -> StudyResults:
     resolved = store.load_definition()
     manifest = store.read_manifest()
     warmup = resolved.study.warmup_s
-    runs, profiles, times, covered = [], [], [], []
+    runs, profiles, times, covered, places = [], [], [], [], []
     for row in manifest[manifest["status"] == "ok"].itertuples(index=False):
         run_dir = store.resolve(row.run_dir)
         key = {"volume": row.volume, "penetration": row.penetration, "seed": row.seed}
@@ -93,6 +97,9 @@ def gather(folder: Path) -> StudyResults:
         metrics = run_metrics(vehicles, events, warmup)
         runs.append(metrics.assign(**key, collisions=collisions))
         covered.append(coverage(events).assign(**key))
+        if (run_dir / "fuel_segments.parquet").exists():
+            segments = pq.read_table(run_dir / "fuel_segments.parquet").to_pandas()
+            places.append(fuel_by_segment(vehicles, segments, warmup).assign(**key))
         trajectories = _read_trajectories(run_dir)
         profiles.append(speed_profile(trajectories, vehicles, warmup, PROFILE_BIN_M).assign(**key))
         done = selected_vehicles(vehicles, warmup)
@@ -110,6 +117,7 @@ def gather(folder: Path) -> StudyResults:
         profiles=pd.concat(profiles, ignore_index=True),
         travel_times=pd.concat(times, ignore_index=True),
         coverage=pd.concat(covered, ignore_index=True).fillna(0),
+        fuel_places=pd.concat(places, ignore_index=True) if places else pd.DataFrame(),
     )
 
 
@@ -287,6 +295,97 @@ def figure_f4(results: StudyResults, folder: Path) -> list[Path]:
     ax.grid(alpha=0.3)
     fig.tight_layout()
     return _save(fig, folder, "F4")
+
+
+FUEL_RATES = (0.0, 50.0, 100.0)  # the rates "where the fuel goes" shows, when in the study
+
+
+def fuel_places_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Where the fuel goes: cruise and traction fuel per test-route vehicle [mL], per volume,
+    rate, kind and place (50 m segment, or zone part), pooled over seeds (the sum over the
+    seeds' vehicles over their number); shown: per zone part, every kind, at 0, 50 and 100 %."""
+    places = results.fuel_places
+    if places.empty:
+        return pd.DataFrame(), pd.DataFrame()
+    keys = ["volume", "penetration", "kind", "place", "segment_m", "zone", "part"]
+    parts = ["fuel_cruise_ml", "fuel_traction_ml"]
+    summed = places.fillna({"segment_m": -1.0}).groupby(keys, dropna=False)[parts].sum()
+    # every run counts its vehicles once per kind, whatever place they used fuel in
+    counts = (
+        places.drop_duplicates(["volume", "penetration", "seed", "kind"])
+        .groupby(["volume", "penetration", "kind"])["vehicles"]
+        .sum()
+    )
+    long = summed.reset_index()
+    n = long.set_index(["volume", "penetration", "kind"]).index.map(counts).to_numpy(float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for column in parts:
+            long[column.replace("_ml", "_ml_per_vehicle")] = long[column] / n
+    long["segment_m"] = long["segment_m"].where(long["segment_m"] >= 0)
+    long = long.drop(columns=parts)
+    zones = long[(long["place"] == "zone") & long["penetration"].isin(FUEL_RATES)]
+    if zones.empty:
+        return pd.DataFrame(), long
+    zones = zones.assign(
+        where=zones["zone"] + np.where(zones["part"] != "", " " + zones["part"], "")
+    )
+    cells = zones.assign(
+        cell=[
+            f"{c:.1f} / {t:.1f}"
+            for c, t in zip(
+                zones["fuel_cruise_ml_per_vehicle"],
+                zones["fuel_traction_ml_per_vehicle"],
+                strict=True,
+            )
+        ]
+    )
+    shown = cells.pivot_table(
+        index=["volume", "penetration", "kind"], columns="where", values="cell", aggfunc="first"
+    )
+    order = {v: i for i, v in enumerate(_volumes(results))}
+    shown = shown.reset_index()
+    shown = shown.sort_values(
+        ["volume", "penetration", "kind"], key=lambda c: c.map(order) if c.name == "volume" else c
+    )
+    shown.columns.name = None
+    return shown.reset_index(drop=True), long
+
+
+def figure_fuel_places(results: StudyResults, folder: Path) -> list[Path]:
+    """F7, where the fuel goes: traction and cruise fuel per test-route vehicle in each 50 m
+    segment, at 0, 50 and 100 % CAVs, one row of panels per volume."""
+    _, long = fuel_places_table(results)
+    if long.empty:
+        return []
+    segments = long[(long["place"] == "segment") & (long["kind"] == "all")]
+    volumes = [v for v in _volumes(results) if v in set(segments["volume"])]
+    fig, axes = plt.subplots(len(volumes), 2, figsize=(11, 2.6 * len(volumes) + 0.6), squeeze=False)
+    colours = {0.0: "#264653", 50.0: "#e9c46a", 100.0: "#2a9d8f"}
+    for row, volume in enumerate(volumes):
+        mine = segments[segments["volume"] == volume]
+        for col, (column, label) in enumerate(
+            [("fuel_traction_ml_per_vehicle", "traction"), ("fuel_cruise_ml_per_vehicle", "cruise")]
+        ):
+            ax = axes[row][col]
+            _zone_shading(ax, results)
+            for rate in FUEL_RATES:
+                p = mine[mine["penetration"] == rate].sort_values("segment_m")
+                if p.empty:
+                    continue
+                # each value holds over its segment: repeat the last one to its segment's end
+                x = [*p["segment_m"], p["segment_m"].iloc[-1] + SEGMENT_M]
+                y = [*p[column], p[column].iloc[-1]]
+                ax.step(x, y, where="post", color=colours[rate], lw=1.6, label=f"{rate:g} % CAVs")
+            ax.set_title(f"{volume} volume: {label} fuel per 50 m", fontsize=10)
+            ax.set_ylabel("mL per vehicle")
+            ax.grid(alpha=0.3)
+            if row == len(volumes) - 1:
+                ax.set_xlabel("test-route position [m]")
+            if row == 0 and col == 0:
+                ax.legend(fontsize=8)
+    fig.suptitle("F7: where the fuel goes (control / merging zones shaded)")
+    fig.tight_layout()
+    return _save(fig, folder, "F7")
 
 
 def critical_penetration(results: StudyResults, volume: str) -> tuple[float | None, str]:
@@ -554,6 +653,16 @@ def write_report(folder: Path) -> Path:
             shown,
             long,
         )
+    shown, long = fuel_places_table(results)
+    if not long.empty:
+        table(
+            "fuel_places",
+            "Where the fuel goes: cruise / traction fuel per test-route vehicle [mL] in each "
+            "part of each zone and between the zones (seeds pooled; per 50 m segment in "
+            "fuel_places.csv and F7)",
+            shown,
+            long,
+        )
     results.per_run.to_csv(tables / "per_run.csv", index=False)
     results.changes.to_csv(tables / "changes_per_run.csv", index=False)
     absolute = absolute_table(results.per_run)
@@ -576,6 +685,9 @@ def write_report(folder: Path) -> Path:
     figure_list.append(
         ("F6", "Average speed profiles of CAVs and HDVs", figure_f6(results, figures))
     )
+    fuel_figure = figure_fuel_places(results, figures)
+    if fuel_figure:
+        figure_list.append(("F7", "Where the fuel goes: traction and cruise fuel", fuel_figure))
     figure_list.append(
         (
             "travel_time_distribution",

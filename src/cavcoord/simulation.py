@@ -38,7 +38,7 @@ from cavcoord.control.layer import (
 )
 from cavcoord.demand import KIND_CAV, KIND_HDV, generate_demand, vehicle_types, write_routes
 from cavcoord.errors import UserError
-from cavcoord.fuel import FuelMeter, fuel_economy_km_per_l
+from cavcoord.fuel import SEGMENT_M, FuelMeter, RoutePieces, fuel_economy_km_per_l
 from cavcoord.metrics import coverage, run_metrics
 from cavcoord.network import (
     Corridor,
@@ -50,7 +50,7 @@ from cavcoord.network import (
 from cavcoord.recorder import TrajectoryBuffer
 from cavcoord.scenario import Scenario
 
-OUTPUT_FORMAT_VERSION = "3"
+OUTPUT_FORMAT_VERSION = "4"
 MAX_SEED = 2**31 - 1  # SUMO takes its seed as a 32-bit signed integer
 DEFAULT_SPEED_MODE = 31  # SUMO's default: all safety checks on
 
@@ -166,6 +166,8 @@ class RunResult:
     events: pa.Table
     collisions: pa.Table
     meta: dict = field(default_factory=dict)
+    # per vehicle and piece of its route: cruise and traction fuel (`route_pieces`)
+    fuel_segments: pa.Table | None = None
 
 
 def sumo_arguments(scenario: Scenario, seed: int, duration_s: float) -> list[str]:
@@ -308,7 +310,8 @@ def simulate(
     distance = np.full(count, np.nan)  # odometer at the end, for vehicles still running [m]
     last_speed = np.zeros(count)  # speed at the previous step [m/s]
     buffer = TrajectoryBuffer()
-    fuel = FuelMeter(count, scenario.simulation.step_s, scenario.fuel)
+    pieces, piece_table = route_pieces(corridor, demand["route"].to_numpy())
+    fuel = FuelMeter(count, scenario.simulation.step_s, scenario.fuel, pieces=pieces)
     collisions: dict[tuple[str, str], dict] = {}
 
     vehicle = libsumo.vehicle
@@ -394,7 +397,7 @@ def simulate(
                     new = [slot_of(vid) for vid in departed]
                     start_speed = previous.copy()
                     start_speed[new] = speed[new]
-                fuel.add(index, start_speed, speed)
+                fuel.add(index, start_speed, speed, position)
                 if step % record_every == 0:
                     # SUMO's acceleration is the last step's speed change over the step, so it
                     # is derived from the speeds read anyway; a vehicle inserted in this step
@@ -440,7 +443,9 @@ def simulate(
         libsumo.close()
     wall_s = time.perf_counter() - started
 
-    vehicles = _vehicle_table(demand, depart, arrival, offset, distance, fuel.flush(), corridor)
+    fuel.flush()
+    vehicles = _vehicle_table(demand, depart, arrival, offset, distance, fuel, corridor)
+    fuel_segments = _fuel_segment_table(demand, fuel, piece_table, vehicles["unserved"].to_numpy())
     trajectories = _trajectory_table(buffer, demand, corridor)
     events = _event_table(layer.events)
     meta = {
@@ -472,6 +477,7 @@ def simulate(
         events=events,
         collisions=_collision_table(list(collisions.values())),
         meta=meta,
+        fuel_segments=fuel_segments,
     )
 
 
@@ -507,7 +513,7 @@ def _vehicle_table(
     arrival: np.ndarray,
     offset: np.ndarray,
     distance: np.ndarray,
-    fuel_ml: np.ndarray,
+    fuel: FuelMeter,
     corridor: Corridor,
 ) -> pd.DataFrame:
     route_length = demand["route"].map(corridor.route_lengths_m).to_numpy()
@@ -517,7 +523,9 @@ def _vehicle_table(
     driven = np.where(arrived, route_length - offset, distance)
     unserved = np.isnan(depart)
     status = np.where(unserved, "unserved", np.where(arrived, "arrived", "running"))
-    fuel_ml = np.where(unserved, np.nan, fuel_ml)
+    fuel_ml = np.where(unserved, np.nan, fuel.total_ml)
+    cruise_ml = np.where(unserved, np.nan, fuel.cruise_ml)
+    traction_ml = np.where(unserved, np.nan, fuel.traction_ml)
     driven = np.where(unserved, 0.0, driven)
     return pd.DataFrame(
         {
@@ -533,8 +541,69 @@ def _vehicle_table(
             "travel_time_s": arrival - depart,
             "distance_m": driven,
             "fuel_ml": fuel_ml,
+            "fuel_cruise_ml": cruise_ml,
+            "fuel_traction_ml": traction_ml,
             "fuel_economy_km_per_l": fuel_economy_km_per_l(driven, fuel_ml),
             "cav_draw": demand["cav_draw"].to_numpy(),
+        }
+    )
+
+
+def route_pieces(corridor: Corridor, routes: np.ndarray) -> tuple[RoutePieces, pd.DataFrame]:
+    """Every route cut at each multiple of `SEGMENT_M` and at each boundary of its zones
+    (control zone, merging zone), for the fuel of each piece; and the pieces as a table
+    (route, piece, start_m, end_m, segment_m: the 50 m segment it lies in, zone, part)."""
+    names = sorted(corridor.route_lengths_m)
+    codes = np.array([names.index(r) for r in routes], dtype=np.int64)
+    boundaries, labels, rows = {}, {}, []
+    for code, route in enumerate(names):
+        length = corridor.route_lengths_m[route]
+        zones = corridor.route_zones.get(route, [])
+        cuts = set(np.arange(0.0, length, SEGMENT_M).tolist()) | {length}
+        for zone in zones:
+            cuts |= {zone.control_start_m, zone.merge_start_m, zone.merge_end_m}
+        cuts = np.array(sorted(c for c in cuts if 0.0 <= c <= length))
+        boundaries[code] = cuts
+        labels[code] = []
+        for j, (start, end) in enumerate(zip(cuts[:-1], cuts[1:], strict=True)):
+            middle = 0.5 * (start + end)
+            zone, part = "", ""
+            for z in zones:
+                if z.control_start_m <= middle < z.merge_start_m:
+                    zone, part = z.name, "control"
+                elif z.merge_start_m <= middle < z.merge_end_m:
+                    zone, part = z.name, "merging"
+            labels[code].append((zone, part))
+            segment = SEGMENT_M * np.floor(start / SEGMENT_M + 1e-9)
+            rows.append((route, j, float(start), float(end), float(segment), zone, part))
+    table = pd.DataFrame(
+        rows, columns=["route", "piece", "start_m", "end_m", "segment_m", "zone", "part"]
+    )
+    return RoutePieces(codes, boundaries, labels), table
+
+
+def _fuel_segment_table(
+    demand: pd.DataFrame, fuel: FuelMeter, pieces: pd.DataFrame, unserved: np.ndarray
+) -> pa.Table:
+    """One row per served vehicle and piece of its route where it used fuel."""
+    k, j = np.nonzero((fuel.piece_cruise_ml + fuel.piece_traction_ml) != 0.0)
+    keep = ~unserved[k]
+    k, j = k[keep], j[keep]
+    routes = demand["route"].to_numpy()[k]
+    lookup = pieces.set_index(["route", "piece"])
+    at = lookup.loc[list(zip(routes, j, strict=True))] if len(k) else lookup.iloc[:0]
+    return pa.table(
+        {
+            "vehicle_id": demand["vehicle_id"].to_numpy()[k].astype(str),
+            "kind": demand["kind"].to_numpy()[k].astype(str),
+            "route": routes.astype(str),
+            "start_m": at["start_m"].to_numpy(dtype=float),
+            "end_m": at["end_m"].to_numpy(dtype=float),
+            "segment_m": at["segment_m"].to_numpy(dtype=float),
+            "zone": at["zone"].to_numpy().astype(str),
+            "part": at["part"].to_numpy().astype(str),
+            "fuel_cruise_ml": fuel.piece_cruise_ml[k, j],
+            "fuel_traction_ml": fuel.piece_traction_ml[k, j],
         }
     )
 
@@ -694,6 +763,8 @@ def write_tables(result: RunResult, folder: Path) -> None:
     pq.write_table(result.trajectories, folder / "trajectories.parquet")
     pq.write_table(result.events, folder / "events.parquet")
     pq.write_table(result.collisions, folder / "collisions.parquet")
+    if result.fuel_segments is not None:
+        pq.write_table(result.fuel_segments, folder / "fuel_segments.parquet")
     (folder / "run.json").write_text(json.dumps(result.meta, indent=2, sort_keys=True) + "\n")
 
 
