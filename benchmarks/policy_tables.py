@@ -3,9 +3,10 @@
 Reads two finished study directories of the same grid (for example `cavcoord study --out A`
 and `cavcoord study --out B --policy legacy`) and prints, per measure (fuel-economy change,
 travel-time change against the all-human baseline), the first study's mean [95 % interval] and
-the second's mean per volume and penetration rate, in how many cells of the mixed range the
-second's mean lies within the first's interval, then both studies' coordination coverage at
-100 % per zone, and the collisions of both.
+the second's mean per volume and penetration rate (and the fuel-economy change by SUMO's own
+emission model, where the studies have it), in how many cells of the mixed range the second's
+mean lies within the first's interval (Kamal fuel economy and travel time), then both
+studies' coordination coverage at 100 % per zone, and the collisions of both.
 
     python benchmarks/policy_tables.py STUDY_DIR OTHER_STUDY_DIR
 """
@@ -22,7 +23,9 @@ from cavcoord.report import _volumes, change_table, coverage_table, gather, mark
 MEASURES = {
     "fuel_economy_change_pct": "Fuel economy change [%]",
     "travel_time_change_pct": "Travel-time change [%]",
+    "fuel_economy_sumo_change_pct": "Fuel economy change by SUMO's emission model (HBEFA4) [%]",
 }
+COUNTED = ("fuel_economy_change_pct", "travel_time_change_pct")  # the mixed-range comparison
 
 
 def _policy(results) -> str:
@@ -43,6 +46,8 @@ def main() -> None:
     for column, title in MEASURES.items():
         a = change_table(first, column).set_index(["volume", "penetration"])
         b = change_table(second, column).set_index(["volume", "penetration"])
+        if a["mean"].notna().sum() == 0:
+            continue  # (studies written before SUMO's fuel estimate have none)
         rows = []
         top = a.index.get_level_values("penetration").max()
         for rate in sorted(a.index.get_level_values("penetration").unique()):
@@ -53,7 +58,7 @@ def main() -> None:
                     f"{x['mean']:+.2f} [{x['ci_low']:+.2f}, {x['ci_high']:+.2f}]"
                 )
                 row[f"{volume}, {names[1]}"] = f"{y['mean']:+.2f}"
-                if rate < top:  # the mixed range
+                if rate < top and column in COUNTED:  # the mixed range
                     cells += 1
                     if not x["ci_low"] <= y["mean"] <= x["ci_high"]:
                         outside.append(f"{title.split(' [')[0].lower()} {volume} {rate:g} %")

@@ -201,3 +201,23 @@ def test_high_volume_fuel_columns(high_run):
     on_main = merging[merging["route"] == "main"]
     assert not on_main.empty and on_main["start_m"].min() >= 400.0 - 1e-9
     assert on_main["end_m"].max() <= 430.0 + 1e-9
+
+
+@pytest.mark.sumo
+def test_sumo_s_own_fuel_estimate_is_read_for_every_arrived_vehicle(high_run):
+    """SUMO's emissions device (HBEFA4, petrol Euro 4) gives a second estimate per vehicle,
+    read from its own tripinfo: positive and finite for every arrived vehicle, absent for the
+    others, and of the Kamal model's order over the test route."""
+    import sumolib
+
+    folder, result = high_run
+    v = result.vehicles
+    arrived = v[v["status"] == "arrived"]
+    assert np.isfinite(arrived["fuel_sumo_ml"]).all() and (arrived["fuel_sumo_ml"] > 0).all()
+    assert v.loc[v["status"] != "arrived", "fuel_sumo_ml"].isna().all()
+    trips = {t.id: t for t in sumolib.xml.parse(str(folder / "sumo" / "tripinfo.xml"), "tripinfo")}
+    one = arrived.iloc[len(arrived) // 2]
+    assert one["fuel_sumo_ml"] == float(trips[one["vehicle_id"]].emissions[0].fuel_abs)
+    main = arrived[arrived["route"] == "main"]
+    ratio = main["fuel_sumo_ml"].sum() / main["fuel_ml"].sum()
+    assert 0.7 < ratio < 1.3

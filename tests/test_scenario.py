@@ -103,6 +103,10 @@ BAD_FILES = {
         "[coordination]\ncrossing_speed_mps = -1.0\n",
         ["coordination.crossing_speed_mps", "-1.0", "at least 0"],
     ),
+    "unknown SUMO emission model": (
+        "[fuel]\nsumo_emission_class = 'HBEFA9/PC'\n",
+        ["fuel.sumo_emission_class", "HBEFA4/PC_petrol_Euro-4"],
+    ),
     "SRZ approach harsher than u_min": (
         "[vehicles]\ncav_decel_mps2 = 3.5\n",
         ["vehicles", "cav_decel_mps2 = 3.5", "|u_min_mps2| = 3"],

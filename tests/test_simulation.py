@@ -379,3 +379,17 @@ def test_collision_rows_name_the_kinds_of_the_demand_not_sumo_types():
     row = collision_row(sumo_record, 12.5, {"main.7": "cav", "main.6": "hdv"})
     assert row["collider_kind"] == "cav" and row["victim_kind"] == "hdv"
     assert (row["time_s"], row["lane"], row["position_m"]) == (12.5, "main_mid_0", 55.0)
+
+
+@pytest.mark.sumo
+def test_an_emission_class_sumo_does_not_know_is_one_sentence_and_exit_2(tmp_path):
+    # the scenario accepts any class of a SUMO emission model; SUMO itself knows which exist
+    scenario = tmp_path / "odd.toml"
+    scenario.write_text('name = "odd"\n[fuel]\nsumo_emission_class = "HBEFA4/NotAClass"\n')
+    out = tmp_path / "run"
+    result = cli("run", "--scenario", str(scenario), "--duration", "30", "--out", str(out))
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    assert result.stderr.strip().count("\n") == 0, result.stderr
+    assert "HBEFA4/NotAClass" in result.stderr and "SUMO refused" in result.stderr
+    assert not out.exists()

@@ -127,6 +127,8 @@ def vehicle_types(scenario: Scenario) -> VehicleTypes:
         "cc9": f"{w.cc9_mps2:g}",
         "laneChangeModel": "LC2013",
     }
+    if scenario.fuel.sumo_emission_class:
+        common["emissionClass"] = scenario.fuel.sumo_emission_class
     # A plain speedFactor="1" would still get the vClass default deviation (0.1): always give
     # the full distribution.
     hdv_speed = f"normc(1,{sd:g},{1 - 2 * sd:g},{1 + 2 * sd:g})" if sd > 0 else "1"

@@ -30,6 +30,8 @@ from cavcoord.network import ROUTE_MAIN
 KINDS = ("all", "hdv", "cav")
 CHANGE_COLUMNS = {
     "fuel_economy_change_pct": "fuel_economy_km_per_l",
+    # the same change by SUMO's own emission model (`Fuel.sumo_emission_class`)
+    "fuel_economy_sumo_change_pct": "fuel_economy_sumo_km_per_l",
     "travel_time_change_pct": "travel_time_mean_s",
     "average_speed_change_pct": "average_speed_mps",
 }
@@ -68,6 +70,9 @@ def run_metrics(
         time_total = float(done["travel_time_s"].sum())
         times = done["travel_time_s"].to_numpy(dtype=float)
         economy = float(fuel_economy_km_per_l(distance, fuel))
+        # SUMO's estimate, where the run has one (NaN otherwise)
+        sumo_fuel = float(done["fuel_sumo_ml"].sum()) if "fuel_sumo_ml" in done else np.nan
+        sumo_economy = float(fuel_economy_km_per_l(distance, sumo_fuel))
 
         def pct(q: float, times=times) -> float:
             return float(np.percentile(times, q)) if len(times) else np.nan
@@ -85,6 +90,8 @@ def run_metrics(
                 "fuel_ml": fuel,
                 "fuel_economy_km_per_l": economy,
                 "fuel_economy_mpg": float(km_per_l_to_mpg(economy)),
+                "fuel_sumo_ml": sumo_fuel,
+                "fuel_economy_sumo_km_per_l": sumo_economy,
                 "travel_time_mean_s": float(times.mean()) if len(times) else np.nan,
                 "travel_time_std_s": float(times.std(ddof=1)) if len(times) > 1 else np.nan,
                 "travel_time_median_s": pct(50),
@@ -155,7 +162,8 @@ def speed_profile(
 
 
 def changes_against_baseline(per_run: pd.DataFrame) -> pd.DataFrame:
-    """Per run and kind, the % change of fuel economy, travel time and speed (paired by seed).
+    """Per run and kind, the % change of fuel economy (by both fuel models), travel time and
+    speed (paired by seed).
 
     ``per_run`` has columns volume, penetration, seed, kind and those of `run_metrics`. The
     reference is the baseline run (penetration 0) of the same volume and seed, all vehicles
@@ -166,6 +174,9 @@ def changes_against_baseline(per_run: pd.DataFrame) -> pd.DataFrame:
     out = per_run[["volume", "penetration", "seed", "kind"]].copy()
     keys = pd.MultiIndex.from_frame(per_run[["volume", "seed"]])
     for change, column in CHANGE_COLUMNS.items():
+        if column not in per_run:  # (figures of runs written before they existed)
+            out[change] = np.nan
+            continue
         reference = base[column].reindex(keys).to_numpy(dtype=float)
         values = per_run[column].to_numpy(dtype=float)
         with np.errstate(invalid="ignore", divide="ignore"):

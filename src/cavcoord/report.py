@@ -51,6 +51,7 @@ from cavcoord.study import ResolvedStudy, StudyError, StudyStore  # noqa: E402
 PROFILE_BIN_M = 10.0
 CHANGE_LABELS = {
     "fuel_economy_change_pct": "fuel economy change [%]",
+    "fuel_economy_sumo_change_pct": "fuel economy change by SUMO's emission model [%]",
     "travel_time_change_pct": "travel time change [%]",
     "average_speed_change_pct": "average speed change [%]",
 }
@@ -257,7 +258,8 @@ def figure_f2(results: StudyResults, folder: Path) -> list[Path]:
 
 def figure_f3(results: StudyResults, folder: Path) -> list[Path]:
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
-    for ax, column in zip(axes, CHANGE_COLUMNS, strict=True):
+    shown = ("fuel_economy_change_pct", "travel_time_change_pct", "average_speed_change_pct")
+    for ax, column in zip(axes, shown, strict=True):
         _change_lines(ax, results, column)
         ax.set_ylabel(CHANGE_LABELS[column])
     axes[0].legend(title="volume")
@@ -609,7 +611,12 @@ def _shown_absolute(absolute: pd.DataFrame) -> pd.DataFrame:
 # ---------------------------------------------------------------------------------- report
 
 
-MARKDOWN_TABLES = ("fuel_economy_change", "travel_time_change", "coverage")
+MARKDOWN_TABLES = (
+    "fuel_economy_change",
+    "fuel_economy_sumo_change",
+    "travel_time_change",
+    "coverage",
+)
 """The tables `cavcoord report --markdown` prints (from tables/*.md)."""
 
 
@@ -637,8 +644,8 @@ def write_report(folder: Path) -> Path:
     for column in CHANGE_COLUMNS:
         for kind in ("all", "hdv", "cav"):
             long = change_table(results, column, kind)
-            if kind != "all" and long["mean"].notna().sum() == 0:
-                continue
+            if long["mean"].notna().sum() == 0 and (kind != "all" or "sumo" in column):
+                continue  # (runs written before SUMO's fuel estimate have none)
             name = column.removesuffix("_pct") + ("" if kind == "all" else f"_{kind}")
             who = {"all": "all vehicles", "hdv": "HDVs", "cav": "CAVs"}[kind]
             title = f"{CHANGE_LABELS[column]}, {who}: mean [95 % interval] over seeds"

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Literal, TypeVar, get_args
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from cavcoord.errors import UserError
 
@@ -271,6 +271,10 @@ class Simulation(_Frozen):
     step_s: float = Field(0.1, gt=0, le=1, description="simulation step [s]")
 
 
+SUMO_EMISSION_MODELS = ("HBEFA", "HBEFA3", "HBEFA4", "PHEMlight", "PHEMlight5")
+"""The SUMO emission models whose classes `Fuel.sumo_emission_class` may name."""
+
+
 class Fuel(_Frozen):
     """The Kamal et al. (2013) fuel-rate polynomial (models.md 3), integrated every step.
 
@@ -291,6 +295,24 @@ class Fuel(_Frozen):
     c0_ml_s_per_m: float = Field(0.07224, description="c0 [mL s/m]")
     c1_ml_s2_per_m2: float = Field(9.681e-2, description="c1 [mL s^2/m^2]")
     c2_ml_s3_per_m3: float = Field(1.075e-3, description="c2 [mL s^3/m^3]")
+    sumo_emission_class: str = Field(
+        "HBEFA4/PC_petrol_Euro-4",
+        description="SUMO emission class of every vehicle, for a second, independent fuel "
+        "estimate by SUMO's emissions device (vehicles.parquet fuel_sumo_ml): a petrol "
+        "passenger car of Euro 4, SUMO's default class and of the age of the car Kamal's "
+        "coefficients were fitted to; empty: no second estimate",
+    )
+
+    @field_validator("sumo_emission_class")
+    @classmethod
+    def _sumo_class(cls, value: str) -> str:
+        model, _, name = value.partition("/")
+        if value and (model not in SUMO_EMISSION_MODELS or not name):
+            raise ValueError(
+                f"must be empty or <model>/<class> with a model of SUMO's "
+                f"({', '.join(SUMO_EMISSION_MODELS)}), e.g. HBEFA4/PC_petrol_Euro-4"
+            )
+        return value
 
 
 Policy = Literal["full", "legacy"]

@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
+import sumolib
 
 from cavcoord import __version__, sumo_version
 from cavcoord.control.coordinator import Controller
@@ -172,7 +173,7 @@ class RunResult:
 
 def sumo_arguments(scenario: Scenario, seed: int, duration_s: float) -> list[str]:
     """The SUMO options shared by a libsumo run and its replay configuration."""
-    return [
+    arguments = [
         "--step-length",
         f"{scenario.simulation.step_s:g}",
         "--step-method.ballistic",
@@ -197,6 +198,10 @@ def sumo_arguments(scenario: Scenario, seed: int, duration_s: float) -> list[str
         "--time-to-teleport",
         "-1",
     ]
+    if scenario.fuel.sumo_emission_class:
+        # SUMO's second fuel estimate, in mL (its default unit is mg) (`sumo_fuel_ml`)
+        arguments += ["--device.emissions.probability", "1", "--emissions.volumetric-fuel", "true"]
+    return arguments
 
 
 def write_sumo_files(
@@ -231,6 +236,8 @@ def write_sumo_files(
         "collision.mingap-factor": "processing",
         "no-step-log": "report",
         "no-warnings": "report",
+        "device.emissions.probability": "emissions",
+        "emissions.volumetric-fuel": "emissions",
     }
     sections: dict[str, ET.Element] = {}
     for name, value in zip(arguments[::2], arguments[1::2], strict=True):
@@ -339,18 +346,23 @@ def simulate(
             return None
         return found[0], found[1] + min_gap_of[vid]  # the net bumper gap
 
-    libsumo.start(
-        [
-            sumo_binary(),
-            "-n",
-            str(files["net"]),
-            "-r",
-            str(files["run_routes"]),
-            "--tripinfo-output",
-            str(sumo_folder / "tripinfo.xml"),
-            *sumo_arguments(scenario, config.seed, config.duration_s),
-        ]
-    )
+    try:
+        libsumo.start(
+            [
+                sumo_binary(),
+                "-n",
+                str(files["net"]),
+                "-r",
+                str(files["run_routes"]),
+                "--tripinfo-output",
+                str(sumo_folder / "tripinfo.xml"),
+                *sumo_arguments(scenario, config.seed, config.duration_s),
+            ]
+        )
+    except libsumo.TraCIException as exc:
+        # the scenario passed validation but SUMO refuses it (e.g. an emission class it does
+        # not know): one sentence, like every input error
+        raise RunError(f"SUMO refused the scenario's inputs: {str(exc).rstrip('.')}.") from None
     try:
         layer.cav_max_speed = libsumo.vehicletype.getMaxSpeed(KIND_CAV)  # what a cap lifts to
         ids: tuple[str, ...] = ()
@@ -445,6 +457,9 @@ def simulate(
 
     fuel.flush()
     vehicles = _vehicle_table(demand, depart, arrival, offset, distance, fuel, corridor)
+    if scenario.fuel.sumo_emission_class:
+        sumo_fuel = sumo_fuel_ml(sumo_folder / "tripinfo.xml")
+        vehicles["fuel_sumo_ml"] = vehicles["vehicle_id"].map(sumo_fuel).astype(float)
     fuel_segments = _fuel_segment_table(demand, fuel, piece_table, vehicles["unserved"].to_numpy())
     trajectories = _trajectory_table(buffer, demand, corridor)
     events = _event_table(layer.events)
@@ -547,6 +562,17 @@ def _vehicle_table(
             "cav_draw": demand["cav_draw"].to_numpy(),
         }
     )
+
+
+def sumo_fuel_ml(tripinfo: Path) -> dict[str, float]:
+    """SUMO's own fuel estimate per arrived vehicle [mL]: the ``fuel_abs`` of its emissions
+    device in the tripinfo output (volumetric, `sumo_arguments`)."""
+    found = {}
+    for trip in sumolib.xml.parse(str(tripinfo), "tripinfo"):
+        emissions = trip.getChild("emissions") if trip.hasChild("emissions") else None
+        if emissions:
+            found[trip.id] = float(emissions[0].fuel_abs)
+    return found
 
 
 def route_pieces(corridor: Corridor, routes: np.ndarray) -> tuple[RoutePieces, pd.DataFrame]:
