@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import tomllib
@@ -155,3 +156,48 @@ def test_adjacent_road_must_pass_the_entry(scenario):
     data["roundabout"]["adjacent_entry_arm"] = "south"
     with pytest.raises(ScenarioError, match="circulating past the west entry"):
         scenario_from_dict(data, "test")
+
+
+def test_settings_change_fields_and_are_validated_like_the_file(scenario):
+    from cavcoord.scenario import with_settings
+
+    changed = with_settings(
+        scenario,
+        [
+            "coordination.crossing_speed_mps=15",
+            "vehicles.w99.cc1_s=1.2",
+            "demand.depart_speed=desired",  # a bare word is a string
+            "fuel.sumo_emission_class=''",
+        ],
+    )
+    assert changed.coordination.crossing_speed_mps == 15.0
+    assert changed.vehicles.w99.cc1_s == 1.2
+    assert changed.demand.depart_speed == "desired"
+    assert changed.fuel.sumo_emission_class == ""
+    assert changed.merge == scenario.merge  # the rest is untouched
+    assert with_settings(scenario, []) is scenario
+    # setting a field to its value changes nothing, not even the content hash
+    same = with_settings(scenario, [f"vehicles.w99.cc1_s={scenario.vehicles.w99.cc1_s}"])
+    assert same.content_hash() == scenario.content_hash()
+
+
+@pytest.mark.parametrize(
+    ("setting", "fragment"),
+    [
+        ("coordination.crossing_speed_mps=-3", "'coordination.crossing_speed_mps' is -3"),
+        ("coordination.nope=1", "unknown key 'coordination.nope'"),
+        ("nosection.x=1", "'nosection' is not a section of the scenario"),
+        ("justtext", "must be SECTION.KEY=VALUE"),
+        ("vehicles.w99.cc1_s=fast", "'vehicles.w99.cc1_s' is 'fast'"),
+    ],
+)
+def test_a_bad_setting_is_one_sentence_and_exit_2(setting, fragment):
+    from cavcoord.scenario import with_settings
+
+    with pytest.raises(ScenarioError, match=re.escape(fragment)):
+        with_settings(load_scenario("mcity"), [setting])
+    result = cli("run", "--out", "never-written", "--duration", "10", "--set", setting)
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    assert result.stderr.strip().count("\n") == 0, result.stderr
+    assert fragment in result.stderr

@@ -393,3 +393,23 @@ def test_an_emission_class_sumo_does_not_know_is_one_sentence_and_exit_2(tmp_pat
     assert result.stderr.strip().count("\n") == 0, result.stderr
     assert "HBEFA4/NotAClass" in result.stderr and "SUMO refused" in result.stderr
     assert not out.exists()
+
+
+@pytest.mark.sumo
+def test_a_setting_reaches_the_simulation_and_one_that_changes_nothing_changes_nothing(tmp_path):
+    def run(name, *settings):
+        out = tmp_path / name
+        args = ["run", "--volume", "high", "--duration", "300", "--quiet", "--out", str(out)]
+        for setting in settings:
+            args += ["--set", setting]
+        result = cli(*args)
+        assert result.returncode == 0, result.stderr
+        return pd.read_parquet(out / "vehicles.parquet"), json.loads((out / "run.json").read_text())
+
+    base, _ = run("base")
+    same, _ = run("same", "vehicles.w99.cc1_s=0.9")  # W99's default
+    slow, meta = run("slow", "vehicles.w99.cc1_s=1.8")
+    assert meta["scenario"]["vehicles"]["w99"]["cc1_s"] == 1.8
+    pd.testing.assert_frame_equal(base, same)
+    arrived = base["status"] == "arrived"
+    assert not base.loc[arrived, "travel_time_s"].equals(slow.loc[arrived, "travel_time_s"])

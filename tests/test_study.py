@@ -229,6 +229,30 @@ def test_resume_with_options_reads_the_stored_study_once(tmp_path, monkeypatch):
     assert len(reads) == 2
 
 
+def test_settings_reach_the_stored_study_and_resume_keeps_them(tmp_path):
+    from cavcoord.study import prepare_study
+
+    out = tmp_path / "set"
+    nothing = dict.fromkeys(TINY)
+    settings = ["coordination.crossing_speed_mps=15", "vehicles.w99.cc1_s=1.2"]
+    _, resolved = prepare_study(out, "paper", TINY, resume=False, settings=settings)
+    assert resolved.scenario.coordination.crossing_speed_mps == 15.0
+    task = resolved.run_config(resolved.grid()[0])
+    assert task.scenario.vehicles.w99.cc1_s == 1.2  # every run gets the changed scenario
+    # resuming without options, or with the same settings, is the same study
+    _, again = prepare_study(out, None, nothing, resume=True)
+    assert again.identity() == resolved.identity()
+    _, again = prepare_study(out, None, nothing, resume=True, settings=settings)
+    assert again.identity() == resolved.identity()
+    # another setting makes it another study
+    with pytest.raises(StudyError, match="scenario"):
+        prepare_study(out, None, nothing, resume=True, settings=["vehicles.w99.cc1_s=1.5"])
+    result = CliRunner().invoke(
+        app, ["study", "--out", str(tmp_path / "bad"), "--set", "vehicles.w99.cc1_s=x"]
+    )
+    assert result.exit_code == 2 and "vehicles.w99.cc1_s" in result.output
+
+
 def test_workers_and_dask_together_are_refused(tmp_path):
     out = tmp_path / "both"
     args = ["study", "--out", str(out), "--workers", "2", "--dask", "tcp://127.0.0.1:9"]

@@ -15,7 +15,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from cavcoord.errors import UserError
-from cavcoord.scenario import load_scenario, scenario_to_toml, with_policy
+from cavcoord.scenario import load_scenario, scenario_to_toml, with_policy, with_settings
 
 app = typer.Typer(
     add_completion=False,
@@ -53,6 +53,15 @@ def _fail(message: str) -> None:
 ScenarioOption = Annotated[
     str,
     typer.Option("--scenario", "-s", help="built-in scenario name or path of a TOML file"),
+]
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        metavar="SECTION.KEY=VALUE",
+        help="change a scenario field, validated like the file (repeatable), e.g. "
+        "--set coordination.crossing_speed_mps=15 --set vehicles.w99.cc1_s=1.2",
+    ),
 ]
 PolicyOption = Annotated[
     str | None,
@@ -110,13 +119,14 @@ def run(
         typer.Option(help="trajectory sampling interval [s]; default: every step"),
     ] = None,
     policy: PolicyOption = None,
+    settings: SetOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
 ) -> None:
     """Simulate the corridor once and write a run directory (see the README's output contract)."""
     from cavcoord.simulation import RunConfig, run_to_directory, summary_lines
 
     try:
-        resolved = with_policy(load_scenario(scenario), policy)
+        resolved = with_settings(with_policy(load_scenario(scenario), policy), settings)
         config = RunConfig(
             scenario=resolved,
             volume=volume,
@@ -192,6 +202,7 @@ def study(
     resume: Annotated[bool, typer.Option(help="finish a stopped study in --out")] = False,
     report: Annotated[bool, typer.Option(help="write the report at the end")] = True,
     policy: PolicyOption = None,
+    settings: SetOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
 ) -> None:
     """Run a penetration study (every volume, rate and seed) and write its report."""
@@ -214,7 +225,7 @@ def study(
             "--workers (a local pool) and --dask (a cluster) cannot be combined: give one of them."
         )
     try:
-        store, resolved = prepare_study(out, study_spec, overrides, resume, policy)
+        store, resolved = prepare_study(out, study_spec, overrides, resume, policy, settings)
     except USER_ERRORS as exc:
         _fail(str(exc))
     total = len(resolved.grid())

@@ -15,6 +15,7 @@ import hashlib
 import json
 import math
 import tomllib
+from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Literal, TypeVar, get_args
@@ -578,6 +579,41 @@ def with_policy(scenario: Scenario, policy: str | None) -> Scenario:
     data = scenario.model_dump(mode="json")
     data["coordination"]["policy"] = policy
     return scenario_from_dict(data, "--policy")
+
+
+def with_settings(scenario: Scenario, settings: Sequence[str] | None) -> Scenario:
+    """The scenario with command-line settings ``SECTION.KEY=VALUE`` (``--set``) applied, each
+    validated like the scenario file: the value is read as a TOML value (a number, a quoted
+    string, true / false, an array) or, if it is none, as a bare string; the key may be nested
+    (``vehicles.w99.cc1_s=1.2``). A malformed setting or an unknown key is one sentence."""
+    if not settings:
+        return scenario
+    data = scenario.model_dump(mode="json")
+    for setting in settings:
+        key, equals, text = setting.partition("=")
+        path = key.strip().split(".")
+        if not equals or len(path) < 2 or not all(path):
+            raise ScenarioError(
+                f"--set '{setting}' must be SECTION.KEY=VALUE, e.g. "
+                "--set coordination.crossing_speed_mps=15."
+            )
+        try:
+            value = tomllib.loads(f"value = {text.strip()}")["value"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        node = data
+        for i, part in enumerate(path[:-1]):
+            child = node.get(part)
+            if not isinstance(child, dict):
+                where = ".".join(path[: i + 1])
+                sections = ", ".join(k for k, v in data.items() if isinstance(v, dict))
+                raise ScenarioError(
+                    f"--set '{setting}': '{where}' is not a section of the scenario "
+                    f"(its sections: {sections})."
+                )
+            node = child
+        node[path[-1]] = value
+    return scenario_from_dict(data, "--set")
 
 
 def scenario_to_toml(scenario: Scenario) -> str:

@@ -19,7 +19,7 @@ import resource
 import shutil
 import time
 import traceback
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +38,7 @@ from cavcoord.scenario import (
     read_toml_spec,
     validate_model,
     with_policy,
+    with_settings,
 )
 from cavcoord.simulation import MAX_SEED, RunConfig, finished_run_meta
 
@@ -182,24 +183,31 @@ def load_study(spec: str | Path | None = None, overrides: dict[str, Any] | None 
 
 
 def with_overrides(
-    stored: ResolvedStudy, overrides: dict[str, Any], policy: str | None = None
+    stored: ResolvedStudy,
+    overrides: dict[str, Any],
+    policy: str | None = None,
+    settings: Sequence[str] | None = None,
 ) -> ResolvedStudy:
     """A stored study with command-line ``overrides`` applied (for ``--resume`` with options)."""
     given = {k: v for k, v in overrides.items() if v is not None}
     data = {**stored.study.model_dump(mode="json"), **given}
     source = "the stored study with the command-line options"
     study = validate_model(Study, data, source, StudyError)
-    return resolve_study(study, None if "scenario" in given else stored.scenario, policy)
+    scenario = None if "scenario" in given else stored.scenario
+    return resolve_study(study, scenario, policy, settings)
 
 
 def resolve_study(
-    study: Study, scenario: Scenario | None = None, policy: str | None = None
+    study: Study,
+    scenario: Scenario | None = None,
+    policy: str | None = None,
+    settings: Sequence[str] | None = None,
 ) -> ResolvedStudy:
-    """Load the study's scenario (unless given), with the coordination ``policy`` if given,
-    and check the volumes exist in it."""
+    """Load the study's scenario (unless given), with the coordination ``policy`` and the
+    scenario ``settings`` (``--set``) if given, and check the volumes exist in it."""
     if scenario is None:
         scenario = load_scenario(study.scenario)
-    scenario = with_policy(scenario, policy)
+    scenario = with_settings(with_policy(scenario, policy), settings)
     missing = [v for v in study.volumes if v not in scenario.demand.volumes]
     if missing:
         raise StudyError(
@@ -405,20 +413,22 @@ def prepare_study(
     overrides: dict[str, Any],
     resume: bool,
     policy: str | None = None,
+    settings: Sequence[str] | None = None,
 ) -> tuple[StudyStore, ResolvedStudy]:
     """What ``cavcoord study`` runs: a new study from ``spec`` (a built-in name or file, with
-    the command-line ``overrides`` and the coordination ``policy``), or on ``resume`` the
-    stored one. Options given with ``--resume`` apply to the stored study, so only real
-    changes make it a different one."""
+    the command-line ``overrides``, the coordination ``policy`` and the scenario ``settings``),
+    or on ``resume`` the stored one. Options given with ``--resume`` apply to the stored
+    study, so only real changes make it a different one."""
     store = StudyStore(out)
     if resume and spec is None:
         stored = store.load_definition() if store.exists() else None
         resolved = None
         given = any(v is not None for v in overrides.values()) or policy is not None
-        if stored is not None and given:
-            resolved = with_overrides(stored, overrides, policy)
+        if stored is not None and (given or settings):
+            resolved = with_overrides(stored, overrides, policy, settings)
         return _open_store(store, resolved, resume, stored)
-    return _open_store(store, resolve_study(load_study(spec, overrides), policy=policy), resume)
+    study = load_study(spec, overrides)
+    return _open_store(store, resolve_study(study, policy=policy, settings=settings), resume)
 
 
 def open_study(
