@@ -66,6 +66,20 @@ def test_run_metrics_by_kind():
     assert cav["arrived"] == 1 and np.isnan(cav["travel_time_std_s"])
 
 
+def test_sumo_s_fuel_economy_uses_every_arrived_vehicle_or_none():
+    vehicles = _vehicles()
+    vehicles["fuel_sumo_ml"] = vehicles["fuel_ml"] * 0.9
+    m = run_metrics(vehicles, warmup_s=50.0).set_index("kind")
+    assert m.loc["all", "fuel_economy_sumo_km_per_l"] == pytest.approx(3000.0 / 270.0)
+    # an arrived vehicle without SUMO's figure: no economy, rather than one on less fuel
+    vehicles.loc[vehicles["vehicle_id"] == "m3", "fuel_sumo_ml"] = np.nan
+    m = run_metrics(vehicles, warmup_s=50.0).set_index("kind")
+    assert np.isnan(m.loc["all", "fuel_economy_sumo_km_per_l"])
+    assert m.loc["cav", "fuel_economy_sumo_km_per_l"] == pytest.approx(1000.0 / 72.0)
+    # runs written before SUMO's estimate have none at all
+    assert np.isnan(run_metrics(_vehicles()).set_index("kind").loc["all", "fuel_sumo_ml"])
+
+
 def test_run_metrics_with_no_vehicle_of_a_kind():
     v = _vehicles()
     v = v[v["kind"] == "hdv"]

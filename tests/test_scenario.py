@@ -189,6 +189,7 @@ def test_settings_change_fields_and_are_validated_like_the_file(scenario):
         ("nosection.x=1", "'nosection' is not a section of the scenario"),
         ("justtext", "must be SECTION.KEY=VALUE"),
         ("vehicles.w99.cc1_s=fast", "'vehicles.w99.cc1_s' is 'fast'"),
+        ("vehicles.w99={cc1_s=1.2}", "set one field at a time"),
     ],
 )
 def test_a_bad_setting_is_one_sentence_and_exit_2(setting, fragment):

@@ -391,7 +391,7 @@ def test_an_emission_class_sumo_does_not_know_is_one_sentence_and_exit_2(tmp_pat
     assert result.returncode == 2
     assert "Traceback" not in result.stderr
     assert result.stderr.strip().count("\n") == 0, result.stderr
-    assert "HBEFA4/NotAClass" in result.stderr and "SUMO refused" in result.stderr
+    assert "HBEFA4/NotAClass" in result.stderr and "SUMO could not start" in result.stderr
     assert not out.exists()
 
 

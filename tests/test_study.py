@@ -324,7 +324,7 @@ def test_where_the_fuel_goes_adds_up_to_each_runs_fuel_per_vehicle(tiny_study):
         traction = rows["fuel_traction_ml_per_vehicle"].sum()
         assert traction == pytest.approx(v["fuel_traction_ml"].mean(), rel=1e-9)
     zones = set(mine.loc[mine["place"] == "zone", "zone"])
-    assert zones == {"merge", "speed_reduction", "roundabout", "between"}
+    assert zones == {"merge", "speed_reduction", "roundabout", "before", "between", "after"}
     assert sorted(mine.loc[mine["place"] == "segment", "segment_m"])[:2] == [0.0, 50.0]
 
 

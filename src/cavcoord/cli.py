@@ -126,7 +126,7 @@ def run(
     from cavcoord.simulation import RunConfig, run_to_directory, summary_lines
 
     try:
-        resolved = with_settings(with_policy(load_scenario(scenario), policy), settings)
+        resolved = with_policy(with_settings(load_scenario(scenario), settings), policy)
         config = RunConfig(
             scenario=resolved,
             volume=volume,

@@ -71,7 +71,12 @@ def run_metrics(
         times = done["travel_time_s"].to_numpy(dtype=float)
         economy = float(fuel_economy_km_per_l(distance, fuel))
         # SUMO's estimate, where the run has one (NaN otherwise)
-        sumo_fuel = float(done["fuel_sumo_ml"].sum()) if "fuel_sumo_ml" in done else np.nan
+        # (NaN if any arrived vehicle lacks it: a partial sum would overstate the economy)
+        sumo_fuel = (
+            float(done["fuel_sumo_ml"].sum(min_count=len(done)))
+            if "fuel_sumo_ml" in done
+            else np.nan
+        )
         sumo_economy = float(fuel_economy_km_per_l(distance, sumo_fuel))
 
         def pct(q: float, times=times) -> float:
@@ -238,11 +243,24 @@ def fuel_by_segment(
 
     A place is a 50 m segment (``place`` = 'segment', ``segment_m`` its start) or a part of a
     zone (``place`` = 'zone', ``zone`` and ``part`` = 'control' or 'merging'; between zones:
-    zone 'between')."""
+    outside the zones: zone 'before' the first control zone, 'between' two zones, or 'after'
+    the last merging zone)."""
     chosen = selected_vehicles(vehicles, warmup_s, route)
     chosen = chosen[chosen["status"] == "arrived"]
     ids = set(chosen["vehicle_id"].astype(str))
     pieces = segments[segments["vehicle_id"].astype(str).isin(ids)]
+    # outside every zone: before the route's first zone, between two, or after its last
+    inside = pieces[pieces["zone"] != ""]
+    first = inside.groupby("route")["start_m"].min()
+    last = inside.groupby("route")["end_m"].max()
+    lo = pieces["route"].map(first).to_numpy(dtype=float)
+    hi = pieces["route"].map(last).to_numpy(dtype=float)
+    outside = np.where(
+        pieces["end_m"].to_numpy() <= lo,
+        "before",
+        np.where(pieces["start_m"].to_numpy() >= hi, "after", "between"),
+    )
+    pieces = pieces.assign(zone=np.where(pieces["zone"] == "", outside, pieces["zone"]))
     parts = ["fuel_cruise_ml", "fuel_traction_ml"]
     rows = []
     for kind in KINDS:
@@ -250,8 +268,7 @@ def fuel_by_segment(
         count = len(_of_kind(chosen, kind))
         by_segment = mine.groupby("segment_m")[parts].sum().reset_index()
         by_segment = by_segment.assign(place="segment", zone="", part="")
-        zones = mine.assign(zone=mine["zone"].replace("", "between"))
-        by_zone = zones.groupby(["zone", "part"])[parts].sum().reset_index()
+        by_zone = mine.groupby(["zone", "part"])[parts].sum().reset_index()
         by_zone = by_zone.assign(place="zone", segment_m=np.nan)
         both = pd.concat([by_segment, by_zone], ignore_index=True)
         rows.append(both.assign(kind=kind, vehicles=count))

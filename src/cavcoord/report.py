@@ -345,6 +345,9 @@ def fuel_places_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame
         index=["volume", "penetration", "kind"], columns="where", values="cell", aggfunc="first"
     )
     order = {v: i for i, v in enumerate(_volumes(results))}
+    # the places in corridor order: before the zones, the zones' parts, between and after them
+    rank = {"before": 0, "between": 2, "after": 3}
+    shown = shown[sorted(shown.columns, key=lambda c: (rank.get(c, 1), c))]
     shown = shown.reset_index()
     shown = shown.sort_values(
         ["volume", "penetration", "kind"], key=lambda c: c.map(order) if c.name == "volume" else c
@@ -665,8 +668,8 @@ def write_report(folder: Path) -> Path:
         table(
             "fuel_places",
             "Where the fuel goes: cruise / traction fuel per test-route vehicle [mL] in each "
-            "part of each zone and between the zones (seeds pooled; per 50 m segment in "
-            "fuel_places.csv and F7)",
+            "part of each zone and before, between and after them (seeds pooled; per 50 m "
+            "segment in fuel_places.csv and F7)",
             shown,
             long,
         )

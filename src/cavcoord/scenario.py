@@ -337,7 +337,7 @@ class Coordination(_Frozen):
         description="how far a CAV may fall behind the trajectory it announced before the CAV "
         "behind it stops relying on that trajectory ('full' policy) [m]",
     )
-    crossing_speed_mps: float | None = Field(
+    crossing_speed_mps: float = Field(
         20.0,
         ge=0,
         allow_inf_nan=False,
@@ -591,7 +591,7 @@ def with_settings(scenario: Scenario, settings: Sequence[str] | None) -> Scenari
     data = scenario.model_dump(mode="json")
     for setting in settings:
         key, equals, text = setting.partition("=")
-        path = key.strip().split(".")
+        path = [part.strip() for part in key.split(".")]
         if not equals or len(path) < 2 or not all(path):
             raise ScenarioError(
                 f"--set '{setting}' must be SECTION.KEY=VALUE, e.g. "
@@ -601,6 +601,10 @@ def with_settings(scenario: Scenario, settings: Sequence[str] | None) -> Scenari
             value = tomllib.loads(f"value = {text.strip()}")["value"]
         except tomllib.TOMLDecodeError:
             value = text.strip()
+        if isinstance(value, dict):
+            raise ScenarioError(
+                f"--set '{setting}': set one field at a time (SECTION.KEY=VALUE), not a table."
+            )
         node = data
         for i, part in enumerate(path[:-1]):
             child = node.get(part)

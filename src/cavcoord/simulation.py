@@ -360,9 +360,10 @@ def simulate(
             ]
         )
     except libsumo.TraCIException as exc:
-        # the scenario passed validation but SUMO refuses it (e.g. an emission class it does
-        # not know): one sentence, like every input error
-        raise RunError(f"SUMO refused the scenario's inputs: {str(exc).rstrip('.')}.") from None
+        # the scenario passed validation but SUMO cannot start with it (e.g. an emission class
+        # it does not know): one sentence, like every input error; SUMO's own messages, if
+        # any, are above it on stderr
+        raise RunError(f"SUMO could not start the run: {str(exc).rstrip('.')}.") from None
     try:
         layer.cav_max_speed = libsumo.vehicletype.getMaxSpeed(KIND_CAV)  # what a cap lifts to
         ids: tuple[str, ...] = ()

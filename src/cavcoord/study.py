@@ -207,7 +207,7 @@ def resolve_study(
     scenario ``settings`` (``--set``) if given, and check the volumes exist in it."""
     if scenario is None:
         scenario = load_scenario(study.scenario)
-    scenario = with_settings(with_policy(scenario, policy), settings)
+    scenario = with_policy(with_settings(scenario, settings), policy)
     missing = [v for v in study.volumes if v not in scenario.demand.volumes]
     if missing:
         raise StudyError(

@@ -1276,7 +1276,11 @@ class ControlLayer:
         right-of-way rules) will give way to the priority approach: it can still stop before
         its merging zone at |u_min| (after one step, with a margin), and it is braking, or
         still twice that far away. Being able to stop is not enough: SUMO's gap acceptance
-        lets a driver go when it judges the gap before a planned CAV large enough."""
+        lets a driver go when it judges the gap before a planned CAV large enough. A driver
+        waiting at its yield line (slower than `WAITING_SPEED_MPS`) gives way: it starts only
+        when that gap acceptance, which sees the CAV's approach, lets it; before, a stopped
+        ramp CAV within 2 m of its line counted as one that cannot stop, and every main-road
+        CAV yielded to it in turn."""
         if speed < WAITING_SPEED_MPS and position < rz.merge_start:
             return True  # waiting at its yield line: it goes only when SUMO judges the gap
         room = rz.merge_start - position - speed * self.step_s - GIVE_WAY_MARGIN_M
