@@ -2,7 +2,8 @@
 
 Runs the built-in scenario (one simulated hour per run, in parallel processes) at the given
 volume, penetration rates and seeds, and prints per rate the test-route vehicles' mean travel
-time per seed, its mean over the seeds, and the mean fuel per vehicle. Coverage
+time per seed, its mean over the seeds, and the mean fuel per vehicle (every test-route vehicle
+that arrived, from the first one: no warm-up, unlike a study's tables). Coverage
 (`coverage.py`) is what the coordination is tuned for; near capacity, this is what a researcher
 reads next, seed by seed, since one seed that queues decides the mean.
 
