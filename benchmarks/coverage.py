@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
-import json
 import multiprocessing
 import os
 import sys
@@ -28,25 +27,18 @@ from pathlib import Path
 import pandas as pd
 
 from cavcoord.report import markdown_table
-from cavcoord.scenario import POLICIES, load_scenario, scenario_from_dict, with_policy
+from cavcoord.scenario import POLICIES, ScenarioError, load_scenario, with_policy, with_settings
 
 TARGETS = {"low": 0.95, "medium": 0.95, "high": 0.90}
 
 
 def _run(
-    policy: str, volume: str, seed: int, duration: float, folder: str, overrides: dict
+    policy: str, volume: str, seed: int, duration: float, folder: str, settings: list[str]
 ) -> dict:
     from cavcoord.metrics import coverage
     from cavcoord.simulation import RunConfig, simulate
 
-    scenario = load_scenario("mcity")
-    if overrides:
-        data = scenario.model_dump(mode="json")
-        for key, value in overrides.items():
-            section, name = key.split(".")
-            data[section][name] = value
-        scenario = scenario_from_dict(data, "--set")
-    scenario = with_policy(scenario, policy)
+    scenario = with_policy(with_settings(load_scenario("mcity"), settings), policy)
     config = RunConfig(scenario, volume, 100.0, seed, duration, record_interval_s=10.0)
     result = simulate(config, Path(folder) / f"{policy}-{volume}-{seed}")
     table = coverage(result.events.to_pandas())
@@ -72,23 +64,25 @@ def main() -> None:
         action="append",
         default=[],
         metavar="SECTION.KEY=VALUE",
-        help="override a scenario field (JSON value), e.g. --set merge.ramp_length_m=400",
+        help="change a scenario field as `cavcoord run --set` does, e.g. "
+        "--set merge.ramp_length_m=400",
     )
     args = parser.parse_args()
     policies = list(POLICIES) if args.policy == "both" else [args.policy]
     volumes = args.volumes.split(",")
     seeds = range(args.first_seed, args.first_seed + args.seeds)
+    try:  # bad settings: one sentence here, not a traceback from every worker
+        with_settings(load_scenario("mcity"), args.set)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
     work = tempfile.mkdtemp(prefix="cavcoord-coverage-")
     os.environ.setdefault("CAVCOORD_CACHE", str(Path(work) / "cache"))
-    overrides = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        overrides[key] = json.loads(value)
     jobs = [(p, v, s) for p in policies for v in volumes for s in seeds]
     context = multiprocessing.get_context("spawn")
     results = []
     with cf.ProcessPoolExecutor(args.workers, mp_context=context) as pool:
-        futures = [pool.submit(_run, p, v, s, args.duration, work, overrides) for p, v, s in jobs]
+        futures = [pool.submit(_run, p, v, s, args.duration, work, args.set) for p, v, s in jobs]
         for done, future in enumerate(cf.as_completed(futures), 1):
             results.append(future.result())
             print(f"\r{done}/{len(jobs)} runs", end="", file=sys.stderr, flush=True)

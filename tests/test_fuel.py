@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 from scipy.integrate import quad
 
 from cavcoord.fuel import (
-    SEGMENT_M,
     FuelMeter,
     RoutePieces,
     cruise_rate,
@@ -116,7 +115,6 @@ def test_the_meter_splits_fuel_into_pieces_that_add_up_to_each_vehicle():
     pieces = RoutePieces(
         np.array([0, 1, 0]),
         {0: np.array([0.0, 50.0, 100.0, 120.0, 150.0, 160.0, 200.0]), 1: np.array([0, 50, 100.0])},
-        {0: [("", "")] * 6, 1: [("", "")] * 2},
     )
     assert pieces.count == 6
     np.testing.assert_array_equal(
@@ -141,7 +139,6 @@ def test_the_meter_splits_fuel_into_pieces_that_add_up_to_each_vehicle():
     # vehicle 2 drove about 170 m: its fuel lies in the pieces it passed, none beyond
     used = np.flatnonzero(meter.piece_cruise_ml[2] > 0)
     assert used[0] == 0 and used[-1] == pieces.locate(np.array([2]), position[2:] - 1.0)[0]
-    assert SEGMENT_M == 50.0
 
 
 def test_fuel_economy_units():

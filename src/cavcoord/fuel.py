@@ -92,18 +92,15 @@ class RoutePieces:
     so that the fuel of a piece belongs to one 50 m segment and to one part of one zone.
 
     ``boundaries`` maps a route code (the vehicles' ``route_codes``) to its sorted cut points
-    [m], from 0 to the route's length; ``labels`` to one (zone, part) per piece ('' between
-    zones; part 'control' or 'merging')."""
+    [m], from 0 to the route's length (`cavcoord.simulation.route_pieces` labels the pieces)."""
 
     def __init__(
         self,
         route_codes: np.ndarray,
         boundaries: dict[int, np.ndarray],
-        labels: dict[int, list[tuple[str, str]]],
     ) -> None:
         self.route_codes = np.asarray(route_codes, dtype=np.int64)
         self.boundaries = {r: np.asarray(b, dtype=float) for r, b in boundaries.items()}
-        self.labels = labels
         self.count = max((len(b) - 1 for b in self.boundaries.values()), default=1)
 
     def locate(self, index: np.ndarray, position_m: np.ndarray) -> np.ndarray:

@@ -366,6 +366,7 @@ def figure_fuel_places(results: StudyResults, folder: Path) -> list[Path]:
     volumes = [v for v in _volumes(results) if v in set(segments["volume"])]
     fig, axes = plt.subplots(len(volumes), 2, figsize=(11, 2.6 * len(volumes) + 0.6), squeeze=False)
     colours = {0.0: "#264653", 50.0: "#e9c46a", 100.0: "#2a9d8f"}
+    route_end = results.resolved.scenario.test_route_length_m
     for row, volume in enumerate(volumes):
         mine = segments[segments["volume"] == volume]
         for col, (column, label) in enumerate(
@@ -377,8 +378,10 @@ def figure_fuel_places(results: StudyResults, folder: Path) -> list[Path]:
                 p = mine[mine["penetration"] == rate].sort_values("segment_m")
                 if p.empty:
                     continue
-                # each value holds over its segment: repeat the last one to its segment's end
-                x = [*p["segment_m"], p["segment_m"].iloc[-1] + SEGMENT_M]
+                # each value holds over its segment: repeat the last one to its end (the
+                # route's end where the last segment is shorter)
+                end = min(p["segment_m"].iloc[-1] + SEGMENT_M, route_end)
+                x = [*p["segment_m"], end]
                 y = [*p[column], p[column].iloc[-1]]
                 ax.step(x, y, where="post", color=colours[rate], lw=1.6, label=f"{rate:g} % CAVs")
             ax.set_title(f"{volume} volume: {label} fuel per 50 m", fontsize=10)

@@ -582,7 +582,7 @@ def route_pieces(corridor: Corridor, routes: np.ndarray) -> tuple[RoutePieces, p
     (route, piece, start_m, end_m, segment_m: the 50 m segment it lies in, zone, part)."""
     names = sorted(corridor.route_lengths_m)
     codes = np.array([names.index(r) for r in routes], dtype=np.int64)
-    boundaries, labels, rows = {}, {}, []
+    boundaries, rows = {}, []
     for code, route in enumerate(names):
         length = corridor.route_lengths_m[route]
         zones = corridor.route_zones.get(route, [])
@@ -591,7 +591,6 @@ def route_pieces(corridor: Corridor, routes: np.ndarray) -> tuple[RoutePieces, p
             cuts |= {zone.control_start_m, zone.merge_start_m, zone.merge_end_m}
         cuts = np.array(sorted(c for c in cuts if 0.0 <= c <= length))
         boundaries[code] = cuts
-        labels[code] = []
         for j, (start, end) in enumerate(zip(cuts[:-1], cuts[1:], strict=True)):
             middle = 0.5 * (start + end)
             zone, part = "", ""
@@ -600,13 +599,12 @@ def route_pieces(corridor: Corridor, routes: np.ndarray) -> tuple[RoutePieces, p
                     zone, part = z.name, "control"
                 elif z.merge_start_m <= middle < z.merge_end_m:
                     zone, part = z.name, "merging"
-            labels[code].append((zone, part))
             segment = SEGMENT_M * np.floor(start / SEGMENT_M + 1e-9)
             rows.append((route, j, float(start), float(end), float(segment), zone, part))
     table = pd.DataFrame(
         rows, columns=["route", "piece", "start_m", "end_m", "segment_m", "zone", "part"]
     )
-    return RoutePieces(codes, boundaries, labels), table
+    return RoutePieces(codes, boundaries), table
 
 
 def _fuel_segment_table(
