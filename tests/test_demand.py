@@ -9,7 +9,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from cavcoord.demand import generate_demand, poisson_arrivals, road_rates_vph, vehicle_types
+from cavcoord.demand import (
+    generate_demand,
+    poisson_arrivals,
+    road_rates_vph,
+    vehicle_types,
+    write_routes,
+)
+from cavcoord.scenario import with_overrides_table
 
 
 def test_arrival_counts_fit_the_poisson_rate():
@@ -107,3 +114,52 @@ def test_cavs_keep_the_study_headway_phi_between_zones_unless_told_otherwise(sce
     # like HDVs, |u_min|; the control layer sets the gentler SRZ approach deceleration
     assert float(types.cav["decel"]) == float(types.hdv["decel"]) == -v.u_min_mps2
     assert float(vehicle_types(with_vehicles(scenario, cav_cc1_s=0.9)).cav["cc1"]) == 0.9
+
+
+@pytest.mark.parametrize("model", ["IDM", "EIDM", "Krauss"])
+def test_other_hdv_models_get_their_parameters_and_cavs_drive_them_without_errors(scenario, model):
+    """CAVs between zones drive the HDVs' model with headway phi, gap gamma, |u_min| and no
+    human errors."""
+    v = scenario.vehicles
+    chosen = with_overrides_table(scenario, {"vehicles.hdv_model": model}, "test")
+    types = vehicle_types(chosen)
+    params = {"IDM": v.idm, "EIDM": v.eidm, "Krauss": v.krauss}[model]
+    assert types.hdv["carFollowModel"] == types.cav["carFollowModel"] == model
+    assert float(types.hdv["tau"]) == params.tau_s and float(types.cav["tau"]) == v.phi_s
+    assert float(types.hdv["minGap"]) == params.min_gap_m == chosen.vehicles.hdv_min_gap_m
+    assert float(types.cav["minGap"]) == v.gamma_m
+    assert float(types.cav["decel"]) == -v.u_min_mps2
+    assert "cc1" not in types.hdv and "cc1" not in types.cav
+    if model == "Krauss":
+        assert float(types.hdv["sigma"]) == params.sigma > 0 and types.cav["sigma"] == "0"
+    if model == "EIDM":
+        assert float(types.hdv["sigmagap"]) == params.sigma_gap > 0
+        assert types.cav["sigmagap"] == types.cav["sigmaerror"] == types.cav["treaction"] == "0"
+    slow = with_overrides_table(chosen, {f"vehicles.{model.lower()}.tau_s": 1.7}, "test")
+    assert float(vehicle_types(slow).hdv["tau"]) == 1.7
+
+
+def test_human_imperfection_reaches_only_the_hdvs_in_the_route_file(scenario, network, tmp_path):
+    import xml.etree.ElementTree as ET
+
+    demand = generate_demand(scenario, "low", 50.0, 1, 120)
+    plain = tmp_path / "plain.rou.xml"
+    write_routes(scenario, network, demand, plain)
+    assert "driverstate" not in plain.read_text() and "actionStepLength" not in plain.read_text()
+    imperfect = with_overrides_table(
+        scenario,
+        {"vehicles.imperfection": {"action_step_s": 0.5, "awareness": 0.6}},
+        "test",
+    )
+    path = tmp_path / "imperfect.rou.xml"
+    write_routes(imperfect, network, demand, path)
+    types = {t.get("id"): t for t in ET.parse(path).getroot().iter("vType")}
+    hdv = types["hdv"]
+    params = {p.get("key"): p.get("value") for p in hdv.iter("param")}
+    assert hdv.get("actionStepLength") == "0.5"
+    assert params["has.driverstate.device"] == "true"
+    assert params["device.driverstate.initialAwareness"] == "0.6"
+    assert params["device.driverstate.minAwareness"] == "0.6"
+    for name, cav in types.items():
+        if name.startswith("cav"):
+            assert cav.get("actionStepLength") is None and not list(cav.iter("param"))

@@ -202,3 +202,44 @@ def test_a_bad_setting_is_one_sentence_and_exit_2(setting, fragment):
     assert "Traceback" not in result.stderr
     assert result.stderr.strip().count("\n") == 0, result.stderr
     assert fragment in result.stderr
+
+
+@pytest.mark.parametrize(
+    ("settings", "fragment"),
+    [
+        (["vehicles.hdv_model=GIPPS"], "'vehicles.hdv_model' is 'GIPPS' but must be one of"),
+        (["vehicles.idm.decel_mps2=4"], "idm.decel_mps2 = 4 must not exceed |u_min_mps2| = 3"),
+        (["vehicles.krauss.sigma=2"], "'vehicles.krauss.sigma' is 2 but must be at most 1"),
+        (
+            ["vehicles.imperfection.action_step_s=0.25"],
+            "action_step_s = 0.25 must be a whole number of simulation steps (0.1 s)",
+        ),
+        (["vehicles.imperfection.awareness=0"], "must be greater than 0"),
+        (["vehicles.eidm.speed=3"], "unknown key 'vehicles.eidm.speed'"),
+    ],
+)
+def test_hdv_model_and_imperfection_values_are_checked(settings, fragment):
+    from cavcoord.scenario import with_settings
+
+    with pytest.raises(ScenarioError) as caught:
+        with_settings(load_scenario("mcity"), settings)
+    assert fragment in str(caught.value)
+
+
+def test_an_override_table_may_be_dotted_or_nested_and_names_its_source():
+    from cavcoord.scenario import with_overrides_table
+
+    base = load_scenario("mcity")
+    dotted = with_overrides_table(base, {"vehicles.w99.cc1_s": 1.5, "demand.ramp_share": 0.3}, "v")
+    nested = with_overrides_table(
+        base, {"vehicles": {"w99": {"cc1_s": 1.5}}, "demand.ramp_share": 0.3}, "v"
+    )
+    assert dotted == nested and dotted.vehicles.w99.cc1_s == 1.5
+    assert dotted.demand.ramp_share == 0.3 and dotted != base
+    assert with_overrides_table(base, {}, "v") == base
+    with pytest.raises(ScenarioError, match="^variant 'x': unknown key 'vehicles.w99.cc99'"):
+        with_overrides_table(base, {"vehicles.w99.cc99": 1}, "variant 'x'")
+    with pytest.raises(ScenarioError, match="'vehicles' must be SECTION.KEY"):
+        with_overrides_table(base, {"vehicles": 1}, "variant 'x'")
+    with pytest.raises(ScenarioError, match="'merge.x' is not a section"):
+        with_overrides_table(base, {"merge.x.y": 1}, "variant 'x'")

@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT, NetworkFiles
-from cavcoord.scenario import Scenario
+from cavcoord.scenario import EIDM, Scenario, Vehicles
 
 ROAD_ORDER = (ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT)
 """Roads in a fixed order: each one's index selects its random streams."""
@@ -95,51 +95,125 @@ class VehicleTypes:
 
 
 def vehicle_types(scenario: Scenario) -> VehicleTypes:
-    """vTypes: W99 with the scenario's parameters; CAVs keep the speed limit exactly.
+    """vTypes: the HDV model with the scenario's parameters; CAVs keep the speed limit exactly.
 
-    Between control zones CAVs drive the same W99 model with headway CC1 = phi (their safe time
-    headway, a scenario field), so that they reach each control zone at a gap their plans can
-    keep. Their deceleration is |u_min| like the HDVs'; on the way to the SRZ the control layer
-    sets a gentler one (vehicles.cav_decel_mps2).
+    Between control zones CAVs drive the same model as the HDVs, with headway phi (W99's CC1,
+    the IDM's and Krauss' tau; a scenario field), standstill gap gamma, deceleration |u_min|
+    and without the human errors (Krauss' sigma, EIDM's estimation errors, the driver-state
+    device), so that they reach each control zone at a gap their plans can keep. On the way
+    to the SRZ the control layer sets a gentler deceleration (vehicles.cav_decel_mps2).
 
     SUMO's W99 uses cc8 as its acceleration cap and ignores ``accel``, so the effective cc8 is
     min(cc8, u_max): the study's limit u_max applies to every vehicle.
     """
     v = scenario.vehicles
-    w = v.w99
     sd = v.speed_factor_sd
     common = {
         "vClass": "passenger",
         "length": f"{v.length_m:g}",
-        "minGap": f"{w.cc0_m:g}",
         "accel": f"{v.u_max_mps2:g}",
         "decel": f"{-v.u_min_mps2:g}",
         "emergencyDecel": f"{v.emergency_decel_mps2:g}",
-        "carFollowModel": "W99",
-        "cc1": f"{w.cc1_s:g}",
-        "cc2": f"{w.cc2_m:g}",
-        "cc3": f"{w.cc3_s:g}",
-        "cc4": f"{w.cc4_mps:g}",
-        "cc5": f"{w.cc5_mps:g}",
-        "cc6": f"{w.cc6:g}",
-        "cc7": f"{w.cc7_mps2:g}",
-        "cc8": f"{min(w.cc8_mps2, v.u_max_mps2):g}",
-        "cc9": f"{w.cc9_mps2:g}",
         "laneChangeModel": "LC2013",
     }
     if scenario.fuel.sumo_emission_class:
         common["emissionClass"] = scenario.fuel.sumo_emission_class
+    cav_headway = f"{v.phi_s if v.cav_cc1_s is None else v.cav_cc1_s:g}"
+    hdv_model, cav_model = _car_following(v)
     # A plain speedFactor="1" would still get the vClass default deviation (0.1): always give
     # the full distribution.
     hdv_speed = f"normc(1,{sd:g},{1 - 2 * sd:g},{1 + 2 * sd:g})" if sd > 0 else "1"
-    hdv = {"id": KIND_HDV, **common, "speedFactor": hdv_speed, "color": "200,200,200"}
-    cav = {"id": KIND_CAV, **common, "speedFactor": "1", "color": "30,120,220"}
+    hdv = {
+        "id": KIND_HDV,
+        **common,
+        **hdv_model,
+        "jmTimegapMinor": f"{v.timegap_minor_s:g}",
+        "impatience": f"{v.impatience:g}",
+        **(
+            {"actionStepLength": f"{v.imperfection.action_step_s:g}"}
+            if v.imperfection.action_step_s is not None
+            else {}
+        ),
+        "speedFactor": hdv_speed,
+        "color": "200,200,200",
+    }
+    cav = {"id": KIND_CAV, **common, **cav_model, "speedFactor": "1", "color": "30,120,220"}
     if sd == 0:
         hdv["speedDev"] = "0"
     cav["speedDev"] = "0"
-    cav["minGap"] = f"{v.gamma_m:g}"  # W99's CC0: its desired gap is then gamma + CC1 v
-    cav["cc1"] = f"{v.phi_s if v.cav_cc1_s is None else v.cav_cc1_s:g}"
+    cav["minGap"] = f"{v.gamma_m:g}"  # the model's standstill gap: its desired gap is then
+    cav["cc1" if v.hdv_model == "W99" else "tau"] = cav_headway  # gamma + phi v
     return VehicleTypes(hdv=hdv, cav=cav)
+
+
+def _car_following(v: Vehicles) -> tuple[dict[str, str], dict[str, str]]:
+    """The car-following attributes of the HDV and the CAV vType (before the CAV's headway)."""
+    if v.hdv_model == "W99":
+        w = v.w99
+        hdv = {
+            "minGap": f"{w.cc0_m:g}",
+            "carFollowModel": "W99",
+            "cc1": f"{w.cc1_s:g}",
+            "cc2": f"{w.cc2_m:g}",
+            "cc3": f"{w.cc3_s:g}",
+            "cc4": f"{w.cc4_mps:g}",
+            "cc5": f"{w.cc5_mps:g}",
+            "cc6": f"{w.cc6:g}",
+            "cc7": f"{w.cc7_mps2:g}",
+            "cc8": f"{min(w.cc8_mps2, v.u_max_mps2):g}",
+            "cc9": f"{w.cc9_mps2:g}",
+        }
+        return hdv, dict(hdv)
+    if v.hdv_model == "Krauss":
+        k = v.krauss
+        hdv = {
+            "minGap": f"{k.min_gap_m:g}",
+            "carFollowModel": "Krauss",
+            "tau": f"{k.tau_s:g}",
+            "sigma": f"{k.sigma:g}",
+        }
+        return hdv, {**hdv, "sigma": "0"}
+    m = v.idm if v.hdv_model == "IDM" else v.eidm
+    hdv = {
+        "minGap": f"{m.min_gap_m:g}",
+        "carFollowModel": v.hdv_model,
+        "tau": f"{m.tau_s:g}",
+        "delta": f"{m.delta:g}",
+        "decel": f"{m.decel_mps2:g}",
+    }
+    cav = {**hdv, "decel": f"{-v.u_min_mps2:g}"}
+    if isinstance(m, EIDM):
+        errors = {
+            "treaction": f"{m.reaction_time_s:g}",
+            "sigmaleader": f"{m.sigma_leader:g}",
+            "sigmagap": f"{m.sigma_gap:g}",
+            "sigmaerror": f"{m.sigma_error:g}",
+            "jerkmax": f"{m.jerk_max_mps3:g}",
+        }
+        hdv.update(errors)
+        cav.update(
+            {**errors, "treaction": "0", "sigmaleader": "0", "sigmagap": "0", "sigmaerror": "0"}
+        )
+    return hdv, cav
+
+
+def driver_state_params(scenario: Scenario) -> dict[str, str]:
+    """The vType parameters that give HDVs SUMO's driver-state device (none when the
+    scenario's human imperfection is off)."""
+    e = scenario.vehicles.imperfection
+    if not e.perceives_imperfectly:
+        return {}
+    prefix = "device.driverstate."
+    return {
+        "has.driverstate.device": "true",
+        f"{prefix}initialAwareness": f"{e.awareness:g}",
+        f"{prefix}minAwareness": f"{e.awareness:g}",
+        f"{prefix}freeSpeedErrorCoefficient": f"{e.free_speed_error:g}",
+        f"{prefix}headwayErrorCoefficient": f"{e.headway_error:g}",
+        f"{prefix}speedDifferenceErrorCoefficient": f"{e.speed_difference_error:g}",
+        f"{prefix}errorTimeScaleCoefficient": f"{e.error_time_scale:g}",
+        f"{prefix}errorNoiseIntensityCoefficient": f"{e.error_noise_intensity:g}",
+    }
 
 
 def write_routes(
@@ -160,7 +234,9 @@ def write_routes(
     """
     root = ET.Element("routes")
     types = vehicle_types(scenario)
-    ET.SubElement(root, "vType", types.hdv)
+    hdv_type = ET.SubElement(root, "vType", types.hdv)
+    for key, value in driver_state_params(scenario).items():
+        ET.SubElement(hdv_type, "param", key=key, value=value)
     ET.SubElement(root, "vType", types.cav)
     capped = {} if as_hdv else dict(cav_max_speeds or {})
     for route, cap in sorted(capped.items()):

@@ -172,6 +172,112 @@ class Wiedemann99(_Frozen):
     cc9_mps2: float = Field(1.5, gt=0, description="CC9 desired acceleration at 80 km/h [m/s^2]")
 
 
+class IDM(_Frozen):
+    """Intelligent Driver Model parameters of HDVs (SUMO's IDM; Treiber, Hennecke & Helbing 2000;
+    defaults: the highway values of Treiber & Kesting, Traffic Flow Dynamics, 2013, table 11.2,
+    except the acceleration and deceleration, which are every vehicle's u_max and |u_min|)."""
+
+    tau_s: float = Field(1.0, gt=0, description="desired time gap T (SUMO tau) [s]")
+    min_gap_m: float = Field(2.0, ge=0, description="standstill gap s0 (SUMO minGap) [m]")
+    delta: float = Field(4.0, gt=0, description="acceleration exponent delta [-]")
+    decel_mps2: float = Field(
+        3.0,
+        gt=0,
+        description="comfortable deceleration b (SUMO decel), at most |u_min|; by default "
+        "|u_min|, the braking limit of every model here (Treiber & Kesting's 1.5 m/s^2 lowers "
+        "the yield lines' capacity so much that the high volume jams, docs/sensitivity.md) "
+        "[m/s^2]",
+    )
+
+
+class EIDM(IDM):
+    """Extended IDM parameters of HDVs (SUMO's EIDM, Salles, Kaufmann & Reuss 2020): the IDM
+    with a reaction time, estimation errors and driving errors (SUMO's defaults)."""
+
+    reaction_time_s: float = Field(
+        0.5, ge=0, description="reaction time between action points (SUMO treaction) [s]"
+    )
+    sigma_leader: float = Field(
+        0.02, ge=0, description="error in estimating the leader's speed (SUMO sigmaleader) [-]"
+    )
+    sigma_gap: float = Field(
+        0.1, ge=0, description="error in estimating the gap (SUMO sigmagap) [-]"
+    )
+    sigma_error: float = Field(
+        0.1, ge=0, description="driving (acceleration) error (SUMO sigmaerror) [-]"
+    )
+    jerk_max_mps3: float = Field(3.0, gt=0, description="maximum jerk (SUMO jerkmax) [m/s^3]")
+
+
+class Krauss(_Frozen):
+    """Krauss model parameters of HDVs (SUMO's default model, Krauss 1998; SUMO's defaults)."""
+
+    tau_s: float = Field(1.0, gt=0, description="reaction time / desired headway (tau) [s]")
+    min_gap_m: float = Field(2.5, ge=0, description="standstill gap (SUMO minGap) [m]")
+    sigma: float = Field(0.5, ge=0, le=1, description="driver imperfection (dawdling) sigma [-]")
+
+
+class HumanImperfection(_Frozen):
+    """Imperfect human drivers (off by default): a reaction time and imperfect perception.
+
+    - ``action_step_s``: drivers decide only every so many seconds (SUMO's actionStepLength,
+      its model of reaction time, for every car-following model) and keep their
+      acceleration in between, so they react late and overshoot.
+    - An awareness below 1 gives every HDV SUMO's driver-state device: an Ornstein-Uhlenbeck
+      error process (time scale ``error_time_scale`` x awareness, intensity
+      ``error_noise_intensity`` x (1 - awareness)) perturbs the gap and the speed difference
+      to the leader that SUMO's IDM and Krauss perceive; SUMO's W99 and EIDM ignore those
+      errors (EIDM has its own, `EIDM`). ``free_speed_error`` perturbs the perceived own speed
+      under every model, W99 too; it is 0 in the presets because measured, it slows free
+      drivers far below their desired speed (to about 15 m/s on the 40 m/s road at awareness
+      0.5-0.7) instead of making them oscillate around it (docs/sensitivity.md).
+
+    CAVs are never imperfect.
+    """
+
+    action_step_s: float | None = Field(
+        None,
+        gt=0,
+        le=2,
+        description="the HDVs' reaction time: they decide every this many seconds (SUMO "
+        "actionStepLength, a whole number of steps); empty: every step [s]",
+    )
+
+    awareness: float = Field(
+        1.0,
+        gt=0,
+        le=1,
+        description="the drivers' constant awareness (SUMO initialAwareness = minAwareness); "
+        "1: perfect perception, no device [-]",
+    )
+    free_speed_error: float = Field(
+        0.0, ge=0, description="error of the perceived own speed (freeSpeedErrorCoefficient) [-]"
+    )
+    headway_error: float = Field(
+        0.75, ge=0, description="error of the perceived gap (headwayErrorCoefficient) [-]"
+    )
+    speed_difference_error: float = Field(
+        0.15,
+        ge=0,
+        description="error of the perceived speed difference (speedDifferenceErrorCoefficient) [-]",
+    )
+    error_time_scale: float = Field(
+        100.0, gt=0, description="time scale of the error process (errorTimeScaleCoefficient) [s]"
+    )
+    error_noise_intensity: float = Field(
+        0.2, ge=0, description="intensity of the error process (errorNoiseIntensityCoefficient) [-]"
+    )
+
+    @property
+    def perceives_imperfectly(self) -> bool:
+        """Whether HDVs get the driver-state device."""
+        return self.awareness < 1
+
+
+HDV_MODELS = ("W99", "IDM", "EIDM", "Krauss")
+"""The car-following models HDVs (and CAVs between zones) may drive."""
+
+
 class Vehicles(_Frozen):
     """Limits and car-following of every vehicle (double integrator, study.md section 2)."""
 
@@ -205,9 +311,9 @@ class Vehicles(_Frozen):
         True,
         description="hold an HDV at a standstill when SUMO's W99 would let it creep into a "
         "stopped leader (rolling at constant speed under 1 m/s with a gap below CC0 + 0.1 m); "
-        "an artefact of SUMO's W99 regime A that VISSIM drivers do not have. CAVs driving W99 "
-        "(between zones, and switched ones inside a zone) always get the guard (within "
-        "gamma + 1 m)",
+        "an artefact of SUMO's W99 regime A that VISSIM drivers do not have, so it acts only "
+        "with hdv_model = 'W99'. CAVs driving their car-following model (between zones, and "
+        "switched ones inside a zone) always get the guard (within gamma + 1 m)",
     )
     cav_decel_mps2: float = Field(
         2.4,
@@ -217,11 +323,52 @@ class Vehicles(_Frozen):
         "enter the SRZ control zone in a feasible state (feasibility enforcement). Elsewhere "
         "outside their plans CAVs decelerate at |u_min| like HDVs [m/s^2]",
     )
-    hdv_model: Literal["W99"] = Field("W99", description="car-following model of HDVs")
+    hdv_model: Literal["W99", "IDM", "EIDM", "Krauss"] = Field(
+        "W99",
+        description="car-following model of HDVs, and of CAVs between zones (with headway phi, "
+        "standstill gap gamma, deceleration |u_min| and no errors); its parameters are in "
+        "the section of that name",
+    )
     w99: Wiedemann99 = Field(default_factory=Wiedemann99, description="W99 parameters")
+    idm: IDM = Field(default_factory=IDM, description="IDM parameters (hdv_model = 'IDM')")
+    eidm: EIDM = Field(default_factory=EIDM, description="EIDM parameters (hdv_model = 'EIDM')")
+    krauss: Krauss = Field(
+        default_factory=Krauss, description="Krauss parameters (hdv_model = 'Krauss')"
+    )
+    imperfection: HumanImperfection = Field(
+        default_factory=HumanImperfection,
+        description="imperfect perception of HDVs by SUMO's driver-state device (off by default)",
+    )
+    timegap_minor_s: float = Field(
+        1.0,
+        ge=0,
+        description="time gap an HDV on a minor road (the ramp, a roundabout entry) accepts "
+        "before a vehicle of the major road (SUMO jmTimegapMinor; its default) [s]",
+    )
+    impatience: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="how much a waiting HDV lets major-road drivers brake for it (SUMO "
+        "impatience; its default 0: not at all) [-]",
+    )
+
+    @property
+    def hdv_min_gap_m(self) -> float:
+        """The HDVs' standstill gap (SUMO minGap) of the chosen model [m]."""
+        if self.hdv_model == "W99":
+            return self.w99.cc0_m
+        return {"IDM": self.idm, "EIDM": self.eidm, "Krauss": self.krauss}[self.hdv_model].min_gap_m
 
     @model_validator(mode="after")
     def _gentler_srz_approach(self) -> Vehicles:
+        for model in (self.idm, self.eidm):
+            if model.decel_mps2 > -self.u_min_mps2:
+                name = "idm" if model is self.idm else "eidm"
+                raise ValueError(
+                    f"{name}.decel_mps2 = {model.decel_mps2:g} must not exceed |u_min_mps2| = "
+                    f"{-self.u_min_mps2:g}"
+                )
         if self.cav_decel_mps2 > -self.u_min_mps2:
             raise ValueError(
                 f"cav_decel_mps2 = {self.cav_decel_mps2:g} must not exceed |u_min_mps2| = "
@@ -365,6 +512,17 @@ class Scenario(_Frozen):
     coordination: Coordination = Field(
         default_factory=Coordination, description="the coordination policy of the CAVs"
     )
+
+    @model_validator(mode="after")
+    def _whole_action_step(self) -> Scenario:
+        action = self.vehicles.imperfection.action_step_s
+        step = self.simulation.step_s
+        if action is not None and abs(action / step - round(action / step)) > 1e-9:
+            raise ValueError(
+                f"vehicles.imperfection.action_step_s = {action:g} must be a whole number of "
+                f"simulation steps ({step:g} s)"
+            )
+        return self
 
     @model_validator(mode="after")
     def _ordered_layout(self) -> Scenario:
@@ -588,7 +746,7 @@ def with_settings(scenario: Scenario, settings: Sequence[str] | None) -> Scenari
     (``vehicles.w99.cc1_s=1.2``). A malformed setting or an unknown key is one sentence."""
     if not settings:
         return scenario
-    data = scenario.model_dump(mode="json")
+    items = []
     for setting in settings:
         key, equals, text = setting.partition("=")
         path = [part.strip() for part in key.split(".")]
@@ -605,6 +763,40 @@ def with_settings(scenario: Scenario, settings: Sequence[str] | None) -> Scenari
             raise ScenarioError(
                 f"--set '{setting}': set one field at a time (SECTION.KEY=VALUE), not a table."
             )
+        items.append((path, value, f"--set '{setting}'"))
+    return _apply_settings(scenario, items, "--set")
+
+
+def with_overrides_table(scenario: Scenario, table: dict, source: str) -> Scenario:
+    """The scenario with a table of overrides applied (a study variant's ``set``): keys are
+    dotted paths (``"vehicles.hdv_model" = "IDM"``) or nested tables, as TOML writes them;
+    validated like the scenario file, errors name ``source``."""
+    items = []
+
+    def walk(node: dict, prefix: list[str]) -> None:
+        for key, value in node.items():
+            path = [*prefix, *(part.strip() for part in str(key).split("."))]
+            if isinstance(value, dict):
+                walk(value, path)
+            elif len(path) < 2 or not all(path):
+                raise ScenarioError(
+                    f"{source}: '{'.'.join(path)}' must be SECTION.KEY, e.g. "
+                    '"vehicles.hdv_model".'
+                )
+            else:
+                items.append((path, value, f"{source}: '{'.'.join(path)}'"))
+
+    walk(table, [])
+    return _apply_settings(scenario, items, source)
+
+
+def _apply_settings(
+    scenario: Scenario, items: Sequence[tuple[list[str], object, str]], source: str
+) -> Scenario:
+    """Set each (path, value) in the scenario's data and validate the result; ``label``, the
+    third item, names the setting in errors about its path."""
+    data = scenario.model_dump(mode="json")
+    for path, value, label in items:
         node = data
         for i, part in enumerate(path[:-1]):
             child = node.get(part)
@@ -612,12 +804,12 @@ def with_settings(scenario: Scenario, settings: Sequence[str] | None) -> Scenari
                 where = ".".join(path[: i + 1])
                 sections = ", ".join(k for k, v in data.items() if isinstance(v, dict))
                 raise ScenarioError(
-                    f"--set '{setting}': '{where}' is not a section of the scenario "
+                    f"{label}: '{where}' is not a section of the scenario "
                     f"(its sections: {sections})."
                 )
             node = child
         node[path[-1]] = value
-    return scenario_from_dict(data, "--set")
+    return scenario_from_dict(data, source)
 
 
 def scenario_to_toml(scenario: Scenario) -> str:

@@ -1615,8 +1615,8 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
         vehicle_length=v.length_m,
         u_min=v.u_min_mps2,
         controller=controller or OptimalCoordination(),
-        guard_hdvs=v.hdv_creep_guard,
-        hdv_standstill_m=v.w99.cc0_m,
+        guard_hdvs=v.hdv_creep_guard and v.hdv_model == "W99",  # a W99 artefact
+        hdv_standstill_m=v.hdv_min_gap_m,
         srz_approach_decel=v.cav_decel_mps2,
         policy=scenario.coordination.policy,
         emergency_decel=v.emergency_decel_mps2,
