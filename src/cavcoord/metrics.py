@@ -171,13 +171,16 @@ def changes_against_baseline(per_run: pd.DataFrame) -> pd.DataFrame:
     speed (paired by seed).
 
     ``per_run`` has columns volume, penetration, seed, kind and those of `run_metrics`. The
-    reference is the baseline run (penetration 0) of the same volume and seed, all vehicles
-    (at 0 % every vehicle is an HDV). Runs without a baseline get NaN.
+    reference is the baseline run (penetration 0) of the same volume and seed (and variant,
+    where ``per_run`` has a ``variant`` column), all vehicles (at 0 % every vehicle is an HDV).
+    Runs without a baseline get NaN.
     """
+    # a study's variants each have their own baseline
+    pairing = [c for c in ("variant", "volume", "seed") if c in per_run]
     base = per_run[(per_run["penetration"] == 0) & (per_run["kind"] == "all")]
-    base = base.set_index(["volume", "seed"])
-    out = per_run[["volume", "penetration", "seed", "kind"]].copy()
-    keys = pd.MultiIndex.from_frame(per_run[["volume", "seed"]])
+    base = base.set_index(pairing)
+    out = per_run[[*pairing[:-1], "penetration", "seed", "kind"]].copy()
+    keys = pd.MultiIndex.from_frame(per_run[pairing])
     for change, column in CHANGE_COLUMNS.items():
         if column not in per_run:  # (figures of runs written before they existed)
             out[change] = np.nan
@@ -224,6 +227,42 @@ def summarise(
             }
         )
     return pd.DataFrame(rows, columns=[*by, "mean", "sd", "ci_low", "ci_high", "seeds"])
+
+
+HALTING_SPEED_MPS = 0.1
+"""Below this speed a vehicle halts (SUMO's halting threshold, as in its tripinfo
+``waitingCount``)."""
+
+
+def stop_and_go(
+    vehicles: pd.DataFrame, trajectories: pd.DataFrame, warmup_s: float = 0.0
+) -> dict[str, float]:
+    """How much stop-and-go the test route's arrived vehicles had (selected as for the
+    metrics): ``stops_per_vehicle`` (how often a vehicle came to a halt, below
+    `HALTING_SPEED_MPS`, in the recorded samples), ``speed_sd_mps`` (the standard deviation of
+    each vehicle's speed over its trip, averaged over vehicles) and ``traction_share`` (the
+    traction part of the Kamal fuel, over all of it)."""
+    done = selected_vehicles(vehicles, warmup_s)
+    done = done[done["status"] == "arrived"]
+    samples = trajectories[trajectories["vehicle_id"].isin(set(done["vehicle_id"]))]
+    samples = samples.sort_values(["vehicle_id", "time_s"])
+    halted = samples["speed_mps"].to_numpy() < HALTING_SPEED_MPS
+    same = samples["vehicle_id"].to_numpy()
+    starts = np.ones(len(samples), dtype=bool)
+    starts[1:] = same[1:] != same[:-1]
+    # a halt begins where a vehicle halts and did not in its previous sample
+    began = halted & (starts | ~np.roll(halted, 1))
+    count = len(done)
+    fuel = float(done["fuel_ml"].sum())
+    return {
+        "stops_per_vehicle": float(began.sum()) / count if count else np.nan,
+        "speed_sd_mps": float(samples.groupby("vehicle_id")["speed_mps"].std().mean())
+        if count
+        else np.nan,
+        "traction_share": float(done["fuel_traction_ml"].sum()) / fuel
+        if fuel > 0 and "fuel_traction_ml" in done
+        else np.nan,
+    }
 
 
 COVERAGE_EXCLUDED = ("unfinished", "hdv")

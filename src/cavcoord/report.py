@@ -43,10 +43,11 @@ from cavcoord.metrics import (  # noqa: E402
     run_metrics,
     selected_vehicles,
     speed_profile,
+    stop_and_go,
     summarise,
     t_interval,
 )
-from cavcoord.study import ResolvedStudy, StudyError, StudyStore  # noqa: E402
+from cavcoord.study import DEFAULT_VARIANT, ResolvedStudy, StudyError, StudyStore  # noqa: E402
 
 PROFILE_BIN_M = 10.0
 CHANGE_LABELS = {
@@ -72,53 +73,84 @@ class StudyResults:
     coverage: pd.DataFrame = field(default_factory=pd.DataFrame)
     # volume, penetration, seed + metrics.fuel_by_segment columns (runs that have the table)
     fuel_places: pd.DataFrame = field(default_factory=pd.DataFrame)
+    # every variant's (the fields above are the 'default' variant's): per_run, changes and
+    # coverage with a variant column, and the baselines' stop-and-go (metrics.stop_and_go)
+    variant_per_run: pd.DataFrame = field(default_factory=pd.DataFrame)
+    variant_changes: pd.DataFrame = field(default_factory=pd.DataFrame)
+    variant_coverage: pd.DataFrame = field(default_factory=pd.DataFrame)
+    stop_and_go: pd.DataFrame = field(default_factory=pd.DataFrame)
+
+    @property
+    def has_variants(self) -> bool:
+        return len(self.resolved.variants) > 1
 
 
 def gather(folder: Path) -> StudyResults:
-    """Read the manifest and every finished run of a study directory."""
+    """Read the manifest and every finished run of a study directory.
+
+    The speed profiles, travel times and fuel places are read for the 'default' variant;
+    of the other variants only what the sensitivity section needs (their figures, coverage
+    and the baselines' stop-and-go)."""
     store = StudyStore(folder)
     if not store.exists():
         raise StudyError(f"{folder} holds no study (no study.json): give a study directory.")
     resolved = store.load_definition()
     manifest = store.read_manifest()
     warmup = resolved.study.warmup_s
-    runs, profiles, times, covered, places = [], [], [], [], []
+    runs, profiles, times, covered, places, stops = [], [], [], [], [], []
     for row in manifest[manifest["status"] == "ok"].itertuples(index=False):
         run_dir = store.resolve(row.run_dir)
+        main = row.variant == DEFAULT_VARIANT
         key = {"volume": row.volume, "penetration": row.penetration, "seed": row.seed}
         try:
             vehicles = pq.read_table(run_dir / "vehicles.parquet").to_pandas()
             events = pq.read_table(run_dir / "events.parquet").to_pandas()
             collisions = pq.read_metadata(run_dir / "collisions.parquet").num_rows
+            trajectories = _read_trajectories(run_dir) if main or row.penetration == 0 else None
         except OSError:
             raise StudyError(
                 f"run directory {run_dir} of the manifest is missing or damaged: remove it "
                 "and finish the study with --resume."
             ) from None
         metrics = run_metrics(vehicles, events, warmup)
-        runs.append(metrics.assign(**key, collisions=collisions))
-        covered.append(coverage(events).assign(**key))
+        runs.append(metrics.assign(variant=row.variant, **key, collisions=collisions))
+        covered.append(coverage(events).assign(variant=row.variant, **key))
+        if row.penetration == 0:
+            measures = stop_and_go(vehicles, trajectories, warmup)
+            stops.append({"variant": row.variant, **key, **measures})
+        if not main:
+            continue
         if (run_dir / "fuel_segments.parquet").exists():
             segments = pq.read_table(run_dir / "fuel_segments.parquet").to_pandas()
             places.append(fuel_by_segment(vehicles, segments, warmup).assign(**key))
-        trajectories = _read_trajectories(run_dir)
         profiles.append(speed_profile(trajectories, vehicles, warmup, PROFILE_BIN_M).assign(**key))
         done = selected_vehicles(vehicles, warmup)
         done = done[done["status"] == "arrived"]
         times.append(done[["kind", "travel_time_s"]].assign(**key))
-    if not runs:
+    if not profiles:
         raise StudyError(f"{folder} has no finished run to report on.")
-    per_run = pd.concat(runs, ignore_index=True)
+    everything = pd.concat(runs, ignore_index=True)
+    changes = changes_against_baseline(everything)
+    all_coverage = pd.concat(covered, ignore_index=True).fillna(0)
+
+    def default(table: pd.DataFrame) -> pd.DataFrame:
+        part = table[table["variant"] == DEFAULT_VARIANT]
+        return part.drop(columns="variant").reset_index(drop=True)
+
     return StudyResults(
         folder=store.folder,
         resolved=resolved,
         manifest=manifest,
-        per_run=per_run,
-        changes=changes_against_baseline(per_run),
+        per_run=default(everything),
+        changes=default(changes),
         profiles=pd.concat(profiles, ignore_index=True),
         travel_times=pd.concat(times, ignore_index=True),
-        coverage=pd.concat(covered, ignore_index=True).fillna(0),
+        coverage=default(all_coverage),
         fuel_places=pd.concat(places, ignore_index=True) if places else pd.DataFrame(),
+        variant_per_run=everything,
+        variant_changes=changes,
+        variant_coverage=all_coverage,
+        stop_and_go=pd.DataFrame(stops),
     )
 
 
@@ -564,6 +596,132 @@ def coverage_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
     return pd.DataFrame(rows), long
 
 
+SENSITIVITY_RATES = (50.0, 100.0)
+"""The penetration rates the sensitivity section compares the variants at (those the study
+has; else its highest)."""
+SENSITIVITY_CHANGES = {
+    "fuel_economy_change_pct": "fuel economy",
+    "fuel_economy_sumo_change_pct": "fuel economy (SUMO)",
+    "travel_time_change_pct": "travel time",
+}
+
+
+def _sensitivity_rates(results: StudyResults) -> list[float]:
+    rates = [p for p in results.resolved.study.penetrations_pct if p > 0]
+    chosen = [p for p in SENSITIVITY_RATES if p in rates]
+    return chosen or rates[-1:]
+
+
+def sensitivity_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Per variant and volume: the changes at 50 and 100 % CAVs against the variant's own
+    baseline (mean and 95 % interval over seeds), the coverage at the highest rate (seeds
+    pooled), and the baseline's stop-and-go (means over seeds, `metrics.stop_and_go`).
+    Empty for a study without variants."""
+    if not results.has_variants:
+        return pd.DataFrame(), pd.DataFrame()
+    changes = results.variant_changes[results.variant_changes["kind"] == "all"]
+    rates = _sensitivity_rates(results)
+    top = max(results.resolved.study.penetrations_pct)
+    passages = results.variant_coverage
+    if "passages" in passages:
+        passages = passages[(passages["zone"] == "all") & (passages["penetration"] == top)]
+    stops = results.stop_and_go
+    long_rows, shown_rows = [], []
+    for variant in results.resolved.variants:
+        for volume in _volumes(results):
+            where = (changes["variant"] == variant) & (changes["volume"] == volume)
+            part = changes[where]
+            row = {"variant": variant, "volume": volume}
+            shown = {"variant": variant, "volume": volume}
+            for column, label in SENSITIVITY_CHANGES.items():
+                for rate in rates:
+                    values = part.loc[part["penetration"] == rate, column]
+                    mean, _, low, high, n = t_interval(values)
+                    row.update(
+                        {
+                            f"{column}_{rate:g}_mean": mean,
+                            f"{column}_{rate:g}_ci_low": low,
+                            f"{column}_{rate:g}_ci_high": high,
+                            f"{column}_{rate:g}_seeds": n,
+                        }
+                    )
+                    if column != "fuel_economy_sumo_change_pct":
+                        shown[f"{label} {rate:g} % [%]"] = _interval(mean, low, high)
+            if "passages" in passages:
+                cell = passages[(passages["variant"] == variant) & (passages["volume"] == volume)]
+                total = cell["passages"].sum()
+                share = cell["coordinated"].sum() / total if total else np.nan
+            else:
+                share = np.nan
+            row["coverage_share"] = share
+            shown[f"coverage {top:g} % [%]"] = _fmt(100 * share, 1)
+            base = stops[(stops["variant"] == variant) & (stops["volume"] == volume)]
+            for column in ("stops_per_vehicle", "speed_sd_mps", "traction_share"):
+                row[f"baseline_{column}"] = float(base[column].mean()) if len(base) else np.nan
+            shown["baseline stops / veh"] = _fmt(row["baseline_stops_per_vehicle"])
+            shown["baseline speed sd [m/s]"] = _fmt(row["baseline_speed_sd_mps"])
+            shown["baseline traction share [%]"] = _fmt(100 * row["baseline_traction_share"], 1)
+            long_rows.append(row)
+            shown_rows.append(shown)
+    return pd.DataFrame(shown_rows), pd.DataFrame(long_rows)
+
+
+def figure_sensitivity(results: StudyResults, long: pd.DataFrame, folder: Path) -> list[Path]:
+    """F8, a tornado figure: per volume (rows) the fuel-economy and travel-time change
+    (columns) of every variant at the highest sensitivity rate (bars, 95 % intervals) and at
+    the lower one (dots); the variants sorted by how far their fuel-economy change at that
+    rate lies from the default's, the default's drawn as a line."""
+    rates = _sensitivity_rates(results)
+    high = rates[-1]
+    volumes = _volumes(results)
+    changes = ("fuel_economy_change_pct", "travel_time_change_pct")
+    key = f"fuel_economy_change_pct_{high:g}_mean"
+    reference = long[long["variant"] == DEFAULT_VARIANT].set_index("volume")[key]
+    spread = (long[key] - long["volume"].map(reference)).abs()
+    order = long.assign(spread=spread).groupby("variant", sort=False)["spread"].max().fillna(0)
+    order = order.drop(DEFAULT_VARIANT).sort_values().index.tolist() + [DEFAULT_VARIANT]
+    height = 1.2 + 0.22 * len(order) * len(volumes)
+    fig, axes = plt.subplots(
+        len(volumes), len(changes), figsize=(10, height), squeeze=False, sharey=True
+    )
+    y = np.arange(len(order))
+    for i, volume in enumerate(volumes):
+        part = long[long["volume"] == volume].set_index("variant").reindex(order)
+        for j, column in enumerate(changes):
+            ax = axes[i][j]
+            mean = part[f"{column}_{high:g}_mean"].to_numpy(dtype=float)
+            low = part[f"{column}_{high:g}_ci_low"].to_numpy(dtype=float)
+            upper = part[f"{column}_{high:g}_ci_high"].to_numpy(dtype=float)
+            errors = np.vstack([mean - low, upper - mean])
+            colours = ["#444" if v == DEFAULT_VARIANT else "#3a78c2" for v in order]
+            ax.barh(y, mean, color=colours, height=0.6, label=f"{high:g} % CAVs")
+            if np.isfinite(errors).any():
+                ax.errorbar(mean, y, xerr=np.nan_to_num(errors), fmt="none", ecolor="k", lw=0.8)
+            if len(rates) > 1:
+                ax.plot(
+                    part[f"{column}_{rates[0]:g}_mean"],
+                    y,
+                    "o",
+                    mfc="white",
+                    mec="#c2553a",
+                    label=f"{rates[0]:g} % CAVs",
+                )
+            ax.axvline(
+                float(part.loc[DEFAULT_VARIANT, f"{column}_{high:g}_mean"]),
+                color="#444",
+                lw=0.8,
+                ls="--",
+            )
+            ax.axvline(0, color="k", lw=0.6)
+            ax.set_yticks(y, order, fontsize=8)
+            ax.grid(axis="x", alpha=0.3)
+            ax.set_title(f"{volume}: {CHANGE_LABELS[column]}", fontsize=10)
+            if i == 0 and j == 0:
+                ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    return _save(fig, folder, "F8")
+
+
 def absolute_table(per_run: pd.DataFrame) -> pd.DataFrame:
     """Per volume, penetration and kind: the run figures' means over seeds; on the "all"
     rows also the total number of collisions over seeds (a run's figure, so it is empty on
@@ -622,6 +780,7 @@ MARKDOWN_TABLES = (
     "fuel_economy_sumo_change",
     "travel_time_change",
     "coverage",
+    "sensitivity",
 )
 """The tables `cavcoord report --markdown` prints (from tables/*.md)."""
 
@@ -676,6 +835,16 @@ def write_report(folder: Path) -> Path:
             shown,
             long,
         )
+    shown, sensitivity = sensitivity_table(results)
+    if not sensitivity.empty:
+        rates = " and ".join(f"{r:g}" for r in _sensitivity_rates(results))
+        table(
+            "sensitivity",
+            f"Sensitivity: the changes at {rates} % CAVs against each variant's own baseline "
+            "(mean [95 % interval] over seeds), the coverage, and the baseline's stop-and-go",
+            shown,
+            sensitivity,
+        )
     results.per_run.to_csv(tables / "per_run.csv", index=False)
     results.changes.to_csv(tables / "changes_per_run.csv", index=False)
     absolute = absolute_table(results.per_run)
@@ -708,6 +877,14 @@ def write_report(folder: Path) -> Path:
             figure_travel_times(results, figures),
         )
     )
+    if not sensitivity.empty:
+        figure_list.append(
+            (
+                "F8",
+                "Sensitivity: fuel-economy and travel-time change per variant",
+                figure_sensitivity(results, sensitivity, figures),
+            )
+        )
     out = folder / "report.html"
     out.write_text(_html(results, sections, figure_list, folder))
     return out
@@ -757,6 +934,23 @@ def _html(
         f"seeds {study.first_seed}-{study.first_seed + study.seeds - 1}; "
         f"{study.duration_s:g} s simulated per run, the first {study.warmup_s:g} s of "
         f"departures left out; trajectories every {study.record_interval_s:g} s.</li>",
+        *(
+            [
+                "<li>Variants (each runs the whole grid on the same seeds; the tables and "
+                "figures other than the sensitivity section are of 'default'): "
+                + "; ".join(
+                    f"<code>{esc(v.name)}</code> "
+                    + (esc(v.description) + " " if v.description else "")
+                    + "("
+                    + ", ".join(f"{esc(k)} = {esc(json.dumps(x))}" for k, x in v.set.items())
+                    + ")"
+                    for v in study.variants
+                )
+                + ".</li>"
+            ]
+            if study.variants
+            else []
+        ),
         f"<li>Fuel: Kamal et al. (2013), braking gate "
         f"{'on' if scenario.fuel.gate_braking else 'off'}, integrated every "
         f"{scenario.simulation.step_s:g} s step.</li>",
@@ -770,7 +964,8 @@ def _html(
         parts.append("<h3>Failed runs</h3><ul>")
         for row in failed.itertuples(index=False):
             parts.append(
-                f"<li>{esc(row.volume)}, {row.penetration:g} %, seed {row.seed}: "
+                f"<li>{esc(row.variant)}, {esc(row.volume)}, {row.penetration:g} %, "
+                f"seed {row.seed}: "
                 f"{esc(row.error)}</li>"
             )
         parts.append("</ul>")

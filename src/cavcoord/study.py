@@ -22,6 +22,7 @@ import traceback
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -33,17 +34,22 @@ from pydantic import Field, field_validator, model_validator
 from cavcoord.errors import UserError
 from cavcoord.scenario import (
     Scenario,
+    ScenarioError,
     _Frozen,
     load_scenario,
     read_toml_spec,
     validate_model,
+    with_overrides_table,
     with_policy,
     with_settings,
 )
 from cavcoord.simulation import MAX_SEED, RunConfig, finished_run_meta
 
 STUDY_FORMAT_VERSION = "1"
+DEFAULT_VARIANT = "default"
+"""The variant every study has: its scenario as it is, without overrides."""
 MANIFEST_COLUMNS = {
+    "variant": pa.string(),
     "volume": pa.string(),
     "penetration": pa.float64(),
     "seed": pa.int64(),
@@ -59,8 +65,28 @@ class StudyError(UserError):
     """A study file, option or directory that cannot be used; the message is one sentence."""
 
 
+class Variant(_Frozen):
+    """A variant of a study's scenario: a name and a table of overrides (``set``)."""
+
+    name: str = Field(
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$",
+        max_length=60,
+        description="short name (letters, digits, '_', '.', '-'); 'default' is the scenario itself",
+    )
+    description: str = Field("", description="what the variant changes")
+    set: dict[str, Any] = Field(
+        default_factory=dict,
+        description='scenario overrides: "SECTION.KEY" = value, validated like the file',
+    )
+
+
 class Study(_Frozen):
-    """A penetration-rate sweep: scenario, grid and run settings."""
+    """A penetration-rate sweep: scenario, grid and run settings, and optional variants.
+
+    Every variant runs the whole grid on the same seeds (common random numbers: a seed draws
+    the same arrivals and CAV assignments in every variant, unless the variant changes the
+    demand). The scenario itself always runs too, as the variant 'default'.
+    """
 
     name: str = Field(min_length=1, description="short name of the study")
     description: str = Field("", description="what the study is for")
@@ -85,6 +111,23 @@ class Study(_Frozen):
     record_interval_s: float = Field(
         1.0, gt=0, description="trajectory sampling interval kept on disk [s]"
     )
+    variants: list[Variant] = Field(
+        default_factory=list,
+        description="variants of the scenario, each run on the whole grid besides 'default'",
+    )
+
+    @field_validator("variants")
+    @classmethod
+    def _variant_names(cls, values: list[Variant]) -> list[Variant]:
+        seen: set[str] = {DEFAULT_VARIANT}
+        for variant in values:
+            if variant.name in seen:
+                raise ValueError(
+                    f"variant name '{variant.name}' is "
+                    + ("reserved" if variant.name == DEFAULT_VARIANT else "used twice")
+                )
+            seen.add(variant.name)
+        return values
 
     @field_validator("penetrations_pct")
     @classmethod
@@ -118,17 +161,20 @@ class GridPoint:
     volume: str
     penetration: float
     seed: int
+    variant: str = DEFAULT_VARIANT
 
     @property
     def name(self) -> str:
-        """The run directory's name, e.g. ``high-p050-s1`` or ``high-p012.5-s1``.
+        """The run directory's name, e.g. ``high-p050-s1`` or ``high-p012.5-s1``, and
+        ``idm__high-p050-s1`` for the variant ``idm``.
 
         The rate is written exactly (the shortest repr of the float), so two different rates
         never share a directory.
         """
         whole, _, fraction = repr(float(self.penetration)).partition(".")
         rate = whole.zfill(3) + ("" if fraction in ("", "0") else f".{fraction}")
-        return f"{self.volume}-p{rate}-s{self.seed}"
+        prefix = "" if self.variant == DEFAULT_VARIANT else f"{self.variant}__"
+        return f"{prefix}{self.volume}-p{rate}-s{self.seed}"
 
 
 @dataclass(frozen=True)
@@ -138,11 +184,24 @@ class ResolvedStudy:
     study: Study
     scenario: Scenario
 
+    @cached_property
+    def variants(self) -> dict[str, Scenario]:
+        """The scenario of every variant, 'default' (the scenario itself) first."""
+        out = {DEFAULT_VARIANT: self.scenario}
+        for variant in self.study.variants:
+            source = f"study '{self.study.name}', variant '{variant.name}'"
+            try:
+                out[variant.name] = with_overrides_table(self.scenario, variant.set, source)
+            except ScenarioError as exc:
+                raise StudyError(str(exc)) from None
+        return out
+
     def grid(self) -> list[GridPoint]:
-        """Every grid point, in the study's order (volume, penetration, seed)."""
+        """Every grid point, in the study's order (variant, volume, penetration, seed)."""
         s = self.study
         return [
-            GridPoint(volume, penetration, seed)
+            GridPoint(volume, penetration, seed, variant)
+            for variant in self.variants
             for volume in s.volumes
             for penetration in s.penetrations_pct
             for seed in range(s.first_seed, s.first_seed + s.seeds)
@@ -151,7 +210,7 @@ class ResolvedStudy:
     def run_config(self, point: GridPoint) -> RunConfig:
         """The `cavcoord.simulation.RunConfig` of one grid point."""
         return RunConfig(
-            scenario=self.scenario,
+            scenario=self.variants[point.variant],
             volume=point.volume,
             penetration_pct=point.penetration,
             seed=point.seed,
@@ -208,13 +267,15 @@ def resolve_study(
     if scenario is None:
         scenario = load_scenario(study.scenario)
     scenario = with_policy(with_settings(scenario, settings), policy)
-    missing = [v for v in study.volumes if v not in scenario.demand.volumes]
-    if missing:
-        raise StudyError(
-            f"study '{study.name}': volume '{missing[0]}' is not defined by scenario "
-            f"'{scenario.name}' (it has {', '.join(scenario.demand.volumes)})."
-        )
     resolved = ResolvedStudy(study, scenario)
+    for name, variant in resolved.variants.items():
+        missing = [v for v in study.volumes if v not in variant.demand.volumes]
+        if missing:
+            where = "" if name == DEFAULT_VARIANT else f" in variant '{name}'"
+            raise StudyError(
+                f"study '{study.name}': volume '{missing[0]}' is not defined by scenario "
+                f"'{variant.name}'{where} (it has {', '.join(variant.demand.volumes)})."
+            )
     # the run settings (e.g. a record interval that is no whole multiple of the step) are
     # checked before any run starts, by the same test every run makes
     resolved.run_config(resolved.grid()[0])
@@ -232,10 +293,13 @@ class RunTask:
     run_dir: str  # absolute; a cluster needs a file system that every worker shares
     log_file: str = ""  # where a failed run's traceback goes (absolute), if anywhere
 
+    variant: str = DEFAULT_VARIANT
+
     @property
     def point(self) -> GridPoint:
         """The grid point the run stands for."""
-        return GridPoint(self.config.volume, self.config.penetration_pct, self.config.seed)
+        c = self.config
+        return GridPoint(c.volume, c.penetration_pct, c.seed, self.variant)
 
 
 def manifest_row(
@@ -248,6 +312,7 @@ def manifest_row(
 ) -> dict:
     """One row of manifest.parquet."""
     return {
+        "variant": point.variant,
         "volume": point.volume,
         "penetration": float(point.penetration),
         "seed": int(point.seed),
@@ -335,7 +400,10 @@ class StudyStore:
     def task(self, resolved: ResolvedStudy, point: GridPoint) -> RunTask:
         """A grid point's task, with its run directory and log file in this store."""
         return RunTask(
-            resolved.run_config(point), str(self.run_dir(point)), str(self.log_path(point))
+            resolved.run_config(point),
+            str(self.run_dir(point)),
+            str(self.log_path(point)),
+            point.variant,
         )
 
     def exists(self) -> bool:
@@ -370,7 +438,10 @@ class StudyStore:
     def read_manifest(self) -> pd.DataFrame:
         if not self.manifest_path.is_file():
             return _empty_manifest()
-        return pq.read_table(self.manifest_path).to_pandas()
+        manifest = pq.read_table(self.manifest_path).to_pandas()
+        if "variant" not in manifest:  # written before studies had variants
+            manifest.insert(0, "variant", DEFAULT_VARIANT)
+        return manifest
 
     def write_manifest(self, rows: list[dict]) -> None:
         table = pa.Table.from_pylist(rows, schema=pa.schema(MANIFEST_COLUMNS))
@@ -475,10 +546,9 @@ def _open_store(
 
 def _longest_first(points: Iterable[GridPoint], resolved: ResolvedStudy) -> list[GridPoint]:
     """Order the runs so the slow ones (heavy traffic, many CAVs) start first."""
-    volumes = resolved.scenario.demand.volumes
 
     def load(point: GridPoint) -> tuple[float, float]:
-        level = volumes[point.volume]
+        level = resolved.variants[point.variant].demand.volumes[point.volume]
         return (-(level.main_vph + level.adjacent_vph), -point.penetration)
 
     return sorted(points, key=load)
@@ -522,7 +592,7 @@ class _Sweep:
         self.rows: dict[GridPoint, dict] = {}
         previous = store.read_manifest()
         by_point = {
-            GridPoint(r.volume, float(r.penetration), int(r.seed)): r._asdict()
+            GridPoint(r.volume, float(r.penetration), int(r.seed), r.variant): r._asdict()
             for r in previous.itertuples(index=False)
         }
         for point in self.grid:
