@@ -34,6 +34,7 @@ import pandas as pd  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 
+from cavcoord.capacity import volume_capacity_table  # noqa: E402
 from cavcoord.fuel import SEGMENT_M  # noqa: E402
 from cavcoord.metrics import (  # noqa: E402
     CHANGE_COLUMNS,
@@ -845,6 +846,22 @@ def write_report(folder: Path) -> Path:
             shown,
             sensitivity,
         )
+    ratios = pd.DataFrame(volume_capacity_table(results.resolved.scenario, volumes))
+    shown = ratios.assign(
+        **{
+            c: ratios[c].round(0).astype(int)
+            for c in ("demand_vph", "major_vph", "hcm_capacity_vph")
+        },
+        volume_to_capacity=ratios["volume_to_capacity"].round(2),
+    )
+    table(
+        "volume_capacity",
+        "Volume-to-capacity ratios of the yield lines by the HCM 6th ed. (roundabout entry: "
+        "test route and ramp against the circulating flow; merge: the ramp against the test "
+        "route; capacities measured in SUMO: docs/capacity.md)",
+        shown,
+        ratios,
+    )
     results.per_run.to_csv(tables / "per_run.csv", index=False)
     results.changes.to_csv(tables / "changes_per_run.csv", index=False)
     absolute = absolute_table(results.per_run)

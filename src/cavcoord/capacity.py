@@ -1,0 +1,190 @@
+"""The capacity of the corridor's yield lines, measured in SUMO, against the Highway Capacity
+Manual (HCM, 6th edition).
+
+A capacity run saturates one minor approach and sends a given flow on the major one:
+
+- ``roundabout``: the test route, at `SATURATING_VPH`, enters the roundabout against the
+  adjacent road's circulating flow (every adjacent vehicle on the roundabout road,
+  ``demand.ramp_share = 0``);
+- ``merge``: the on-ramp, saturated, joins the main road's flow (every adjacent vehicle on the
+  ramp, ``ramp_share = 1``).
+
+The capacity is the minor approach's flow over its yield line (the vehicles that cross it in
+the window after the warm-up, per hour), valid where a queue stood before the line for most of
+the window (``queued_share``). A volume must be positive, so "no major flow" is
+`NO_FLOW_VPH`. The HCM curves: the single-lane roundabout entry, c = 1380 exp(-1.02e-3 v_c)
+pc/h (HCM 6th ed., eq. 22-1), and the gap-acceptance capacity of a yield-controlled minor
+stream, c = v_c exp(-v_c t_c / 3600) / (1 - exp(-v_c t_f / 3600)) (Harders; the
+HCM's two-way-stop potential capacity), here with the HCM's base critical headway and
+follow-up time of a minor-street right turn (6.2 s, 3.3 s), the nearest the HCM has to a
+single-lane on-ramp that yields. ``benchmarks/capacity.py`` sweeps both places and plots them
+(docs/capacity.md).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT, build_network, load_corridor
+from cavcoord.scenario import Scenario, scenario_from_dict
+
+Place = Literal["roundabout", "merge"]
+PLACES: tuple[Place, ...] = ("roundabout", "merge")
+SATURATING_VPH = 2400.0
+NO_FLOW_VPH = 1e-3
+CAPACITY_VOLUME = "capacity"
+QUEUE_SPEED_MPS = 5.0  # a minor vehicle slower than this close to its line is queued
+QUEUE_REACH_M = 100.0  # how far before the line a queue is looked for [m]
+# HCM 6th ed.: single-lane roundabout entry, c = A exp(-B v_c) [pc/h]
+HCM_ROUNDABOUT_A = 1380.0
+HCM_ROUNDABOUT_B = 1.02e-3
+# HCM 6th ed., two-way stop control, base critical headway and follow-up time of a minor-street
+# right turn onto a two-lane major street [s]
+HCM_RIGHT_TURN_TC_S = 6.2
+HCM_RIGHT_TURN_TF_S = 3.3
+
+MINOR = {"roundabout": ROUTE_MAIN, "merge": ROUTE_RAMP}
+
+
+def hcm_roundabout_capacity_vph(circulating_vph: float) -> float:
+    """HCM 6th ed. capacity of a single-lane roundabout entry [veh/h, pc = veh here]."""
+    return HCM_ROUNDABOUT_A * math.exp(-HCM_ROUNDABOUT_B * circulating_vph)
+
+
+def gap_acceptance_capacity_vph(
+    major_vph: float, tc_s: float = HCM_RIGHT_TURN_TC_S, tf_s: float = HCM_RIGHT_TURN_TF_S
+) -> float:
+    """Potential capacity of a minor stream that needs a gap of tc_s and follows at tf_s
+    (Harders; the HCM's two-way-stop formula) [veh/h]; 3600 / tf_s without major flow."""
+    if major_vph <= 0:
+        return 3600.0 / tf_s
+    q = major_vph / 3600.0
+    return major_vph * math.exp(-q * tc_s) / (1.0 - math.exp(-q * tf_s))
+
+
+def capacity_scenario(scenario: Scenario, place: Place, major_vph: float) -> Scenario:
+    """The scenario with a volume 'capacity' that saturates the minor approach of ``place``
+    against ``major_vph`` on the major one."""
+    if place not in PLACES:
+        raise ValueError(f"place must be one of {PLACES}, not {place!r}")
+    data = scenario.model_dump(mode="json")
+    major = max(float(major_vph), NO_FLOW_VPH)
+    if place == "roundabout":
+        level = {"main_vph": SATURATING_VPH, "adjacent_vph": major}
+        data["demand"]["ramp_share"] = 0.0
+    else:
+        level = {"main_vph": major, "adjacent_vph": SATURATING_VPH}
+        data["demand"]["ramp_share"] = 1.0
+    data["demand"]["volumes"] = {CAPACITY_VOLUME: level}
+    return scenario_from_dict(data, f"capacity run at the {place}")
+
+
+def volume_capacity_table(scenario: Scenario, volumes: list[str]) -> list[dict]:
+    """Per volume level, the demand and the HCM capacity of both yield lines and their ratio.
+
+    The roundabout entry carries the test route and the ramp's vehicles (they continue through
+    the roundabout) against the roundabout road's circulating flow; the merge carries the
+    ramp's against the test route's flow.
+    """
+    rows = []
+    share = scenario.demand.ramp_share
+    for name in volumes:
+        level = scenario.demand.volumes[name]
+        ramp = level.adjacent_vph * share
+        circulating = level.adjacent_vph * (1 - share)
+        entry = level.main_vph + ramp
+        for place, demand, major, capacity in (
+            ("roundabout", entry, circulating, hcm_roundabout_capacity_vph(circulating)),
+            ("merge", ramp, level.main_vph, gap_acceptance_capacity_vph(level.main_vph)),
+        ):
+            rows.append(
+                {
+                    "volume": name,
+                    "place": place,
+                    "demand_vph": demand,
+                    "major_vph": major,
+                    "hcm_capacity_vph": capacity,
+                    "volume_to_capacity": demand / capacity,
+                }
+            )
+    return rows
+
+
+@dataclass(frozen=True)
+class Capacity:
+    """One capacity measurement."""
+
+    place: str
+    major_vph: float  # the major flow asked for [veh/h]
+    penetration_pct: float
+    seed: int
+    flow_vph: float  # the minor approach's flow over its yield line [veh/h]
+    queued_share: float  # share of the window with a queue before the line [-]
+    collisions: int
+
+
+def line_position_m(scenario: Scenario, place: Place) -> float:
+    """Where the minor approach of ``place`` meets the major one, along the minor route [m]."""
+    corridor = load_corridor(scenario, build_network(scenario))
+    zone = next(z for z in corridor.route_zones[MINOR[place]] if z.name == place)
+    return zone.merge_start_m
+
+
+def measure_capacity(
+    scenario: Scenario,
+    place: Place,
+    major_vph: float,
+    penetration_pct: float = 0.0,
+    seed: int = 1,
+    duration_s: float = 1200.0,
+    warmup_s: float = 300.0,
+) -> Capacity:
+    """Run SUMO with the minor approach of ``place`` saturated and measure its flow."""
+    from cavcoord.simulation import RunConfig, simulate
+
+    chosen = capacity_scenario(scenario, place, major_vph)
+    config = RunConfig(chosen, CAPACITY_VOLUME, penetration_pct, seed, duration_s, 1.0)
+    with tempfile.TemporaryDirectory(prefix="cavcoord-capacity-") as folder:
+        result = simulate(config, Path(folder))
+    samples = result.trajectories.to_pandas()
+    minor = samples[samples["route"] == MINOR[place]]
+    line = line_position_m(chosen, place)
+    crossed = minor[minor["position_m"] >= line].groupby("vehicle_id")["time_s"].min()
+    # a vehicle inserted past the line (none here) would count at its first sample
+    window = duration_s - warmup_s
+    flow = float(((crossed >= warmup_s) & (crossed < duration_s)).sum()) * 3600.0 / window
+    near = minor[
+        (minor["time_s"] >= warmup_s)
+        & (minor["position_m"] < line)
+        & (minor["position_m"] >= line - QUEUE_REACH_M)
+        & (minor["speed_mps"] < QUEUE_SPEED_MPS)
+    ]
+    seconds = np.unique(np.floor(near["time_s"].to_numpy()))
+    return Capacity(
+        place=place,
+        major_vph=float(major_vph),
+        penetration_pct=float(penetration_pct),
+        seed=int(seed),
+        flow_vph=flow,
+        queued_share=len(seconds) / window,
+        collisions=result.collisions.num_rows,
+    )
+
+
+__all__ = [
+    "Capacity",
+    "PLACES",
+    "ROUTE_ROUNDABOUT",
+    "capacity_scenario",
+    "gap_acceptance_capacity_vph",
+    "hcm_roundabout_capacity_vph",
+    "line_position_m",
+    "measure_capacity",
+    "volume_capacity_table",
+]
