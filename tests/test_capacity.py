@@ -57,6 +57,13 @@ def test_volume_to_capacity_ratios_of_the_built_in_volumes():
     assert entry["demand_vph"] == 900 and entry["major_vph"] == 400
     assert entry["volume_to_capacity"] == pytest.approx(900 / 917.67, abs=1e-3)
     assert rows[("high", "merge")]["demand_vph"] == 400
+    from cavcoord.scenario import with_overrides_table
+
+    leaving = with_overrides_table(
+        load_scenario(), {"demand.ramp_leaves_before_roundabout": True}, "test"
+    )
+    entry = volume_capacity_table(leaving, ["high"])[0]
+    assert entry["place"] == "roundabout" and entry["demand_vph"] == 500
 
 
 def test_sumo_roundabout_entry_capacity_against_the_hcm():

@@ -144,3 +144,22 @@ def test_curvature_cap_option_limits_circulating_speed(scenario):
         s for s in load_corridor(scenario, build_network(scenario)).spans if s.edge_id == "rb_w_s"
     ][0]
     assert free.speed_limit_mps == pytest.approx(25.0)
+
+
+def test_ramp_traffic_that_leaves_before_the_roundabout_ends_with_the_srz(scenario, corridor):
+    from cavcoord.network import ROUTE_RAMP, build_network, load_corridor
+    from cavcoord.scenario import with_overrides_table
+
+    leaving = with_overrides_table(scenario, {"demand.ramp_leaves_before_roundabout": True}, "t")
+    files = build_network(leaving)
+    assert files.key == build_network(scenario).key  # the same network, other routes
+    assert files.routes[ROUTE_RAMP] == ("ramp", "main_mid", "srz")
+    other = load_corridor(leaving, files)
+    assert [z.name for z in other.route_zones[ROUTE_RAMP]] == ["merge", "speed_reduction"]
+    assert [z.name for z in corridor.route_zones[ROUTE_RAMP]] == [
+        "merge", "speed_reduction", "roundabout",
+    ]  # fmt: skip
+    ramp_end = other.route_lengths_m[ROUTE_RAMP]
+    srz = other.route_zones[ROUTE_RAMP][1]
+    assert ramp_end == pytest.approx(srz.merge_end_m, abs=0.5)  # it ends with the SRZ
+    assert other.route_zones["main"] == corridor.route_zones["main"]

@@ -96,9 +96,9 @@ def test_a_variant_with_a_bad_override_names_the_variant_and_exits_2(tmp_path):
 
 def test_the_builtin_sensitivity_study_resolves_every_variant():
     resolved = resolve_study(load_study("sensitivity"))
-    assert len(resolved.variants) == 21
+    assert len(resolved.variants) == 22
     hashes = {s.content_hash() for s in resolved.variants.values()}
-    assert len(hashes) == 21  # every variant changes something
+    assert len(hashes) == 22  # every variant changes something
     assert resolved.variants["hdv-krauss"].vehicles.hdv_model == "Krauss"
 
 

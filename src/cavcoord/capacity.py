@@ -88,9 +88,9 @@ def capacity_scenario(scenario: Scenario, place: Place, major_vph: float) -> Sce
 def volume_capacity_table(scenario: Scenario, volumes: list[str]) -> list[dict]:
     """Per volume level, the demand and the HCM capacity of both yield lines and their ratio.
 
-    The roundabout entry carries the test route and the ramp's vehicles (they continue through
-    the roundabout) against the roundabout road's circulating flow; the merge carries the
-    ramp's against the test route's flow.
+    The roundabout entry carries the test route and the ramp's vehicles (unless they leave
+    before it, ``demand.ramp_leaves_before_roundabout``) against the roundabout road's
+    circulating flow; the merge carries the ramp's against the test route's flow.
     """
     rows = []
     share = scenario.demand.ramp_share
@@ -98,7 +98,7 @@ def volume_capacity_table(scenario: Scenario, volumes: list[str]) -> list[dict]:
         level = scenario.demand.volumes[name]
         ramp = level.adjacent_vph * share
         circulating = level.adjacent_vph * (1 - share)
-        entry = level.main_vph + ramp
+        entry = level.main_vph + (0.0 if scenario.demand.ramp_leaves_before_roundabout else ramp)
         for place, demand, major, capacity in (
             ("roundabout", entry, circulating, hcm_roundabout_capacity_vph(circulating)),
             ("merge", ramp, level.main_vph, gap_acceptance_capacity_vph(level.main_vph)),

@@ -186,9 +186,11 @@ def _layout(scenario: Scenario) -> _Layout:
             priority=2,
         )
         adjacent.append(ADJ_OUT_EDGE)
+    # the ramp's route ends with the SRZ when its traffic leaves before the roundabout
+    ramp_end = 3 if scenario.demand.ramp_leaves_before_roundabout else len(MAIN_EDGES)
     routes = {
         ROUTE_MAIN: MAIN_EDGES,
-        ROUTE_RAMP: (RAMP_EDGE,) + MAIN_EDGES[1:],
+        ROUTE_RAMP: (RAMP_EDGE,) + MAIN_EDGES[1:ramp_end],
         ROUTE_ROUNDABOUT: tuple(adjacent),
     }
     return _Layout(nodes=nodes, edges=edges, routes=routes)
@@ -566,6 +568,8 @@ def _route_zones(
                     }
                 )
                 for z in main_zones
+                # (a route that ends before a zone's merging zone does not pass the zone)
+                if z.merge_start_m + shift < spans[-1].end_m
             ]
         else:
             # The adjacent roundabout road meets the test route's entry inside junction rb_w:

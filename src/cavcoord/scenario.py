@@ -403,6 +403,13 @@ class Demand(_Frozen):
     ramp_share: float = Field(
         0.5, ge=0, le=1, description="share of the adjacent volume that uses the on-ramp [-]"
     )
+    ramp_leaves_before_roundabout: bool = Field(
+        False,
+        description="whether the ramp's vehicles leave the corridor at the end of the speed "
+        "reduction zone (their route ends there, as if onto an off-ramp whose geometry is not "
+        "modelled), so that only the test route's vehicles enter the roundabout from the west; "
+        "false: they continue through the roundabout to the test route's end, as in the study",
+    )
     depart_speed: Literal["max", "desired", "avg", "last", "speedLimit"] = Field(
         "max",
         description="SUMO departSpeed: 'max' enters as fast as the gap ahead safely allows, "
