@@ -19,10 +19,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-import pyarrow.parquet as pq
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import timed  # noqa: E402
+from common import finished_manifest, timed  # noqa: E402
 
 
 def main() -> None:
@@ -44,9 +42,7 @@ def main() -> None:
             str(args.seeds), "--workers", "2", "--quiet", "--no-report",
         ]  # fmt: skip
         wall, _ = timed(command)
-        manifest = pq.read_table(out / "manifest.parquet").to_pandas()
-        if not (manifest["status"] == "ok").all():
-            raise SystemExit(f"failed runs in {out}: {manifest['error'].tolist()}")
+        manifest = finished_manifest(out)
         runs = len(manifest)
         peaks.append(float(manifest["worker_peak_rss_mb"].max()))
         report_wall, _ = timed([*cli, "report", str(out)])

@@ -20,10 +20,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-import pyarrow.parquet as pq
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import timed  # noqa: E402
+from common import finished_manifest, timed  # noqa: E402
 
 
 def _disk_mb(folder: Path) -> float:
@@ -57,9 +55,7 @@ def main() -> None:
                 "--quiet", "--no-report",
             ]  # fmt: skip
             wall, _ = timed(command)
-            manifest = pq.read_table(out / "manifest.parquet").to_pandas()
-            if not (manifest["status"] == "ok").all():
-                raise SystemExit(f"failed runs in {out}: {manifest['error'].tolist()}")
+            manifest = finished_manifest(out)
             runs = len(manifest)
             walls[workers].append(wall)
             peaks.append(float(manifest["worker_peak_rss_mb"].max()))

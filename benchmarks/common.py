@@ -6,6 +6,9 @@ import os
 import subprocess
 import tempfile
 import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
 
 
 def timed(command: list[str]) -> tuple[float, float]:
@@ -23,3 +26,11 @@ def timed(command: list[str]) -> tuple[float, float]:
             errors.seek(0)
             raise SystemExit(f"command failed: {' '.join(command)}: {errors.read().decode()}")
     return wall, usage.ru_maxrss / 1024.0
+
+
+def finished_manifest(out: Path):
+    """The manifest of the study in ``out`` as a DataFrame; exits if any run failed."""
+    manifest = pq.read_table(Path(out) / "manifest.parquet").to_pandas()
+    if not (manifest["status"] == "ok").all():
+        raise SystemExit(f"failed runs in {out}: {manifest['error'].tolist()}")
+    return manifest

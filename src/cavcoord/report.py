@@ -667,6 +667,30 @@ def sensitivity_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame
     return pd.DataFrame(shown_rows), pd.DataFrame(long_rows)
 
 
+def sensitivity_summary(results: StudyResults, long: pd.DataFrame) -> pd.DataFrame:
+    """The sensitivity table in short, for a README: per variant, the fuel-economy and the
+    travel-time change at the highest sensitivity rate per volume, as mean +- the half width
+    of the 95 % interval over seeds."""
+    rate = _sensitivity_rates(results)[-1]
+    rows = []
+    for variant, part in long.groupby("variant", sort=False):
+        row = {"variant": variant}
+        for column, label in (
+            ("fuel_economy_change_pct", "fuel economy"),
+            ("travel_time_change_pct", "travel time"),
+        ):
+            prefix = f"{column}_{rate:g}"
+            for cell in part.to_dict("records"):
+                mean = cell[f"{prefix}_mean"]
+                half = (cell[f"{prefix}_ci_high"] - cell[f"{prefix}_ci_low"]) / 2
+                text = f"{mean:+.1f}" if np.isfinite(mean) else "n/a"
+                if np.isfinite(half):
+                    text += f" ±{half:.1f}"
+                row[f"{label} {cell['volume']} [%]"] = text
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def figure_sensitivity(results: StudyResults, long: pd.DataFrame, folder: Path) -> list[Path]:
     """F8, a tornado figure: per volume (rows) the fuel-economy and travel-time change
     (columns) of every variant at the highest sensitivity rate (bars, 95 % intervals) and at
@@ -781,7 +805,7 @@ MARKDOWN_TABLES = (
     "fuel_economy_sumo_change",
     "travel_time_change",
     "coverage",
-    "sensitivity",
+    "sensitivity_summary",
 )
 """The tables `cavcoord report --markdown` prints (from tables/*.md)."""
 
@@ -844,6 +868,14 @@ def write_report(folder: Path) -> Path:
             f"Sensitivity: the changes at {rates} % CAVs against each variant's own baseline "
             "(mean [95 % interval] over seeds), the coverage, and the baseline's stop-and-go",
             shown,
+            sensitivity,
+        )
+        rate = _sensitivity_rates(results)[-1]
+        table(
+            "sensitivity_summary",
+            f"Sensitivity in short: the change at {rate:g} % CAVs per variant and volume, mean "
+            "± half the 95 % interval over seeds (the variants in tables/sensitivity)",
+            sensitivity_summary(results, sensitivity),
             sensitivity,
         )
     ratios = pd.DataFrame(volume_capacity_table(results.resolved.scenario, volumes))
