@@ -173,3 +173,33 @@ def test_t_interval_against_hand_values():
     assert (low, high) == (pytest.approx(2.0 - half), pytest.approx(2.0 + half))
     mean, sd, low, high, n = t_interval([4.0])
     assert mean == 4.0 and n == 1 and np.isnan(sd) and np.isnan(low)
+
+
+def test_stop_and_go_counts_halts_speed_spread_and_the_traction_share():
+    from cavcoord.metrics import stop_and_go
+
+    vehicles = pd.DataFrame(
+        {
+            "vehicle_id": ["a", "b", "c"],
+            "route": ["main", "main", "main"],
+            "kind": ["hdv"] * 3,
+            "scheduled_s": [10.0, 20.0, 0.0],  # c is in the warm-up
+            "status": ["arrived"] * 3,
+            "fuel_ml": [100.0, 50.0, 10.0],
+            "fuel_traction_ml": [30.0, 10.0, 10.0],
+        }
+    )
+    # a halts twice (at 2 s, and again at 4-5 s); b never; c would halt but is left out
+    speeds = {"a": [5, 1, 0.05, 2, 0.0, 0.0, 3], "b": [8, 8, 8, 8], "c": [0, 0, 0]}
+    trajectories = pd.DataFrame(
+        [
+            {"vehicle_id": v, "time_s": float(t), "speed_mps": float(x)}
+            for v, xs in speeds.items()
+            for t, x in enumerate(xs)
+        ]
+    ).sample(frac=1.0, random_state=1)  # the order of the rows must not matter
+    measures = stop_and_go(vehicles, trajectories, warmup_s=5.0)
+    assert measures["stops_per_vehicle"] == 1.0  # two halts over two vehicles
+    expected_sd = (np.std(speeds["a"], ddof=1) + 0.0) / 2
+    assert measures["speed_sd_mps"] == pytest.approx(expected_sd)
+    assert measures["traction_share"] == pytest.approx(40 / 150)

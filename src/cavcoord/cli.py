@@ -245,7 +245,8 @@ def study(
             bar.update(task, completed=done)
             if row["status"] != "ok":
                 line = (
-                    f"run {row['volume']} {row['penetration']:g} % seed {row['seed']} "
+                    f"run {_variant_label(row)}{row['volume']} {row['penetration']:g} % "
+                    f"seed {row['seed']} "
                     f"failed: {row['error']}"
                 )
                 bar.console.print(line, highlight=False, markup=False)
@@ -308,6 +309,14 @@ def report_command(
             if table.is_file():
                 typer.echo(table.read_text().replace("# ", "### ", 1))
     typer.echo(f"report {path}")
+
+
+def _variant_label(row: dict) -> str:
+    """'variant ' for a manifest row of a variant other than the default, else ''."""
+    from cavcoord.study import DEFAULT_VARIANT
+
+    variant = row.get("variant", DEFAULT_VARIANT)
+    return "" if variant == DEFAULT_VARIANT else f"{variant} "
 
 
 def main() -> None:

@@ -129,7 +129,8 @@ def gather(folder: Path) -> StudyResults:
         done = done[done["status"] == "arrived"]
         times.append(done[["kind", "travel_time_s"]].assign(**key))
     if not profiles:
-        raise StudyError(f"{folder} has no finished run to report on.")
+        which = "run" if not runs else f"run of the '{DEFAULT_VARIANT}' variant"
+        raise StudyError(f"{folder} has no finished {which} to report on.")
     everything = pd.concat(runs, ignore_index=True)
     changes = changes_against_baseline(everything)
     all_coverage = pd.concat(covered, ignore_index=True).fillna(0)
@@ -668,25 +669,24 @@ def sensitivity_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame
 
 
 def sensitivity_summary(results: StudyResults, long: pd.DataFrame) -> pd.DataFrame:
-    """The sensitivity table in short, for a README: per variant, the fuel-economy and the
-    travel-time change at the highest sensitivity rate per volume, as mean +- the half width
-    of the 95 % interval over seeds."""
+    """The sensitivity table in short, for a README: per variant and volume, the fuel-economy
+    change at the highest sensitivity rate by the Kamal model and by SUMO's, as mean +- the
+    half width of the 95 % interval over seeds (Kamal's)."""
     rate = _sensitivity_rates(results)[-1]
     rows = []
     for variant, part in long.groupby("variant", sort=False):
         row = {"variant": variant}
-        for column, label in (
-            ("fuel_economy_change_pct", "fuel economy"),
-            ("travel_time_change_pct", "travel time"),
-        ):
-            prefix = f"{column}_{rate:g}"
-            for cell in part.to_dict("records"):
-                mean = cell[f"{prefix}_mean"]
-                half = (cell[f"{prefix}_ci_high"] - cell[f"{prefix}_ci_low"]) / 2
-                text = f"{mean:+.1f}" if np.isfinite(mean) else "n/a"
-                if np.isfinite(half):
-                    text += f" ±{half:.1f}"
-                row[f"{label} {cell['volume']} [%]"] = text
+        for cell in part.to_dict("records"):
+            prefix = f"fuel_economy_change_pct_{rate:g}"
+            mean = cell[f"{prefix}_mean"]
+            half = (cell[f"{prefix}_ci_high"] - cell[f"{prefix}_ci_low"]) / 2
+            text = f"{mean:+.1f}" if np.isfinite(mean) else "n/a"
+            if np.isfinite(half):
+                text += f" ±{half:.1f}"
+            sumo = cell[f"fuel_economy_sumo_change_pct_{rate:g}_mean"]
+            if np.isfinite(sumo):
+                text += f" ({sumo:+.1f})"
+            row[cell["volume"]] = text
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -873,8 +873,9 @@ def write_report(folder: Path) -> Path:
         rate = _sensitivity_rates(results)[-1]
         table(
             "sensitivity_summary",
-            f"Sensitivity in short: the change at {rate:g} % CAVs per variant and volume, mean "
-            "± half the 95 % interval over seeds (the variants in tables/sensitivity)",
+            f"Sensitivity in short: the fuel-economy change [%] at {rate:g} % CAVs per variant "
+            "and volume, mean ± half the 95 % interval over seeds (in brackets: by SUMO's "
+            "emission model); travel times, coverage and stop-and-go in tables/sensitivity",
             sensitivity_summary(results, sensitivity),
             sensitivity,
         )

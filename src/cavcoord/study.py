@@ -292,8 +292,7 @@ class RunTask:
     config: RunConfig
     run_dir: str  # absolute; a cluster needs a file system that every worker shares
     log_file: str = ""  # where a failed run's traceback goes (absolute), if anywhere
-
-    variant: str = DEFAULT_VARIANT
+    variant: str = DEFAULT_VARIANT  # the study variant the run belongs to
 
     @property
     def point(self) -> GridPoint:
