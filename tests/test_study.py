@@ -582,3 +582,51 @@ def test_dask_workers_with_several_threads_are_refused(tmp_path):
         pytest.raises(StudyError, match="start the workers with --nthreads 1"),
     ):
         _run_study(tmp_path / "threads", dask_address=cluster.scheduler_address)
+
+
+# ------------------------------------------------------------------------------ Python API
+
+
+def test_the_python_api_reads_a_run_and_a_study_as_the_report_does(tiny_study, tmp_path):
+    import cavcoord
+    from cavcoord.api import ApiError
+
+    out, manifest = tiny_study
+    study = cavcoord.open_study(out)
+    assert len(study.manifest) == len(manifest) and "runs finished" in repr(study)
+    # the same figures and changes as the report's CSVs
+    report_runs = pd.read_csv(out / "tables" / "per_run.csv")
+    mine = study.per_run.drop(columns="variant")
+    key = ["volume", "penetration", "seed", "kind"]
+    merged = report_runs.merge(mine, on=key, suffixes=("_report", "_api"))
+    assert len(merged) == len(report_runs) == len(mine)
+    for column in ("fuel_economy_km_per_l", "travel_time_mean_s", "arrived"):
+        assert (merged[f"{column}_report"] - merged[f"{column}_api"]).abs().max() < 1e-9
+    report_changes = pd.read_csv(out / "tables" / "changes_per_run.csv")
+    merged = report_changes.merge(study.changes, on=key, suffixes=("_report", "_api"))
+    diff = merged["fuel_economy_change_pct_report"] - merged["fuel_economy_change_pct_api"]
+    assert len(merged) == len(report_changes) and diff.abs().max() < 1e-9
+    summary = study.summary("travel_time_change_pct")
+    assert set(summary.columns) >= {"variant", "volume", "penetration", "mean", "ci_low"}
+    # one run, its tables as stored
+    run = study.run("low", 50, 1)
+    assert run.folder == out / "runs" / "low-p050-s1"
+    stored = pq.read_table(run.folder / "vehicles.parquet").to_pandas()
+    pd.testing.assert_frame_equal(run.vehicles, stored)
+    assert run.vehicles is run.vehicles  # read once
+    assert run.scenario == study.scenario and run.meta["seed"] == 1
+    assert len(run.trajectories) and len(run.events) and run.collisions.empty
+    fuel = run.fuel_segments.groupby("vehicle_id")[["fuel_cruise_ml", "fuel_traction_ml"]].sum()
+    served = run.vehicles.set_index("vehicle_id").loc[fuel.index, "fuel_ml"]
+    assert (fuel.sum(axis=1) - served).abs().max() < 1e-6
+    figures = run.metrics(study.definition.study.warmup_s).set_index("kind")
+    expected = mine[(mine["volume"] == "low") & (mine["penetration"] == 50)].set_index("kind")
+    assert figures.loc["all", "fuel_ml"] == pytest.approx(expected.loc["all", "fuel_ml"])
+    assert run.coverage["zone"].iloc[-1] == "all"
+    # bad directories are one sentence
+    with pytest.raises(ApiError, match="holds no finished run"):
+        cavcoord.open_run(tmp_path)
+    with pytest.raises(ApiError, match="holds no study"):
+        cavcoord.open_study(tmp_path)
+    with pytest.raises(ApiError, match="no finished run of variant 'default', volume 'low', 30 %"):
+        study.run("low", 30, 1)

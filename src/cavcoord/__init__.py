@@ -16,3 +16,17 @@ def sumo_version() -> str:
         return version("eclipse-sumo")
     except PackageNotFoundError:
         return "unknown"
+
+
+def open_run(folder):
+    """A run directory as a `cavcoord.api.Run` (its tables as pandas DataFrames)."""
+    from cavcoord.api import open_run as _open
+
+    return _open(folder)
+
+
+def open_study(folder):
+    """A study directory as a `cavcoord.api.Study` (manifest, runs, figures, changes)."""
+    from cavcoord.api import open_study as _open
+
+    return _open(folder)
