@@ -283,7 +283,7 @@ def test_tiny_study_end_to_end(tiny_study):
             assert (out / "figures" / f"{name}{suffix}").stat().st_size > 1000, name
     html = (out / "report.html").read_text()
     references = re.findall(r"(?:href|src)='([^']+)'", html)
-    local = [r for r in references if not r.startswith("data:")]
+    local = [r for r in references if not r.startswith(("data:", "#"))]
     assert local, "the report links its tables and figures"
     for ref in local:
         assert (out / ref).is_file(), ref
@@ -630,3 +630,70 @@ def test_the_python_api_reads_a_run_and_a_study_as_the_report_does(tiny_study, t
         cavcoord.open_study(tmp_path)
     with pytest.raises(ApiError, match="no finished run of variant 'default', volume 'low', 30 %"):
         study.run("low", 30, 1)
+
+
+def _browser() -> str | None:
+    import shutil
+
+    return next(
+        (b for b in ("chromium", "chromium-browser", "google-chrome") if shutil.which(b)), None
+    )
+
+
+@pytest.mark.skipif(_browser() is None, reason="no Chromium (.ci/run installs Debian's)")
+def test_the_report_renders_in_a_real_browser(tiny_study, tmp_path):
+    """report.html in headless Chromium at a laptop's width: it renders, it opens with the
+    summary and the headline figures, every embedded image decodes, every link resolves."""
+    import base64
+    import html.parser
+    import io
+
+    import matplotlib.image as mpimg
+
+    out, _ = tiny_study
+    page = out / "report.html"
+    shot = tmp_path / "report.png"
+    subprocess.run(
+        [
+            _browser(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+            "--window-size=1280,2400", f"--screenshot={shot}", page.as_uri(),
+        ],
+        check=True, capture_output=True, timeout=120,
+    )  # fmt: skip
+    pixels = mpimg.imread(shot)
+    assert pixels.shape[1] == 1280 and pixels.shape[0] >= 2000
+    # drawn: the top of the page has text and the figures below it colour
+    top = pixels[:600, :, :3]
+    assert (top < 0.5).mean() > 0.005 and pixels[..., :3].std() > 0.05
+
+    class Links(html.parser.HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.images, self.hrefs, self.ids = [], [], set()
+
+        def handle_starttag(self, tag, attrs):
+            attrs = dict(attrs)
+            if "id" in attrs:
+                self.ids.add(attrs["id"])
+            if tag == "img":
+                self.images.append(attrs["src"])
+            if tag == "a" and "href" in attrs:
+                self.hrefs.append(attrs["href"])
+
+    text = page.read_text()
+    links = Links()
+    links.feed(text)
+    assert len(links.images) == len(FIGURES)  # every figure once, F2 and F3 among them
+    for src in links.images:
+        kind, _, data = src.partition(",")
+        assert kind == "data:image/png;base64"
+        image = mpimg.imread(io.BytesIO(base64.b64decode(data)), format="png")
+        assert image.shape[0] > 100 and image.shape[1] > 100
+    for href in links.hrefs:
+        if href.startswith("#"):
+            assert href[1:] in links.ids, href
+        else:
+            assert (out / href).is_file(), href
+    # the summary and the headline figures come before the contents and the tables
+    order = [text.index(m) for m in ("id='summary'", "id='f-F2'", "id='contents'", "id='t-T1'")]
+    assert order == sorted(order)

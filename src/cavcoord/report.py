@@ -800,6 +800,54 @@ def _shown_absolute(absolute: pd.DataFrame) -> pd.DataFrame:
 # ---------------------------------------------------------------------------------- report
 
 
+HEADLINE_FIGURES = ("F2", "F3")
+"""The figures report.html shows right after its summary."""
+
+
+def summary_table(results: StudyResults) -> pd.DataFrame:
+    """The report's opening summary, per volume: the changes at the study's highest rate
+    (mean [95 % interval] over seeds; fuel economy by both fuel models), the critical rate
+    (F5's rule), the coverage at that rate (seeds pooled), collisions over every run of the
+    volume, and the largest unserved share of any road in any run."""
+    top = max(results.resolved.study.penetrations_pct)
+    changes = results.changes[results.changes["kind"] == "all"]
+    rows = []
+    for volume in _volumes(results):
+        row: dict[str, str] = {"volume": volume}
+        at_top = changes[(changes["volume"] == volume) & (changes["penetration"] == top)]
+        for column, label in (
+            ("fuel_economy_change_pct", "fuel economy"),
+            ("fuel_economy_sumo_change_pct", "fuel economy (SUMO)"),
+            ("travel_time_change_pct", "travel time"),
+        ):
+            mean, _, low, high, _ = (
+                t_interval(at_top[column])
+                if column in at_top
+                else (np.nan, np.nan, np.nan, np.nan, 0)
+            )
+            row[f"{label} at {top:g} % [%]"] = _interval(mean, low, high)
+        rate, _ = critical_penetration(results, volume)
+        row["critical rate [%]"] = "" if rate is None else f"{rate:g}"
+        cov = results.coverage
+        if "passages" in cov and len(cov):
+            cell = cov[
+                (cov["volume"] == volume) & (cov["penetration"] == top) & (cov["zone"] == "all")
+            ]
+            total = cell["passages"].sum()
+            row[f"coordinated at {top:g} % [%]"] = (
+                _fmt(100 * cell["coordinated"].sum() / total, 1) if total else ""
+            )
+        runs = results.per_run[
+            (results.per_run["volume"] == volume) & (results.per_run["kind"] == "all")
+        ]
+        row["collisions"] = f"{int(runs['collisions'].sum())}"
+        unserved = [c for c in runs.columns if c.startswith("unserved_share_")]
+        worst = float(runs[unserved].max().max()) if unserved else np.nan
+        row["most unserved [%]"] = _fmt(100 * worst, 1) if np.isfinite(worst) else ""
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 MARKDOWN_TABLES = (
     "fuel_economy_change",
     "fuel_economy_sumo_change",
@@ -940,6 +988,18 @@ def write_report(folder: Path) -> Path:
     return out
 
 
+def _figure_html(figure: tuple[str, str, list[Path]], folder: Path, esc) -> str:
+    """One figure of report.html: its PNG embedded, its SVG linked."""
+    name, title, paths = figure
+    png = next(p for p in paths if p.suffix == ".png")
+    data = base64.b64encode(png.read_bytes()).decode()
+    svg = png.with_suffix(".svg").relative_to(folder)
+    return (
+        f"<h3 id='f-{esc(name)}'>{esc(name)}: {esc(title)}</h3><img alt='{esc(name)}' "
+        f"src='data:image/png;base64,{data}'><p><a href='{svg.as_posix()}'>SVG</a></p>"
+    )
+
+
 def _html(
     results: StudyResults,
     sections: list[tuple[str, str, pd.DataFrame]],
@@ -963,7 +1023,24 @@ def _html(
         "code{background:#f5f5f5;padding:0 3px}</style></head><body>",
         f"<h1>cavcoord study '{esc(study.name)}'</h1>",
         f"<p>{esc(study.description)}</p>",
-        "<h2>Scenario and settings</h2><ul>",
+        "<h2 id='summary'>Summary</h2>",
+        f"<p>{ok} of {grid} runs finished. Changes against the all-human baseline of the same "
+        "volume and seed, test-route vehicles; the critical rate is the lowest from which the "
+        "fuel-economy gain lasts (F5).</p>",
+        summary_table(results).to_html(index=False, escape=True, na_rep="", border=0),
+        *(_figure_html(f, folder, esc) for f in figure_list if f[0] in HEADLINE_FIGURES),
+        "<h2 id='contents'>Contents</h2><ul>"
+        "<li><a href='#settings'>Scenario and settings</a></li>"
+        + "".join(
+            f"<li><a href='#t-{esc(name)}'>{esc(title.split(':')[0].split(' (')[0])}</a></li>"
+            for name, title, _ in sections
+        )
+        + "".join(
+            f"<li><a href='#f-{esc(name)}'>{esc(name)}: {esc(title)}</a></li>"
+            for name, title, _ in figure_list
+        )
+        + "</ul>",
+        "<h2 id='settings'>Scenario and settings</h2><ul>",
         f"<li>Scenario <code>{esc(scenario.name)}</code>: {esc(scenario.description)}; "
         f"content hash <code>{scenario.content_hash()}</code>.</li>",
         "<li>Zones: "
@@ -1022,20 +1099,15 @@ def _html(
     parts.append("<h2>Tables</h2>")
     for name, title, frame in sections:
         parts.append(
-            f"<h3>{esc(title)}</h3>"
+            f"<h3 id='t-{esc(name)}'>{esc(title)}</h3>"
             + frame.to_html(index=False, escape=True, na_rep="", border=0)
             + f"<p><a href='tables/{name}.csv'>CSV</a> · "
             f"<a href='tables/{name}.md'>Markdown</a></p>"
         )
     parts.append("<h2>Figures</h2>")
-    for name, title, paths in figure_list:
-        png = next(p for p in paths if p.suffix == ".png")
-        data = base64.b64encode(png.read_bytes()).decode()
-        svg = png.with_suffix(".svg").relative_to(folder)
-        parts.append(
-            f"<h3>{esc(name)}: {esc(title)}</h3><img alt='{esc(name)}' "
-            f"src='data:image/png;base64,{data}'><p><a href='{svg.as_posix()}'>SVG</a></p>"
-        )
+    for figure in figure_list:
+        if figure[0] not in HEADLINE_FIGURES:  # (those follow the summary)
+            parts.append(_figure_html(figure, folder, esc))
     parts.append(
         "<p>Run directories: <code>runs/</code>; one row per grid point in "
         "<code>manifest.parquet</code>; the study definition in <code>study.json</code>.</p>"
