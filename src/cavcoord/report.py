@@ -471,7 +471,7 @@ def _speed_traces(ax, results: StudyResults, volume: str, penetration: float) ->
             if kind_of[vid] == kind
         ]
         if segments:
-            ax.add_collection(LineCollection(segments, colors=colours[kind], lw=0.4, alpha=0.35))
+            ax.add_collection(LineCollection(segments, colors=colours[kind], lw=0.3, alpha=0.3))
     ax.autoscale()
     ax.set_title(f"{penetration:g} % CAVs (seed {seed})")
     ax.set_xlabel("corridor position [m]")
@@ -483,14 +483,21 @@ def figure_f5(results: StudyResults, folder: Path) -> tuple[list[Path], str]:
     volume = _focus_volume(results)
     critical, rule = critical_penetration(results, volume)
     rates = [0.0] + ([critical] if critical is not None else []) + [100.0]
-    fig, axes = plt.subplots(1, len(rates), figsize=(5 * len(rates), 4.2), sharey=True)
+    # one panel per row, each the page's width: side by side, at a laptop's width (about
+    # 1,000 px) the traces of a panel a third as wide ran into one band
+    fig, axes = plt.subplots(
+        len(rates), 1, figsize=(10, 0.6 + 3.0 * len(rates)), sharex=True, sharey=True
+    )
     for ax, rate in zip(np.atleast_1d(axes), rates, strict=True):
         if not _speed_traces(ax, results, volume, rate):
             ax.set_title(f"{rate:g} % CAVs: not in the study")
-    np.atleast_1d(axes)[0].set_ylabel("speed [m/s]")
+        ax.set_ylabel("speed [m/s]")
+    for ax in np.atleast_1d(axes)[:-1]:
+        ax.set_xlabel("")
     fig.suptitle(
-        f"F5: speed of every test-route vehicle, {volume} volume (HDV blue, CAV red); "
-        f"critical rate: {rule}"
+        f"F5: speed of every test-route vehicle, {volume} volume (HDV blue, CAV red)\n"
+        f"critical rate: {rule}",
+        fontsize=10,
     )
     fig.tight_layout()
     note = (
