@@ -2,13 +2,15 @@
 against the HCM 6th edition, for HDVs (0 % CAVs) and CAVs (100 %).
 
 For every major flow (0-1,200 veh/h) the minor approach is saturated (`cavcoord.capacity`) and
-its flow over the yield line is measured over 20 minutes after a 5-minute warm-up, on seeds 1
-and 2 (the mean is printed). Prints one table per place with the HCM curve (roundabout: the
-single-lane entry, eq. 22-1; merge: the gap-acceptance capacity of a minor-street right turn)
+its flow over the yield line is measured over 20 minutes after a 5-minute warm-up, on seeds 11
+and 12 by default (the seeds no choice was tuned on; the mean is printed). Prints one table
+per place with the HCM curve (roundabout: the single-lane entry, eq. 22-1; merge: the
+gap-acceptance capacity of a minor-street right turn)
 and the share of the window with a queue before the line (below about 0.8 the approach was not
 saturated: the line was not the bottleneck); writes the figure to ``--plot``.
 
-    python benchmarks/capacity.py [--plot docs/capacity.png] [--seeds 2] [--workers 2]
+    python benchmarks/capacity.py [--plot docs/capacity.png] [--seeds 2] [--first-seed 11]
+                                  [--workers 2]
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ def hcm(place: str, major: float) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=2)
+    parser.add_argument("--first-seed", type=int, default=11)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--plot", type=Path)
     args = parser.parse_args()
@@ -54,7 +57,7 @@ def main() -> None:
         for place in PLACES
         for major in MAJOR_VPH
         for penetration in (0.0, 100.0)
-        for seed in range(1, args.seeds + 1)
+        for seed in range(args.first_seed, args.first_seed + args.seeds)
     ]
     context = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(args.workers, mp_context=context) as pool:

@@ -68,10 +68,10 @@ def test_volume_to_capacity_ratios_of_the_built_in_volumes():
 
 def test_sumo_roundabout_entry_capacity_against_the_hcm():
     """At 400 veh/h circulating the saturated entry carries the HCM's capacity within 15 %
-    (measured: +9 %). Without circulating traffic it is not the bottleneck (no queue stands
-    before it): the study's 25 m/s on the whole roundabout lets drivers enter without slowing,
-    while the HCM's 1,380 veh/h is that of entries whose geometry slows them
-    (docs/capacity.md)."""
+    on this seed (+9 %; the mean of seeds 11-12 in docs/capacity.md: +23 %). Without
+    circulating traffic it is not the bottleneck (no queue stands before it): the study's
+    25 m/s on the whole roundabout lets drivers enter without slowing, while the HCM's 1,380
+    veh/h is that of entries whose geometry slows them (docs/capacity.md)."""
     scenario = load_scenario("mcity")
     loaded = measure_capacity(scenario, "roundabout", 400, seed=1)
     assert loaded.queued_share > 0.8 and loaded.collisions == 0

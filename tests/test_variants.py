@@ -94,6 +94,13 @@ def test_a_variant_with_a_bad_override_names_the_variant_and_exits_2(tmp_path):
     assert "Traceback" not in result.output and not (tmp_path / "o").exists()
 
 
+def test_a_variant_is_checked_for_run_settings_before_any_run():
+    """A record interval of 1 s is no whole number of a variant's 0.3 s steps."""
+    with pytest.raises(Exception, match="record interval 1 s must be a whole multiple"):
+        _study(variants=[{"name": "coarse", "set": {"simulation.step_s": 0.3}}])
+    _study(variants=[{"name": "fine", "set": {"simulation.step_s": 0.05}}])  # fits
+
+
 def test_the_builtin_sensitivity_study_resolves_every_variant():
     resolved = resolve_study(load_study("sensitivity"))
     assert len(resolved.variants) == 22

@@ -161,17 +161,12 @@ class Study:
     def per_run(self) -> pd.DataFrame:
         """Every finished run's figures per vehicle kind, with its variant, volume,
         penetration and seed, and its number of collisions (as the report's per_run.csv)."""
-        import pyarrow.parquet as pq
-
         from cavcoord.metrics import run_metrics
 
         warmup = self.definition.study.warmup_s
         frames = []
         for row in self.manifest[self.manifest["status"] == "ok"].itertuples(index=False):
-            folder = self._store.resolve(row.run_dir)
-            vehicles = _read_parquet(folder / "vehicles.parquet")
-            events = _read_parquet(folder / "events.parquet")
-            collisions = pq.read_metadata(folder / "collisions.parquet").num_rows
+            vehicles, events, collisions = self._store.read_run(row.run_dir)
             frames.append(
                 run_metrics(vehicles, events, warmup).assign(
                     variant=row.variant,

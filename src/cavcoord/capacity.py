@@ -31,7 +31,7 @@ from typing import Literal
 
 import numpy as np
 
-from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT, build_network, load_corridor
+from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, build_network, load_corridor
 from cavcoord.scenario import Scenario, scenario_from_dict
 
 Place = Literal["roundabout", "merge"]
@@ -180,7 +180,6 @@ def measure_capacity(
 __all__ = [
     "Capacity",
     "PLACES",
-    "ROUTE_ROUNDABOUT",
     "capacity_scenario",
     "gap_acceptance_capacity_vph",
     "hcm_roundabout_capacity_vph",

@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT, NetworkFiles
-from cavcoord.scenario import EIDM, Scenario, Vehicles
+from cavcoord.scenario import EIDM, Krauss, Scenario, Vehicles, Wiedemann99
 
 ROAD_ORDER = (ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT)
 """Roads in a fixed order: each one's index selects its random streams."""
@@ -148,8 +148,9 @@ def vehicle_types(scenario: Scenario) -> VehicleTypes:
 
 def _car_following(v: Vehicles) -> tuple[dict[str, str], dict[str, str]]:
     """The car-following attributes of the HDV and the CAV vType (before the CAV's headway)."""
-    if v.hdv_model == "W99":
-        w = v.w99
+    m = v.hdv_parameters
+    if isinstance(m, Wiedemann99):
+        w = m
         hdv = {
             "minGap": f"{w.cc0_m:g}",
             "carFollowModel": "W99",
@@ -164,16 +165,14 @@ def _car_following(v: Vehicles) -> tuple[dict[str, str], dict[str, str]]:
             "cc9": f"{w.cc9_mps2:g}",
         }
         return hdv, dict(hdv)
-    if v.hdv_model == "Krauss":
-        k = v.krauss
+    if isinstance(m, Krauss):
         hdv = {
-            "minGap": f"{k.min_gap_m:g}",
+            "minGap": f"{m.min_gap_m:g}",
             "carFollowModel": "Krauss",
-            "tau": f"{k.tau_s:g}",
-            "sigma": f"{k.sigma:g}",
+            "tau": f"{m.tau_s:g}",
+            "sigma": f"{m.sigma:g}",
         }
         return hdv, {**hdv, "sigma": "0"}
-    m = v.idm if v.hdv_model == "IDM" else v.eidm
     hdv = {
         "minGap": f"{m.min_gap_m:g}",
         "carFollowModel": v.hdv_model,

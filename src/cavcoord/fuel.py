@@ -104,7 +104,9 @@ class RoutePieces:
         self.count = max((len(b) - 1 for b in self.boundaries.values()), default=1)
 
     def locate(self, index: np.ndarray, position_m: np.ndarray) -> np.ndarray:
-        """The piece (within its route) of each vehicle ``index`` at ``position_m``."""
+        """The piece (within its route) of each vehicle ``index`` at ``position_m``; a position
+        before the route's start or past its end (by the round-off of a step's midpoint) counts
+        in the first or last piece, so that the pieces keep adding up to the total."""
         codes = self.route_codes[index]
         piece = np.zeros(len(index), dtype=np.int64)
         for code, cuts in self.boundaries.items():

@@ -44,6 +44,14 @@ def selected_vehicles(
     return vehicles[(vehicles["route"] == route) & (vehicles["scheduled_s"] >= warmup_s)]
 
 
+def arrived_vehicles(
+    vehicles: pd.DataFrame, warmup_s: float = 0.0, route: str = ROUTE_MAIN
+) -> pd.DataFrame:
+    """The `selected_vehicles` that completed their route (those the figures average over)."""
+    chosen = selected_vehicles(vehicles, warmup_s, route)
+    return chosen[chosen["status"] == "arrived"]
+
+
 def _of_kind(table: pd.DataFrame, kind: str) -> pd.DataFrame:
     return table if kind == "all" else table[table["kind"] == kind]
 
@@ -242,8 +250,7 @@ def stop_and_go(
     `HALTING_SPEED_MPS`, in the recorded samples), ``speed_sd_mps`` (the standard deviation of
     each vehicle's speed over its trip, averaged over vehicles) and ``traction_share`` (the
     traction part of the Kamal fuel, over all of it)."""
-    done = selected_vehicles(vehicles, warmup_s)
-    done = done[done["status"] == "arrived"]
+    done = arrived_vehicles(vehicles, warmup_s)
     samples = trajectories[trajectories["vehicle_id"].isin(set(done["vehicle_id"]))]
     samples = samples.sort_values(["vehicle_id", "time_s"])
     halted = samples["speed_mps"].to_numpy() < HALTING_SPEED_MPS
@@ -284,8 +291,7 @@ def fuel_by_segment(
     zone (``place`` = 'zone', ``zone`` and ``part`` = 'control' or 'merging'; between zones:
     outside the zones: zone 'before' the first control zone, 'between' two zones, or 'after'
     the last merging zone)."""
-    chosen = selected_vehicles(vehicles, warmup_s, route)
-    chosen = chosen[chosen["status"] == "arrived"]
+    chosen = arrived_vehicles(vehicles, warmup_s, route)
     ids = set(chosen["vehicle_id"].astype(str))
     pieces = segments[segments["vehicle_id"].astype(str).isin(ids)]
     # outside every zone: before the route's first zone, between two, or after its last

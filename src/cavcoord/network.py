@@ -502,9 +502,10 @@ class Corridor:
                 offsets[(route, name)] = after[route][common]
         return offsets
 
-    def zone_of(self, position_m: float) -> tuple[Zone, str] | None:
-        """(zone, 'control'|'merging') holding a corridor position, or None."""
-        for zone in self.zones:
+    def zone_of(self, position_m: float, route: str = ROUTE_MAIN) -> tuple[Zone, str] | None:
+        """(zone, 'control'|'merging') holding a position along ``route`` (the test route: a
+        corridor position), or None."""
+        for zone in self.route_zones.get(route, []):
             if zone.control_start_m <= position_m < zone.merge_start_m:
                 return zone, "control"
             if zone.merge_start_m <= position_m < zone.merge_end_m:

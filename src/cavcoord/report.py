@@ -38,6 +38,7 @@ from cavcoord.capacity import volume_capacity_table  # noqa: E402
 from cavcoord.fuel import SEGMENT_M  # noqa: E402
 from cavcoord.metrics import (  # noqa: E402
     CHANGE_COLUMNS,
+    arrived_vehicles,
     changes_against_baseline,
     coverage,
     fuel_by_segment,
@@ -48,7 +49,13 @@ from cavcoord.metrics import (  # noqa: E402
     summarise,
     t_interval,
 )
-from cavcoord.study import DEFAULT_VARIANT, ResolvedStudy, StudyError, StudyStore  # noqa: E402
+from cavcoord.study import (  # noqa: E402
+    DEFAULT_VARIANT,
+    ResolvedStudy,
+    StudyError,
+    StudyStore,
+    damaged_run,
+)
 
 PROFILE_BIN_M = 10.0
 CHANGE_LABELS = {
@@ -103,16 +110,11 @@ def gather(folder: Path) -> StudyResults:
         run_dir = store.resolve(row.run_dir)
         main = row.variant == DEFAULT_VARIANT
         key = {"volume": row.volume, "penetration": row.penetration, "seed": row.seed}
+        vehicles, events, collisions = store.read_run(row.run_dir)
         try:
-            vehicles = pq.read_table(run_dir / "vehicles.parquet").to_pandas()
-            events = pq.read_table(run_dir / "events.parquet").to_pandas()
-            collisions = pq.read_metadata(run_dir / "collisions.parquet").num_rows
             trajectories = _read_trajectories(run_dir) if main or row.penetration == 0 else None
         except OSError:
-            raise StudyError(
-                f"run directory {run_dir} of the manifest is missing or damaged: remove it "
-                "and finish the study with --resume."
-            ) from None
+            raise damaged_run(run_dir) from None
         metrics = run_metrics(vehicles, events, warmup)
         runs.append(metrics.assign(variant=row.variant, **key, collisions=collisions))
         covered.append(coverage(events).assign(variant=row.variant, **key))
@@ -125,8 +127,7 @@ def gather(folder: Path) -> StudyResults:
             segments = pq.read_table(run_dir / "fuel_segments.parquet").to_pandas()
             places.append(fuel_by_segment(vehicles, segments, warmup).assign(**key))
         profiles.append(speed_profile(trajectories, vehicles, warmup, PROFILE_BIN_M).assign(**key))
-        done = selected_vehicles(vehicles, warmup)
-        done = done[done["status"] == "arrived"]
+        done = arrived_vehicles(vehicles, warmup)
         times.append(done[["kind", "travel_time_s"]].assign(**key))
     if not profiles:
         which = "run" if not runs else f"run of the '{DEFAULT_VARIANT}' variant"

@@ -354,17 +354,22 @@ class Vehicles(_Frozen):
     )
 
     @property
+    def hdv_parameters(self) -> Wiedemann99 | IDM | EIDM | Krauss:
+        """The parameter section of the chosen HDV model."""
+        return {"W99": self.w99, "IDM": self.idm, "EIDM": self.eidm, "Krauss": self.krauss}[
+            self.hdv_model
+        ]
+
+    @property
     def hdv_min_gap_m(self) -> float:
         """The HDVs' standstill gap (SUMO minGap) of the chosen model [m]."""
-        if self.hdv_model == "W99":
-            return self.w99.cc0_m
-        return {"IDM": self.idm, "EIDM": self.eidm, "Krauss": self.krauss}[self.hdv_model].min_gap_m
+        m = self.hdv_parameters
+        return m.cc0_m if isinstance(m, Wiedemann99) else m.min_gap_m
 
     @model_validator(mode="after")
     def _gentler_srz_approach(self) -> Vehicles:
-        for model in (self.idm, self.eidm):
+        for name, model in (("idm", self.idm), ("eidm", self.eidm)):
             if model.decel_mps2 > -self.u_min_mps2:
-                name = "idm" if model is self.idm else "eidm"
                 raise ValueError(
                     f"{name}.decel_mps2 = {model.decel_mps2:g} must not exceed |u_min_mps2| = "
                     f"{-self.u_min_mps2:g}"
@@ -741,9 +746,7 @@ def with_policy(scenario: Scenario, policy: str | None) -> Scenario:
         raise ScenarioError(
             f"unknown coordination policy '{policy}': choose one of {', '.join(POLICIES)}."
         )
-    data = scenario.model_dump(mode="json")
-    data["coordination"]["policy"] = policy
-    return scenario_from_dict(data, "--policy")
+    return _apply_settings(scenario, [(["coordination", "policy"], policy, "--policy")], "--policy")
 
 
 def with_settings(scenario: Scenario, settings: Sequence[str] | None) -> Scenario:

@@ -592,13 +592,8 @@ def route_pieces(corridor: Corridor, routes: np.ndarray) -> tuple[RoutePieces, p
         cuts = np.array(sorted(c for c in cuts if 0.0 <= c <= length))
         boundaries[code] = cuts
         for j, (start, end) in enumerate(zip(cuts[:-1], cuts[1:], strict=True)):
-            middle = 0.5 * (start + end)
-            zone, part = "", ""
-            for z in zones:
-                if z.control_start_m <= middle < z.merge_start_m:
-                    zone, part = z.name, "control"
-                elif z.merge_start_m <= middle < z.merge_end_m:
-                    zone, part = z.name, "merging"
+            found = corridor.zone_of(0.5 * (start + end), route)
+            zone, part = (found[0].name, found[1]) if found is not None else ("", "")
             segment = SEGMENT_M * np.floor(start / SEGMENT_M + 1e-9)
             rows.append((route, j, float(start), float(end), float(segment), zone, part))
     table = pd.DataFrame(

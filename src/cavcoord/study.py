@@ -21,7 +21,7 @@ import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -277,8 +277,11 @@ def resolve_study(
                 f"'{variant.name}'{where} (it has {', '.join(variant.demand.volumes)})."
             )
     # the run settings (e.g. a record interval that is no whole multiple of the step) are
-    # checked before any run starts, by the same test every run makes
-    resolved.run_config(resolved.grid()[0])
+    # checked before any run starts, by the same test every run makes, in every variant (one
+    # may change the step)
+    first = resolved.grid()[0]
+    for name in resolved.variants:
+        resolved.run_config(replace(first, variant=name))
     return resolved
 
 
@@ -392,6 +395,18 @@ class StudyStore:
         """A manifest's run directory (relative to the study directory) as a path."""
         return self.folder / run_dir
 
+    def read_run(self, run_dir: str) -> tuple[pd.DataFrame, pd.DataFrame, int]:
+        """A finished run's vehicles and events, and its number of collisions; a missing or
+        damaged run directory is one sentence."""
+        folder = self.resolve(run_dir)
+        try:
+            vehicles = pq.read_table(folder / "vehicles.parquet").to_pandas()
+            events = pq.read_table(folder / "events.parquet").to_pandas()
+            collisions = pq.read_metadata(folder / "collisions.parquet").num_rows
+        except OSError:
+            raise damaged_run(folder) from None
+        return vehicles, events, collisions
+
     def log_path(self, point: GridPoint) -> Path:
         """Where a failed run's traceback (or a crashed worker's error) is kept."""
         return (self.folder / "logs" / f"{point.name}.txt").resolve()
@@ -462,6 +477,14 @@ class StudyStore:
         for path in self.runs.iterdir():
             if path.name.startswith(".") and ".partial-" in path.name:
                 shutil.rmtree(path, ignore_errors=True)
+
+
+def damaged_run(folder: Path) -> StudyError:
+    """The error for a manifest's run directory that cannot be read."""
+    return StudyError(
+        f"run directory {folder} of the manifest is missing or damaged: remove it and finish "
+        "the study with --resume."
+    )
 
 
 def _empty_manifest() -> pd.DataFrame:
