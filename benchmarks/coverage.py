@@ -35,13 +35,16 @@ TARGETS = {"low": 0.95, "medium": 0.95, "high": 0.90}
 def _run(
     policy: str, volume: str, seed: int, duration: float, folder: str, settings: list[str]
 ) -> dict:
-    from cavcoord.metrics import coverage
+    from cavcoord.metrics import coverage, run_metrics
     from cavcoord.simulation import RunConfig, simulate
 
     scenario = with_policy(with_settings(load_scenario("mcity"), settings), policy)
     config = RunConfig(scenario, volume, 100.0, seed, duration, record_interval_s=10.0)
     result = simulate(config, Path(folder) / f"{policy}-{volume}-{seed}")
     table = coverage(result.events.to_pandas())
+    figures = run_metrics(result.vehicles).set_index("kind").loc["all"]
+    table["travel_time_mean_s"] = figures["travel_time_mean_s"]
+    table["fuel_economy_km_per_l"] = figures["fuel_economy_km_per_l"]
     table.insert(0, "seed", seed)
     table.insert(0, "volume", volume)
     table.insert(0, "policy", policy)
@@ -109,11 +112,19 @@ def main() -> None:
         print(
             "per seed (all zones): "
             + "; ".join(
-                f"{v} {100 * spread.loc[v, 'min']:.1f}-{100 * spread.loc[v, 'max']:.1f} %"
+                f"{v} "
+                + " / ".join(
+                    f"{100 * x:.1f}"
+                    for x in per_seed[per_seed.volume == v].sort_values("seed")["coordinated_share"]
+                )
+                + " %"
                 for v in volumes
                 if v in spread.index
             )
         )
+        means = per_seed.groupby("volume")[["travel_time_mean_s", "fuel_economy_km_per_l"]]
+        print("test-route vehicles, mean over the seeds (travel time [s], fuel economy [km/l]):")
+        print(markdown_table(means.mean().reindex([v for v in volumes]).round(2).reset_index()))
         causes = totals.loc[policy, lost]
         causes = causes.loc[:, causes.sum() > 0]
         causes.columns = [c.removeprefix("lost_") for c in causes.columns]

@@ -13,6 +13,7 @@ from cavcoord.control.trajectory import (
     InfeasibleError,
     Limits,
     _capped_braking,
+    _fixed_terminal,
     earliest_feasible,
     free_cost,
     free_feasible,
@@ -343,14 +344,33 @@ def test_a_crossing_speed_changes_the_shape_never_the_feasibility(v0, D, stretch
     if free.terminal_state()[1] >= target - 1e-9:
         assert kept.arcs == free.arcs
     elif kept.case.endswith("crossing_speed"):
-        # the fixed-terminal-speed optimum at that speed: both ends met, within the limits,
-        # and at least the free optimum's cost
-        assert kept.terminal_state()[1] == pytest.approx(target)
+        # a fixed-terminal-speed trajectory: both ends met, within the limits, at least the
+        # free optimum's cost, and crossing faster than it; at the crossing speed itself
+        # where that is feasible, else (a delayed CAV) at the fastest speed found below it
+        v_end = kept.terminal_state()[1]
         assert kept.position_at(tm) == pytest.approx(D)
         assert not kept.violations(limits)
         assert kept.cost() >= free.cost() - 1e-9
-        if kept.case == "crossing_speed":
+        assert free.terminal_state()[1] < v_end <= target + 1e-9
+        if kept.case == "crossing_speed" and v_end == pytest.approx(target):
             fixed = unconstrained_fixed(0.0, 0.0, v0, tm, D, target)
             assert kept.cost() == pytest.approx(fixed.cost())
     else:
-        assert kept.arcs == free.arcs  # not feasible at that speed: the free optimum
+        assert kept.arcs == free.arcs  # not feasible faster: the free optimum
+
+
+@pytest.mark.parametrize("T", [10.0, 12.0, 14.0, 16.0])
+def test_a_delayed_cav_crosses_at_the_highest_speed_its_limits_reach(T):
+    # 150 m from 21 m/s, delayed so that no trajectory of the fixed-terminal families
+    # reaches the crossing speed of 20 m/s: it crosses faster than the free optimum, at the
+    # fastest speed those families reach (their next 0.2 m/s up is infeasible)
+    limits = Limits(-3.0, 1.5, 5.0, 25.0)
+    free = solve(0.0, 0.0, 21.0, T, 150.0, limits)
+    kept = solve(0.0, 0.0, 21.0, T, 150.0, limits, v_terminal_min=20.0)
+    assert _fixed_terminal(0.0, 0.0, 21.0, T, 150.0, limits, 20.0, None) is None
+    v_end = kept.terminal_state()[1]
+    assert v_end > free.terminal_state()[1] + 3.0  # (4.6-5.3 m/s faster here)
+    assert _fixed_terminal(0.0, 0.0, 21.0, T, 150.0, limits, v_end + 0.2, None) is None
+    assert kept.position_at(T) == pytest.approx(150.0) and not kept.violations(limits)
+    p, v, u = kept.state(np.linspace(0.0, T, 20001))  # on a fine grid too
+    assert v.min() >= limits.v_min - 1e-9 and u.min() >= -3.0 - 1e-9 and u.max() <= 1.5 + 1e-9

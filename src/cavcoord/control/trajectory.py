@@ -533,8 +533,10 @@ def solve(
 
     ``v_terminal_min``: a crossing speed to keep if the limits allow, up to the entry speed
     v0 (a CAV is not asked to speed up for it). Where the optimum would cross slower, the
-    optimal trajectory with v(tm) fixed at that speed is returned instead if one is feasible
-    (the optimum otherwise): feasibility does not change, only the shape."""
+    optimal trajectory with v(tm) fixed at that speed is returned instead if one is feasible;
+    if none is (a delayed CAV), the one fixed at the highest speed between the optimum's
+    terminal speed and the crossing speed that is (`_fastest_crossing`), and the optimum only
+    if none is: feasibility does not change, only the shape."""
     if tm - t0 <= 0:
         return None
     best: Trajectory | None = None
@@ -547,12 +549,13 @@ def solve(
             break  # the unconstrained optimum is the optimum when it is feasible
     floor = None if v_terminal_min is None else min(v_terminal_min, v0, limits.v_max)
     if best is not None and floor is not None and best.terminal_state()[1] < floor - TOL:
-        kept = None
-        for name, candidate in _terminal_candidates(t0, p0, v0, tm, pz, limits, floor):
-            if candidate is None or candidate.violations(limits, v_terminal_max):
-                continue
-            if kept is None or candidate.cost() < kept.cost() - 1e-12:
-                kept = Trajectory(candidate.arcs, name.replace("terminal_speed", "crossing_speed"))
+
+        def crossing_at(v_end: float) -> Trajectory | None:
+            return _fixed_terminal(t0, p0, v0, tm, pz, limits, v_end, v_terminal_max)
+
+        kept = crossing_at(floor)
+        if kept is None:
+            kept = _fastest_crossing(crossing_at, best.terminal_state()[1], floor)
         return kept or best
     if best is not None and best.case == "unconstrained":
         return best
@@ -563,6 +566,50 @@ def solve(
             if best is None or candidate.cost() < best.cost() - 1e-12:
                 best = Trajectory(candidate.arcs, name)
     return best
+
+
+CROSSING_SPEED_RESOLUTION_MPS = 0.1
+"""How close to the highest feasible crossing speed `_fastest_crossing` ends [m/s]."""
+
+
+def _fixed_terminal(t0, p0, v0, tm, pz, limits, v_end, v_terminal_max) -> Trajectory | None:
+    """The cheapest feasible trajectory of the fixed-terminal-speed families ending at v_end,
+    its case named ``...crossing_speed``; None if none is feasible."""
+    kept = None
+    for name, candidate in _terminal_candidates(t0, p0, v0, tm, pz, limits, v_end):
+        if candidate is None or candidate.violations(limits, v_terminal_max):
+            continue
+        if kept is None or candidate.cost() < kept.cost() - 1e-12:
+            kept = Trajectory(candidate.arcs, name.replace("terminal_speed", "crossing_speed"))
+    return kept
+
+
+def _fastest_crossing(
+    crossing_at: Callable[[float], Trajectory | None], v_low: float, v_high: float
+) -> Trajectory | None:
+    """The feasible trajectory crossing at the highest speed in (v_low, v_high), found by
+    bisection to `CROSSING_SPEED_RESOLUTION_MPS`, or None.
+
+    A CAV that the schedule delays cannot always cross at the crossing speed: braking and
+    then speeding up again within its control zone may not take long enough. The free
+    optimum then crosses slowly, at v_min for a long delay, and a slow crossing holds every
+    vehicle after it back by max(S, delta + l) / v (3 s at 5 m/s instead of 1.5 s at 20 m/s
+    in the roundabout): delays beget slower crossings and a queue. The speeds reachable at
+    (tm, pz) within the limits form an interval (the reachable set of the double integrator
+    under box constraints is convex), so bisection on the speed finds its upper end within
+    the two fixed-terminal families; the result is feasible by construction, and not always
+    the exact upper end: a shape braking to v_min, cruising and speeding up again reaches
+    faster ones after long delays, and was tried and not kept (docs/coordination.md).
+    """
+    found = None
+    while v_high - v_low > CROSSING_SPEED_RESOLUTION_MPS:
+        middle = 0.5 * (v_low + v_high)
+        candidate = crossing_at(middle)
+        if candidate is not None:
+            found, v_low = candidate, middle
+        else:
+            v_high = middle
+    return found
 
 
 PROBES = (1.02, 1.1, 1.25, 1.5, 2.0, 3.0, 5.0)
