@@ -1,11 +1,14 @@
-"""One run: SUMO in-process through libsumo, all vehicles read in bulk each step.
+"""One run: SUMO through a backend (libsumo in-process by default), all vehicles read in bulk
+each step.
 
 The loop reads every vehicle's speed and odometer each step into arrays (accelerations are
 derived from the speeds), hands them to the control layer, samples them into the trajectory
 buffer every ``record_interval_s``, and keeps the per-vehicle book (depart, arrival). Vehicles
 that SUMO could not insert before the end are reported as unserved. The result is written as a
 run directory (`run_to_directory`, and the README's output contract). libsumo allows one
-simulation per process; parallel runs need processes.
+simulation per process; parallel runs need processes. The loop talks to SUMO only through
+`cavcoord.backend` (libsumo, or TraCI to ``sumo`` or ``sumo-gui``); an optional ``gui`` view
+(`cavcoord.gui`) colours vehicles and draws the zones.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import pyarrow.parquet as pq
 import sumolib
 
 from cavcoord import __version__, sumo_version
+from cavcoord.backend import Backend, LibsumoBackend
 from cavcoord.control.coordinator import Controller
 from cavcoord.control.layer import (
     LOOKAHEAD_M,
@@ -46,7 +50,6 @@ from cavcoord.network import (
     NetworkFiles,
     build_network,
     load_corridor,
-    sumo_binary,
 )
 from cavcoord.recorder import TrajectoryBuffer
 from cavcoord.scenario import Scenario
@@ -254,45 +257,24 @@ def write_sumo_files(
 ProgressCallback = Callable[[float, float], None]
 
 
-def _per_step_calls(libsumo):
-    """The libsumo calls made per vehicle or per step: speed, acceleration, odometer, leader,
-    set speed, and the step itself.
-
-    libsumo's public functions are thin Python wrappers around the SWIG entry points; calling
-    those directly saves a Python frame per call (a third of the read cost). The step's
-    wrapper also runs TraCI step listeners, which a run never registers.
-    """
-    raw = getattr(libsumo, "_libsumo", None)
-    names = (
-        "vehicle_getSpeed",
-        "vehicle_getAcceleration",
-        "vehicle_getDistance",
-        "vehicle_getLeader",
-        "vehicle_setSpeed",
-        "simulation_step",
-    )
-    if raw is not None and all(hasattr(raw, n) for n in names):
-        return tuple(getattr(raw, n) for n in names)
-    v = libsumo.vehicle
-    step = libsumo.simulationStep
-    return v.getSpeed, v.getAcceleration, v.getDistance, v.getLeader, v.setSpeed, step
-
-
 def simulate(
     config: RunConfig,
     sumo_folder: Path,
     progress: ProgressCallback | None = None,
     demand: pd.DataFrame | None = None,
     controller: Controller | None = None,
+    backend: Backend | None = None,
+    gui=None,
 ) -> RunResult:
     """Run one simulation; SUMO inputs and SUMO's own tripinfo go to ``sumo_folder``.
 
     ``demand`` replaces the generated Poisson demand (columns of `generate_demand`), for
     experiments with hand-placed vehicles; ``controller`` replaces the study's CAV controller
-    (see `cavcoord.control.coordinator.Controller`).
+    (see `cavcoord.control.coordinator.Controller`). ``backend`` is how SUMO is driven
+    (default: libsumo in this process, `cavcoord.backend`); ``gui`` is a `cavcoord.gui.GuiView`
+    for a `TraciBackend` on sumo-gui, told of every step's changes.
     """
-    import libsumo
-
+    backend = LibsumoBackend() if backend is None else backend
     scenario = config.scenario
     sumo_folder = Path(sumo_folder)
     started = time.perf_counter()
@@ -321,13 +303,6 @@ def simulate(
     fuel = FuelMeter(count, scenario.simulation.step_s, scenario.fuel, pieces=pieces)
     collisions: dict[tuple[str, str], dict] = {}
 
-    vehicle = libsumo.vehicle
-    get_speed, get_accel, get_distance, get_leader, set_speed, sumo_step = _per_step_calls(libsumo)
-    get_lane_position = vehicle.getLanePosition
-    set_speed_mode = vehicle.setSpeedMode
-    set_decel = vehicle.setDecel
-    simulation = libsumo.simulation
-    set_max_speed = vehicle.setMaxSpeed
     controlled: dict[str, int] = {}  # CAVs under our speed commands -> their speed mode
     perf_counter = time.perf_counter
     control_s = 0.0  # wall time in the control layer and its commands [s]
@@ -346,26 +321,31 @@ def simulate(
             return None
         return found[0], found[1] + min_gap_of[vid]  # the net bumper gap
 
+    backend.start(
+        [
+            "-n",
+            str(files["net"]),
+            "-r",
+            str(files["run_routes"]),
+            "--tripinfo-output",
+            str(sumo_folder / "tripinfo.xml"),
+            *sumo_arguments(scenario, config.seed, config.duration_s),
+        ]
+    )
+    # bound once: the backend's fastest entry points (libsumo's SWIG functions), after its start
+    get_accel, get_leader = backend.get_acceleration, backend.get_leader
+    set_speed, sumo_step = backend.set_speed, backend.step
+    get_lane_position = backend.get_lane_position
+    set_speed_mode = backend.set_speed_mode
+    set_decel = backend.set_decel
+    set_max_speed = backend.set_max_speed
+    get_departed, get_arrived, get_ids = backend.departed, backend.arrived, backend.vehicle_ids
+    read, get_collisions = backend.read, backend.collisions
     try:
-        libsumo.start(
-            [
-                sumo_binary(),
-                "-n",
-                str(files["net"]),
-                "-r",
-                str(files["run_routes"]),
-                "--tripinfo-output",
-                str(sumo_folder / "tripinfo.xml"),
-                *sumo_arguments(scenario, config.seed, config.duration_s),
-            ]
-        )
-    except libsumo.TraCIException as exc:
-        # the scenario passed validation but SUMO cannot start with it (e.g. an emission class
-        # it does not know): one sentence, like every input error; SUMO's own messages, if
-        # any, are above it on stderr
-        raise RunError(f"SUMO could not start the run: {str(exc).rstrip('.')}.") from None
-    try:
-        layer.cav_max_speed = libsumo.vehicletype.getMaxSpeed(KIND_CAV)  # what a cap lifts to
+        layer.cav_max_speed = backend.type_max_speed(KIND_CAV)  # what a cap lifts to
+        if gui is not None:
+            gui.open(backend, network, corridor, demand)
+            layer.mode_listener = gui.mode_changed
         ids: tuple[str, ...] = ()
         index = np.empty(0, dtype=np.int32)
         departed: tuple[str, ...] = ()
@@ -378,8 +358,8 @@ def simulate(
             step_started = perf_counter()
             sumo_step()
             sumo_step_s += perf_counter() - step_started
-            departed = simulation.getDepartedIDList()
-            arrived = simulation.getArrivedIDList()
+            departed = get_departed()
+            arrived = get_arrived()
             if arrived:
                 for vid in arrived:
                     k = index_of[vid]
@@ -387,7 +367,7 @@ def simulate(
                     layer.vehicle_left(k)
                     controlled.pop(vid, None)
             if departed or arrived:
-                ids = vehicle.getIDList()
+                ids = get_ids()
                 index = np.fromiter((index_of[v] for v in ids), dtype=np.int32, count=len(ids))
                 slots = {vid: j for j, vid in enumerate(ids)} if departed else {}
                 slot_of = slots.__getitem__
@@ -398,8 +378,7 @@ def simulate(
             if ids:
                 count_now = len(ids)
                 vehicle_steps += count_now
-                odometer = np.fromiter(map(get_distance, ids), dtype=np.float64, count=count_now)
-                speed = np.fromiter(map(get_speed, ids), dtype=np.float64, count=count_now)
+                odometer, speed = read(ids)
                 position = odometer + offset[index]
                 previous = last_speed[index]  # 0 for a vehicle inserted in this step
                 start_speed = previous
@@ -441,11 +420,12 @@ def simulate(
                 control_s += perf_counter() - control_started
                 commanded_vehicle_steps += len(commands)
                 controlled_vehicle_steps += len(controlled)
-            if simulation.getCollidingVehiclesNumber():
-                for c in simulation.getCollisions():
-                    key = (c.collider, c.victim)
-                    if key not in collisions:
-                        collisions[key] = collision_row(c, now, kind_of)
+            for c in get_collisions():
+                key = (c.collider, c.victim)
+                if key not in collisions:
+                    collisions[key] = collision_row(c, now, kind_of)
+            if gui is not None:
+                gui.step(now, departed, arrived)
             if progress is not None and step % report_every == 0:
                 progress(step * step_s, config.duration_s)
         if progress is not None:
@@ -453,7 +433,7 @@ def simulate(
         if ids:
             distance[index] = odometer  # the last step's reading
     finally:
-        libsumo.close()
+        backend.close()
     wall_s = time.perf_counter() - started
 
     fuel.flush()

@@ -288,6 +288,9 @@ class ControlLayer:
     leader_tolerance_m: float = 0.5  # coordination.leader_tolerance_m
     # coordination.crossing_speed_mps [m/s]: None keeps the free terminal speed everywhere
     crossing_speed: float | None = None
+    # told (vehicle index, new mode) whenever a vehicle's mode changes, and (index, None) when
+    # it leaves its zone: read-only, for a view such as the GUI's colours (None: nobody)
+    mode_listener: Callable[[int, Mode | None], None] | None = None
     coordinators: dict[str, ZoneCoordinator] = field(init=False)
     next_boundary: np.ndarray = field(init=False)
     _cursor: np.ndarray = field(init=False)
@@ -1193,6 +1196,8 @@ class ControlLayer:
             self._controlled.pop(k, None)
             self._pending.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
         act.mode = mode
+        if self.mode_listener is not None:
+            self.mode_listener(k, mode)
 
     def _drop_reliances(self, act: _Active) -> None:
         """This vehicle's plan no longer relies on the ones ahead."""
@@ -1441,6 +1446,8 @@ class ControlLayer:
         self._regainable.pop(k, None)
         self._drop_reliances(act)
         act.dependents.clear()
+        if self.mode_listener is not None:
+            self.mode_listener(k, None)
         if self._controlled.pop(k, None) is not None and release:
             self._pending.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
             if act.mode is Mode.HOLDING:  # (the full policy's stretches all have |u_min|)
