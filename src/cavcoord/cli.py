@@ -121,11 +121,36 @@ def run(
     policy: PolicyOption = None,
     settings: SetOption = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
+    gui: Annotated[
+        bool,
+        typer.Option(
+            "--gui",
+            help="watch the run in sumo-gui (through TraCI; same control, same outputs): "
+            "vehicles coloured by what they do, zones drawn (docs/gui.md)",
+        ),
+    ] = False,
+    gui_delay: Annotated[
+        float,
+        typer.Option(help="with --gui: sumo-gui's delay between steps [ms]; 100 is real time"),
+    ] = 100.0,
+    screenshot: Annotated[
+        Path | None,
+        typer.Option(help="with --gui: save sumo-gui's view at the end of the run as this PNG"),
+    ] = None,
 ) -> None:
     """Simulate the corridor once and write a run directory (see the README's output contract)."""
     from cavcoord.simulation import RunConfig, run_to_directory, summary_lines
 
+    view = backend = None
     try:
+        if not gui and screenshot is not None:
+            raise UserError("--screenshot is taken from sumo-gui's view: add --gui.")
+        if gui_delay < 0:
+            raise UserError(f"--gui-delay {gui_delay:g} must be zero or more milliseconds.")
+        if gui:
+            from cavcoord.gui import GuiView, check_display
+
+            check_display()
         resolved = with_policy(with_settings(load_scenario(scenario), settings), policy)
         config = RunConfig(
             scenario=resolved,
@@ -135,8 +160,13 @@ def run(
             duration_s=duration,
             record_interval_s=record_interval,
         )
+        if gui:
+            from cavcoord.backend import TraciBackend
+
+            view = GuiView(delay_ms=gui_delay, screenshot=screenshot)
+            backend = TraciBackend(gui=True, gui_options=view.sumo_options())
         if quiet:
-            result = run_to_directory(config, out)
+            result = run_to_directory(config, out, backend=backend, gui=view)
         else:
             with _progress_bar("simulating", "{task.completed:.0f}/{task.total:.0f} s") as bar:
                 task = bar.add_task("run", total=duration)
@@ -144,12 +174,15 @@ def run(
                 def progress(now: float, total: float) -> None:
                     bar.update(task, completed=now)
 
-                result = run_to_directory(config, out, progress=progress)
+                result = run_to_directory(config, out, progress=progress, backend=backend, gui=view)
     except USER_ERRORS as exc:
         _fail(str(exc))
     except KeyboardInterrupt:
         err.print("interrupted: nothing was written.")
         raise typer.Exit(code=130) from None
+    finally:
+        if view is not None:
+            view.close()
     for line in summary_lines(result):
         typer.echo(line)
     typer.echo(f"wrote {out}")

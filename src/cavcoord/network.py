@@ -513,6 +513,57 @@ class Corridor:
         return None
 
 
+def _cut(shape: list[tuple[float, float]], start: float, end: float) -> list[tuple[float, float]]:
+    """The part of a polyline between two distances along it."""
+    out = []
+    travelled = 0.0
+    for (x0, y0), (x1, y1) in zip(shape[:-1], shape[1:], strict=True):
+        seg = ((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5
+        if seg == 0:
+            continue
+        a = max(start, travelled)
+        b = min(end, travelled + seg)
+        if a < b:
+            fa = (a - travelled) / seg
+            fb = (b - travelled) / seg
+            point_a = (x0 + fa * (x1 - x0), y0 + fa * (y1 - y0))
+            point_b = (x0 + fb * (x1 - x0), y0 + fb * (y1 - y0))
+            if not out or out[-1] != point_a:
+                out.append(point_a)
+            out.append(point_b)
+        travelled += seg
+    return out
+
+
+def zone_shapes(net, corridor: Corridor) -> list[tuple[str, str, str, list[tuple[float, float]]]]:
+    """Every route's control and merging zones as pieces of lane centre lines: (route, zone,
+    'control'|'merging', polyline [m, network coordinates]), one piece per lane they cover.
+    ``net`` is the sumolib network read with its internal lanes."""
+    pieces = []
+    for route, zones in corridor.route_zones.items():
+        spans = corridor.route_spans[route]
+        for zone in zones:
+            for part, (a, b) in (
+                ("control", (zone.control_start_m, zone.merge_start_m)),
+                ("merging", (zone.merge_start_m, zone.merge_end_m)),
+            ):
+                for span in spans:
+                    lo, hi = max(a, span.start_m), min(b, span.end_m)
+                    if lo >= hi:
+                        continue
+                    shape = net.getLane(span.lane_id).getShape()
+                    # Lane shapes can differ slightly from the lane's length; scale to it.
+                    geometric = sum(
+                        ((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5
+                        for (x0, y0), (x1, y1) in zip(shape[:-1], shape[1:], strict=True)
+                    )
+                    scale = geometric / span.length_m if span.length_m else 1.0
+                    piece = _cut(shape, (lo - span.start_m) * scale, (hi - span.start_m) * scale)
+                    if len(piece) >= 2:
+                        pieces.append((route, zone.name, part, piece))
+    return pieces
+
+
 def _route_spans(net, edges: tuple[str, ...]) -> list[LaneSpan]:
     spans: list[LaneSpan] = []
     position = 0.0

@@ -10,32 +10,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import sumolib  # noqa: E402
 
-from cavcoord.network import Corridor, NetworkFiles  # noqa: E402
+from cavcoord.network import Corridor, NetworkFiles, zone_shapes  # noqa: E402
 from cavcoord.scenario import Scenario  # noqa: E402
 
 _ZONE_COLOURS = {"control": "#f4a261", "merging": "#e63946"}
-
-
-def _cut(shape: list[tuple[float, float]], start: float, end: float) -> list[tuple[float, float]]:
-    """The part of a polyline between two distances along it."""
-    out = []
-    travelled = 0.0
-    for (x0, y0), (x1, y1) in zip(shape[:-1], shape[1:], strict=True):
-        seg = ((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5
-        if seg == 0:
-            continue
-        a = max(start, travelled)
-        b = min(end, travelled + seg)
-        if a < b:
-            fa = (a - travelled) / seg
-            fb = (b - travelled) / seg
-            point_a = (x0 + fa * (x1 - x0), y0 + fa * (y1 - y0))
-            point_b = (x0 + fb * (x1 - x0), y0 + fb * (y1 - y0))
-            if not out or out[-1] != point_a:
-                out.append(point_a)
-            out.append(point_b)
-        travelled += seg
-    return out
 
 
 def plot_corridor(scenario: Scenario, files: NetworkFiles, corridor: Corridor, out: Path) -> None:
@@ -46,36 +24,17 @@ def plot_corridor(scenario: Scenario, files: NetworkFiles, corridor: Corridor, o
         for lane in edge.getLanes():
             xs, ys = zip(*lane.getShape(), strict=True)
             ax.plot(xs, ys, color="#9aa0a6", lw=3.5, solid_capstyle="round", zorder=1)
-    for route, zones in corridor.route_zones.items():
-        spans = corridor.route_spans[route]
-        for zone in zones:
-            for part, (a, b) in (
-                ("control", (zone.control_start_m, zone.merge_start_m)),
-                ("merging", (zone.merge_start_m, zone.merge_end_m)),
-            ):
-                for span in spans:
-                    lo, hi = max(a, span.start_m), min(b, span.end_m)
-                    if lo >= hi:
-                        continue
-                    shape = net.getLane(span.lane_id).getShape()
-                    # Lane shapes can differ slightly from the lane's length; scale to it.
-                    geometric = sum(
-                        ((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5
-                        for (x0, y0), (x1, y1) in zip(shape[:-1], shape[1:], strict=True)
-                    )
-                    scale = geometric / span.length_m if span.length_m else 1.0
-                    piece = _cut(shape, (lo - span.start_m) * scale, (hi - span.start_m) * scale)
-                    if len(piece) >= 2:
-                        xs, ys = zip(*piece, strict=True)
-                        ax.plot(
-                            xs,
-                            ys,
-                            color=_ZONE_COLOURS[part],
-                            lw=6,
-                            alpha=0.85,
-                            zorder=2,
-                            solid_capstyle="butt",
-                        )
+    for _route, _zone, part, piece in zone_shapes(net, corridor):
+        xs, ys = zip(*piece, strict=True)
+        ax.plot(
+            xs,
+            ys,
+            color=_ZONE_COLOURS[part],
+            lw=6,
+            alpha=0.85,
+            zorder=2,
+            solid_capstyle="butt",
+        )
     for zone in scenario.zones():
         span = corridor.span_at(zone.merge_start_m)
         shape = net.getLane(span.lane_id).getShape()

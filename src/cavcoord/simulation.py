@@ -344,7 +344,7 @@ def simulate(
     try:
         layer.cav_max_speed = backend.type_max_speed(KIND_CAV)  # what a cap lifts to
         if gui is not None:
-            gui.open(backend, network, corridor, demand)
+            gui.open(backend, network, corridor, demand, config.duration_s, step_s)
             layer.mode_listener = gui.mode_changed
         ids: tuple[str, ...] = ()
         index = np.empty(0, dtype=np.int32)
@@ -463,6 +463,7 @@ def simulate(
         "controlled_vehicle_steps": controlled_vehicle_steps,
         "sumo_step_wall_s": sumo_step_s,
         "vehicle_steps": vehicle_steps,
+        "backend": backend.name + ("-gui" if gui is not None else ""),
         "controller": getattr(layer.controller, "name", type(layer.controller).__name__),
         "coordination_policy": scenario.coordination.policy,
         "coverage": coverage_summary(events.to_pandas()),
@@ -733,14 +734,19 @@ def run_to_directory(
     out: Path,
     progress: ProgressCallback | None = None,
     demand: pd.DataFrame | None = None,
+    backend: Backend | None = None,
+    gui=None,
 ) -> RunResult:
-    """Simulate and write the run directory atomically (a same-config run is replaced)."""
+    """Simulate and write the run directory atomically (a same-config run is replaced);
+    ``backend`` and ``gui`` as in `simulate`."""
     out = Path(out)
     check_output_dir(out, config)
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
-        result = simulate(config, staging / "sumo", progress=progress, demand=demand)
+        result = simulate(
+            config, staging / "sumo", progress=progress, demand=demand, backend=backend, gui=gui
+        )
         write_tables(result, staging)
         if out.exists():
             trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
