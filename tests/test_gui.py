@@ -99,7 +99,9 @@ def test_gui_run_draws_the_network_and_coloured_vehicles(xvfb_display, scenario,
 
     image = np.rint(matplotlib.image.imread(shot)[..., :3] * 255).astype(int)
     assert image.shape[0] > 300 and image.shape[1] > 600
-    assert _near(image, ROAD, 8) > 2000  # the corridor's lanes, in quantity
+    assert _near(image, ROAD, 8) > 3000  # the corridor's lanes, in quantity
+    # vehicles are drawn about 30 px long when zoomed out: 100 px is a few of them (this run
+    # shows all four colours, 400-2000 px each)
     counts = {state: _near(image, colour) for state, colour in COLOURS.items()}
-    seen = [state for state, n in counts.items() if n >= 8]
-    assert len(seen) >= 2 and "hdv" in seen, counts
+    seen = {state for state, n in counts.items() if n >= 100}
+    assert "hdv" in seen and len(seen) >= 2, counts  # HDVs and CAVs in one of their states

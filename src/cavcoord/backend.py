@@ -39,6 +39,8 @@ class Backend(Protocol):
 
     name: str
     one_per_process: bool  # at most one simulation per process (libsumo)
+    # the exceptions that mean SUMO went away mid-run (e.g. sumo-gui's window was closed)
+    disconnected: tuple[type[BaseException], ...]
     get_speed: Callable[[str], float]  # [m/s]
     get_acceleration: Callable[[str], float]  # [m/s^2]
     get_lane_position: Callable[[str], float]  # [m]
@@ -69,6 +71,9 @@ class Backend(Protocol):
 
     def collisions(self) -> Sequence:
         """SUMO's collision records of the last step (collider, victim, type, lane, pos)."""
+
+    def stopped(self) -> BackendError:
+        """The error to raise when one of ``disconnected`` ended the run."""
 
     def close(self) -> None:
         """Stop SUMO; its output files are complete afterwards."""
@@ -103,6 +108,7 @@ class LibsumoBackend:
 
     name = "libsumo"
     one_per_process = True
+    disconnected = ()  # SUMO lives in this process
 
     def __init__(self) -> None:
         import libsumo
@@ -146,6 +152,9 @@ class LibsumoBackend:
     def collisions(self) -> Sequence:
         return self._collisions() if self._colliding() else ()
 
+    def stopped(self) -> BackendError:
+        return BackendError("libsumo stopped before the run ended.")
+
     def close(self) -> None:
         self._libsumo.close()
 
@@ -164,6 +173,7 @@ class TraciBackend:
 
     name = "traci"
     one_per_process = False
+    disconnected = ()  # set at start (TraCI's exceptions)
 
     def __init__(self, gui: bool = False, gui_options: Sequence[str] = ()) -> None:
         self.gui = gui
@@ -187,6 +197,7 @@ class TraciBackend:
         except OSError as exc:
             raise BackendError(f"SUMO could not be started ({command[0]}): {exc}.") from None
         self.connection = self._connect(traci, port)
+        self.disconnected = (traci.exceptions.FatalTraCIError, ConnectionError)
         self._variables = (tc.VAR_DISTANCE, tc.VAR_SPEED)
         c = self.connection
         vehicle, simulation = c.vehicle, c.simulation
@@ -229,16 +240,13 @@ class TraciBackend:
     def _binary_name(self) -> str:
         return "sumo-gui" if self.gui else "sumo"
 
+    def stopped(self) -> BackendError:
+        """The error for a SUMO that went away mid-run."""
+        why = " (was its window closed?)" if self.gui else ""
+        return BackendError(f"{self._binary_name()} stopped before the run ended{why}.")
+
     def step(self) -> None:
-        try:
-            self._step()
-        except Exception as exc:  # the socket closed: SUMO ended or its window was closed
-            if self._is_closed(exc):
-                raise BackendError(
-                    f"{self._binary_name()} stopped before the run ended (was its window "
-                    "closed?): nothing was written."
-                ) from None
-            raise
+        self._step()
         results = self._simulation_results()
         departed_var, arrived_var, colliding_var = self._ids
         self._departed = results[departed_var]
@@ -247,12 +255,6 @@ class TraciBackend:
         subscribe, variables = self._subscribe, self._variables
         for vid in self._departed:  # the answer already holds this step's values
             subscribe(vid, variables)
-
-    @staticmethod
-    def _is_closed(exc: Exception) -> bool:
-        import traci
-
-        return isinstance(exc, (traci.exceptions.FatalTraCIError, ConnectionError))
 
     def departed(self) -> tuple[str, ...]:
         return self._departed

@@ -54,7 +54,7 @@ ZONE_WIDTH_M = 9.0  # the bands' width; the lanes are 3.2 m, so 2.9 m show on ea
 VIEW = "View #0"
 VIEW_MARGIN_M = 30.0  # around the corridor's bounding box [m]
 DEFAULT_DELAY_MS = 100  # between steps: with the 0.1 s step, about real time
-VEHICLE_EXAGGERATION = 2.0  # vehicles drawn this much larger, visible with the whole corridor
+VEHICLE_EXAGGERATION = 1.0  # vehicles drawn this much larger than they are
 
 _STATE_OF_MODE = {
     Mode.PLANNED: "planned",
@@ -101,7 +101,7 @@ class GuiView:
 
     def sumo_options(self, window: tuple[int, int] = (1400, 800)) -> list[str]:
         """sumo-gui's options: start running at once, quit at the end, this delay, our
-        settings (vehicles in their given colours, drawn larger)."""
+        settings (vehicles in their given colours, visible when zoomed out)."""
         settings = Path(self._folder.name) / "settings.xml"
         root = ET.Element("viewsettings")
         scheme = ET.SubElement(root, "scheme", name="cavcoord")
@@ -110,8 +110,10 @@ class GuiView:
             "vehicles",
             vehicleMode="0",  # 'given vehicle/type/route color'
             vehicleQuality="2",
-            vehicleExaggeration=f"{VEHICLE_EXAGGERATION:g}",
-            minVehicleSize="1",
+            # drawn at a constant size on screen while zoomed out (the whole corridor), at
+            # their own size when zoomed in
+            vehicle_constantSize="1",
+            vehicle_exaggeration=f"{VEHICLE_EXAGGERATION:g}",
         )
         ET.SubElement(root, "delay", value=f"{self.delay_ms:g}")
         ET.ElementTree(root).write(settings, encoding="utf-8", xml_declaration=True)

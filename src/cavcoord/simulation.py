@@ -432,6 +432,8 @@ def simulate(
             progress(config.duration_s, config.duration_s)
         if ids:
             distance[index] = odometer  # the last step's reading
+    except backend.disconnected:  # (libsumo: none) SUMO's process went away mid-run
+        raise backend.stopped() from None
     finally:
         backend.close()
     wall_s = time.perf_counter() - started
