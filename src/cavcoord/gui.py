@@ -46,8 +46,8 @@ COLOURS = {
 """The vehicle colours by state (`state_of`)."""
 
 ZONE_COLOURS = {"control": (0, 190, 210, 255), "merging": (210, 0, 210, 255)}
-"""The zones' colours (RGBA): opaque, since sumo-gui blends a polygon with the background,
-not with the lanes under it."""
+"""The zones' colours (RGBA): opaque, since a translucent polygon above the lanes showed the
+white background through it on some lanes and the black lane on others (sumo-gui 1.28)."""
 
 ZONE_LAYER = -1  # below the road network (layer 0): a zone is a band along the road's sides
 ZONE_WIDTH_M = 9.0  # the bands' width; the lanes are 3.2 m, so 2.9 m show on each side [m]
