@@ -140,6 +140,7 @@ class GuiView:
         self._is_cav = (demand["kind"] == KIND_CAV).to_numpy()
         self._kinds = demand["kind"].to_numpy()
         self._ids = demand["vehicle_id"].to_numpy()
+        self._index = {vid: k for k, vid in enumerate(self._ids)}
         self._colour = np.full(len(demand), -1, dtype=np.int8)  # index into _PALETTE
         self._set_colour = c.vehicle.setColor
         net = sumolib.net.readNet(str(network.net_file), withInternal=True)
@@ -183,7 +184,7 @@ class GuiView:
 
     def step(self, now: float, departed: Sequence[str], arrived: Sequence[str]) -> None:
         """End of a step: colour the new vehicles and those whose state changed."""
-        index_of = self._index_of
+        index_of = self._index.__getitem__
         for vid in departed:
             k = index_of(vid)
             if k not in self._changed:
@@ -198,11 +199,6 @@ class GuiView:
             self.screenshot.parent.mkdir(parents=True, exist_ok=True)
             self._connection.gui.screenshot(VIEW, str(self.screenshot))
             self._shot_at = None
-
-    def _index_of(self, vid: str) -> int:
-        if not hasattr(self, "_index"):
-            self._index = {v: k for k, v in enumerate(self._ids)}
-        return self._index[vid]
 
     def _paint(self, k: int, state: str) -> None:
         code = _PALETTE.index(state)
