@@ -121,6 +121,13 @@ def test_realised_control_effort_matches_the_plan(full_cav):
     assert (error <= 0.05 * ok["planned_cost"] + 0.02).all(), ok.loc[error.idxmax()]
 
 
+TRACKING_M = 0.05
+"""How far a CAV may be from its plan's position at a step (realised merging times are within
+about 1 ms of the plan's, 4 cm at 40 m/s): the recursion spaces conflicting crossings with no
+margin, so a vehicle leaving the zone exactly as the next one enters may be seen a few
+millimetres inside it at that step (seed 1, 100 %, 1771.9 s: 6 mm, 0.2 ms)."""
+
+
 def _merging_zone_occupancy(trajectories, corridor, zone):
     rows = []
     for route, zones in corridor.route_zones.items():
@@ -129,8 +136,8 @@ def _merging_zone_occupancy(trajectories, corridor, zone):
                 continue
             inside = trajectories[
                 (trajectories.route == route)
-                & (trajectories.position_m >= z.merge_start_m)
-                & (trajectories.position_m < z.merge_end_m)
+                & (trajectories.position_m >= z.merge_start_m + TRACKING_M)
+                & (trajectories.position_m < z.merge_end_m - TRACKING_M)
             ]
             approach = approach_of(zone, route)
             rows.append(inside.assign(approach=approach)[["time_s", "vehicle_id", "approach"]])

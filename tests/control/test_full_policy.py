@@ -403,9 +403,13 @@ def test_a_delayed_crossing_keeps_the_crossing_speed_where_the_limits_allow():
     assert kept.trajectory.position_at(kept.tm) == pytest.approx(234.0)
     assert not kept.trajectory.violations(LIMITS)
     # 'a' itself is not asked to speed up to it (it crosses at its entry speed), and where
-    # the limits do not allow it (18 m/s would need more than u_max at the end) the plan is
-    # the free one
-    assert _ramp_cav_behind_a_slow_one(18.0).trajectory == free.trajectory
+    # the limits do not allow it (18 m/s would need more than u_max at the end) the plan
+    # crosses at the fastest speed they allow: at least the 16 m/s that they do, below 18
+    fastest = _ramp_cav_behind_a_slow_one(18.0)
+    assert fastest.case.endswith("crossing_speed")
+    assert 16.0 - 0.1 <= fastest.v_m < 18.0
+    assert not fastest.trajectory.violations(LIMITS)
+    assert fastest.trajectory.position_at(fastest.tm) == pytest.approx(234.0)
     # an unhurried CAV is not touched
     assert _ramp_cav_behind_a_slow_one(16.0, v_ahead=20.0).trajectory == (
         _ramp_cav_behind_a_slow_one(None, v_ahead=20.0).trajectory

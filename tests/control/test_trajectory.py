@@ -272,6 +272,31 @@ def test_the_dense_search_finds_a_window_below_the_latest_feasible_time_at_any_c
     assert not found.violations(limits)
 
 
+def test_the_dense_search_finds_a_window_a_few_milliseconds_wide(monkeypatch):
+    # A 38 m/s CAV 156 m before its merging zone (seed 1, medium volume, main.353 at 3,136.8 s)
+    # behind a slow ramp CAV: only merging times in the last 4 ms before the latest one
+    # feasible within the limits (braking at u_min all the way) keep delta to it.
+    from cavcoord.control import trajectory
+
+    limits = Limits(-3.0, 1.5, 5.0, 40.0)
+    t0, p0, v0, pz = 3136.8, 250.0, 38.0, 406.0
+    ok, bad = (pz - p0) / v0, 20.0  # the latest feasible time, to 1e-7 s
+    while bad - ok > 1e-7:
+        mid = 0.5 * (ok + bad)
+        ok, bad = (mid, bad) if solve(t0, p0, v0, t0 + mid, pz, limits) else (ok, mid)
+
+    def accept(candidate):
+        return candidate.tm - t0 > ok - 0.004
+
+    found = earliest_feasible(t0, p0, v0, t0 + 3.0, pz, limits, None, accept, probes=DENSE_PROBES)
+    assert found is not None and ok - 0.004 < found.tm - t0 <= ok
+    assert not found.violations(limits)
+    # searched to 10 ms, as before, the window is missed and the CAV would get no plan
+    monkeypatch.setattr(trajectory, "WINDOW_RESOLUTION_S", 0.01)
+    missed = earliest_feasible(t0, p0, v0, t0 + 3.0, pz, limits, None, accept, probes=DENSE_PROBES)
+    assert missed is None
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.floats(1.0, 30.0), st.floats(10.0, 300.0), st.floats(0.2, 6.0), st.floats(-0.5, 1.5))
 def test_scalar_speed_agrees_with_the_vectorised_state(v0, D, stretch, where):

@@ -620,6 +620,12 @@ to a speed cap, a slot between reserved crossings), coarse probes can miss it.""
 DENSE_RESOLUTION_S = 0.01
 """How close to the earliest accepted merging time the full policy's search ends [s]: each
 halving costs a trajectory and its rear-end checks, and coverage allows 0.2 s."""
+WINDOW_RESOLUTION_S = 1e-3
+"""How close to the upper end of the merging times feasible within the limits the dense
+search looks for a window of accepted ones [s]. Such windows can be a few milliseconds wide
+(braking at u_min through the whole zone behind a slow CAV): at 10 ms, the search missed them
+and the CAV drove without a plan (docs/coordination.md: at 100 % CAVs, seeds 1-5, the high
+volume's coordinated share 78.7 % with 10 ms, 90.9 % with 1 ms, 88.2 % with 0.1 ms)."""
 
 
 def earliest_feasible(
@@ -641,8 +647,8 @@ def earliest_feasible(
     merging times form an interval: probes at growing multiples of the requested time find a
     feasible one, then bisection finds the interval's lower end to ``resolution_s``. With
     probes other than the default (`DENSE_PROBES`), when none is accepted, the upper end of
-    the merging times feasible within the limits is found too and tried: a window of accepted
-    times can lie between two probes there.
+    the merging times feasible within the limits is found too (to `WINDOW_RESOLUTION_S`) and
+    tried: a window of accepted times can lie between two probes there.
     """
     D = pz - p0
     probes_are_dense = probes is not PROBES
@@ -690,9 +696,9 @@ def earliest_feasible(
         # upper end, between two probes. Find that end, and bisect down from there.
         # (within holds tm - t0, which differs from its probe by round-off at a large t0:
         # without the margin that probe itself counted as above, and the search ended there)
-        above = [T for T in (*probes, T_last) if within[-1] + resolution_s < T]
+        above = [T for T in (*probes, T_last) if within[-1] + resolution_s < T < math.inf]
         ok, bad = within[-1], (above[0] if above else within[-1])
-        while bad - ok > resolution_s:
+        while bad - ok > WINDOW_RESOLUTION_S:
             mid = 0.5 * (ok + bad)
             if solve(t0, p0, v0, t0 + mid, pz, limits, v_terminal_max) is not None:
                 ok = mid
