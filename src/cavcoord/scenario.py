@@ -33,7 +33,9 @@ class ScenarioError(UserError, ValueError):
 
 
 class _Frozen(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
 
 
 class OnRampMerge(_Frozen):
@@ -671,7 +673,16 @@ def read_toml_spec(
     elif path.suffix or path.exists():
         if not path.is_file():
             raise error(f"{what} file {path} does not exist.")
-        text, source, base = path.read_text(), str(path), path.parent
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise error(
+                f"{what} file {path} is not UTF-8 text (TOML files are): byte "
+                f"0x{exc.object[exc.start]:02x} at offset {exc.start}."
+            ) from None
+        except OSError as exc:
+            raise error(f"{what} file {path} cannot be read: {exc.strerror}.") from None
+        source, base = str(path), path.parent
     else:
         raise error(f"unknown {what} '{spec}': give a TOML file or one of {', '.join(names)}.")
     try:

@@ -43,7 +43,7 @@ from cavcoord.scenario import (
     with_policy,
     with_settings,
 )
-from cavcoord.simulation import MAX_SEED, RunConfig, finished_run_meta
+from cavcoord.simulation import MAX_SEED, RunConfig, RunError, finished_run_meta
 
 STUDY_FORMAT_VERSION = "1"
 DEFAULT_VARIANT = "default"
@@ -92,6 +92,7 @@ class Study(_Frozen):
     description: str = Field("", description="what the study is for")
     scenario: str = Field(
         "mcity",
+        min_length=1,
         description="built-in scenario name, or a TOML file (relative to the study file)",
     )
     volumes: list[str] = Field(
@@ -265,7 +266,10 @@ def resolve_study(
     """Load the study's scenario (unless given), with the coordination ``policy`` and the
     scenario ``settings`` (``--set``) if given, and check the volumes exist in it."""
     if scenario is None:
-        scenario = load_scenario(study.scenario)
+        try:
+            scenario = load_scenario(study.scenario)
+        except ScenarioError as exc:
+            raise StudyError(f"study '{study.name}': {exc}") from None
     scenario = with_policy(with_settings(scenario, settings), policy)
     resolved = ResolvedStudy(study, scenario)
     for name, variant in resolved.variants.items():
@@ -281,7 +285,11 @@ def resolve_study(
     # may change the step)
     first = resolved.grid()[0]
     for name in resolved.variants:
-        resolved.run_config(replace(first, variant=name))
+        try:
+            resolved.run_config(replace(first, variant=name))
+        except RunError as exc:
+            where = "" if name == DEFAULT_VARIANT else f", variant '{name}'"
+            raise StudyError(f"study '{study.name}'{where}: {exc}") from None
     return resolved
 
 
