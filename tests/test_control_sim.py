@@ -77,6 +77,10 @@ def test_unswitched_cavs_reach_the_merging_zone_on_time(full_cav):
     assert len(kept) > 300
     assert kept["tm_error_s"].abs().max() < 0.2
     ok = _coordinated(events)
+    # and those that crossed on their plan (the README: "to within about 1 ms") did so to the
+    # millisecond: the ballistic update reaches the commanded speed exactly at each step
+    flown = (ok.realised_tm_s - ok.planned_tm_s).abs()
+    assert len(ok) > 1000 and flown.quantile(0.99) < 0.001 and flown.max() < 0.002
     # every CAV of the run had a zone event in every zone it reached
     assert set(ok["zone"]) == {"merge", "speed_reduction", "roundabout"}
 
@@ -445,3 +449,29 @@ def test_in_mixed_traffic_cavs_forced_off_their_plan_by_a_human_driver_plan_agai
         pz = starts[(own.route.iloc[0], row.zone)]
         measured = own.time_s[own.position_m >= pz].min()
         assert row.planned_tm_s - 0.2 <= measured <= row.planned_tm_s + 0.2 + 0.1, row
+
+
+@pytest.mark.parametrize("penetration", [100, 50])
+def test_yields_and_order_changes_happen_and_stay_safe(full_cav, mixed, penetration):
+    """The yield rule and the re-sequencing are exercised by the hour-long runs (not only by
+    the hand-placed vehicles of tests/control), and every yield names its foe."""
+    _, result = full_cav if penetration == 100 else mixed[penetration]
+    events = _events(result)
+    cav = events[events.kind == "cav"]
+    yields = cav[cav.switch_reason == "yield"]
+    assert len(yields) >= 10
+    # a passage lost by its yield says so, unless the CAV planned again after it (full policy:
+    # after yielding to a human driver) and crossed on the new plan, or lost that one too
+    kept_lost = yields[yields.regained == 0]
+    assert kept_lost.lost_reason.isin(["yield_to_cav", "yield_to_hdv"]).all()
+    if penetration == 50:
+        assert (yields.regained > 0).any()
+    assert (yields.switch_leader != "").all()  # the foe it gave way to
+    if penetration == 50:
+        assert (yields.lost_reason == "yield_to_hdv").any()
+    # re-sequencing: CAVs placed before others they could not wait for, and those displaced
+    resequenced = cav[cav.plan.str.startswith("resequenced")]
+    assert len(resequenced) >= 10
+    assert (cav.order_changes > 0).sum() > len(resequenced)  # the displaced ones count too
+    assert (resequenced.zone == "merge").any()
+    assert result.meta["collisions"] == 0
