@@ -103,6 +103,16 @@ def _per_step_calls(libsumo):
     return v.getSpeed, v.getAcceleration, v.getDistance, v.getLeader, v.setSpeed, step
 
 
+def _bind_vehicle_calls(backend, vehicle) -> None:
+    """The per-vehicle calls that libsumo's and TraCI's vehicle domains share by name and
+    that no faster entry point replaces."""
+    backend.get_lane_position = vehicle.getLanePosition
+    backend.set_speed_mode = vehicle.setSpeedMode
+    backend.set_decel = vehicle.setDecel
+    backend.set_max_speed = vehicle.setMaxSpeed
+    backend.vehicle_ids = vehicle.getIDList
+
+
 class LibsumoBackend:
     """SUMO in this process through libsumo (no GUI; one simulation per process)."""
 
@@ -123,13 +133,9 @@ class LibsumoBackend:
             self.set_speed,
             self.step,
         ) = _per_step_calls(libsumo)
-        self.get_lane_position = vehicle.getLanePosition
-        self.set_speed_mode = vehicle.setSpeedMode
-        self.set_decel = vehicle.setDecel
-        self.set_max_speed = vehicle.setMaxSpeed
+        _bind_vehicle_calls(self, vehicle)
         self.departed = simulation.getDepartedIDList
         self.arrived = simulation.getArrivedIDList
-        self.vehicle_ids = vehicle.getIDList
         self.type_max_speed = libsumo.vehicletype.getMaxSpeed
         self._colliding = simulation.getCollidingVehiclesNumber
         self._collisions = simulation.getCollisions
@@ -213,13 +219,9 @@ class TraciBackend:
         simulation.subscribe(self._ids)
         self.get_speed = vehicle.getSpeed
         self.get_acceleration = vehicle.getAcceleration
-        self.get_lane_position = vehicle.getLanePosition
         self.get_leader = vehicle.getLeader
         self.set_speed = vehicle.setSpeed
-        self.set_speed_mode = vehicle.setSpeedMode
-        self.set_decel = vehicle.setDecel
-        self.set_max_speed = vehicle.setMaxSpeed
-        self.vehicle_ids = vehicle.getIDList
+        _bind_vehicle_calls(self, vehicle)
         self.type_max_speed = c.vehicletype.getMaxSpeed
         self._get_collisions = simulation.getCollisions
 
