@@ -2,7 +2,7 @@
 
 `GuiView` is handed to `cavcoord.simulation.simulate` together with a
 `cavcoord.backend.TraciBackend` on ``sumo-gui``. It draws every route's control and merging
-zones as translucent polygons along the lanes (`cavcoord.network.zone_shapes`), zooms the view
+zones as coloured bands under the lanes (`cavcoord.network.zone_shapes`), zooms the view
 on the corridor, and colours each vehicle when it is inserted and then only when its state
 changes: the control layer tells it of every mode change and zone exit (its
 ``mode_listener``), and the view sends a colour only when the colour differs. Without a GUI
