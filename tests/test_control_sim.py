@@ -125,11 +125,12 @@ def test_realised_control_effort_matches_the_plan(full_cav):
     assert (error <= 0.05 * ok["planned_cost"] + 0.02).all(), ok.loc[error.idxmax()]
 
 
-TRACKING_M = 0.05
+TRACKING_M = 0.08
 """How far a CAV may be from its plan's position at a step (realised merging times are within
-about 1 ms of the plan's, 4 cm at 40 m/s): the recursion spaces conflicting crossings with no
-margin, so a vehicle leaving the zone exactly as the next one enters may be seen a few
-millimetres inside it at that step (seed 1, 100 %, 1771.9 s: 6 mm, 0.2 ms)."""
+2 ms of the plan's, `test_unswitched_cavs_reach_the_merging_zone_on_time`: 8 cm at 40 m/s;
+the outer 8 cm of each merging zone are not checked): the recursion spaces conflicting
+crossings with no margin, so a vehicle leaving the zone exactly as the next one enters may be
+seen a few millimetres inside it at that step (seed 1, 100 %, 1771.9 s: 6 mm, 0.2 ms)."""
 
 
 def _merging_zone_occupancy(trajectories, corridor, zone):

@@ -194,3 +194,23 @@ def test_a_file_of_non_utf8_bytes_is_one_sentence_and_exit_2(tmp_path, command):
     assert str(bad) in result.stderr and "not UTF-8" in result.stderr and "0xff" in result.stderr
     assert not out.exists()
     assert not list(Path(tmp_path).glob(".out*"))  # no staging directory left behind
+
+
+def test_a_directory_a_long_name_and_deep_nesting_are_one_sentence(tmp_path):
+    folder = tmp_path / "looks.toml"
+    folder.mkdir()
+    deep = tmp_path / "deep.toml"
+    deep.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
+    cases = {
+        str(folder): "is not a regular file",
+        str(tmp_path / ("n" * 300 + ".toml")): "cannot be read",
+        str(deep): "nests its tables or arrays too deeply",
+    }
+    for spec, fragment in cases.items():
+        for load in (load_scenario, load_study):
+            with pytest.raises(UserError) as info:
+                load(spec)
+            message = str(info.value)
+            assert fragment in message and "\n" not in message.strip(), message
+    result = _cli("scenario", "show", str(folder))
+    assert result.returncode == 2 and "Traceback" not in result.stderr

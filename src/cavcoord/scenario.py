@@ -501,7 +501,6 @@ class Coordination(_Frozen):
     crossing_speed_mps: float = Field(
         20.0,
         ge=0,
-        allow_inf_nan=False,
         description="the speed a CAV crosses a merging zone without a speed cap (the merge, the "
         "roundabout) with at least, where its limits allow: a plan whose energy-optimal "
         "free terminal speed is lower ends at this speed instead ('full' policy; 0: the "
@@ -670,25 +669,33 @@ def read_toml_spec(
     if not path.suffix and str(spec) in names:
         text = (resources.files("cavcoord") / folder / f"{spec}.toml").read_text()
         source, base = f"built-in {what} '{spec}'", None
-    elif path.suffix or path.exists():
-        if not path.is_file():
-            raise error(f"{what} file {path} does not exist.")
+    else:
         try:
+            found = bool(path.suffix) or path.exists()
+            if not found:
+                raise error(
+                    f"unknown {what} '{spec}': give a TOML file or one of {', '.join(names)}."
+                )
+            if not path.exists():
+                raise error(f"{what} file {path} does not exist.")
+            if not path.is_file():
+                raise error(f"{what} file {path} is not a regular file.")
             text = path.read_text(encoding="utf-8")
         except UnicodeDecodeError as exc:
             raise error(
                 f"{what} file {path} is not UTF-8 text (TOML files are): byte "
                 f"0x{exc.object[exc.start]:02x} at offset {exc.start}."
             ) from None
-        except OSError as exc:
-            raise error(f"{what} file {path} cannot be read: {exc.strerror}.") from None
+        except OSError as exc:  # no permission, a name too long, ...
+            reason = (exc.strerror or str(exc)).rstrip(".")
+            raise error(f"{what} file {path} cannot be read: {reason}.") from None
         source, base = str(path), path.parent
-    else:
-        raise error(f"unknown {what} '{spec}': give a TOML file or one of {', '.join(names)}.")
     try:
         return tomllib.loads(text), source, base
     except tomllib.TOMLDecodeError as exc:
         raise error(f"{source} is not valid TOML: {exc}.") from None
+    except RecursionError:
+        raise error(f"{source} nests its tables or arrays too deeply to be read.") from None
 
 
 def _format_location(loc: tuple) -> str:

@@ -394,7 +394,7 @@ def test_a_delayed_cav_crosses_at_the_highest_speed_its_limits_reach(T):
     kept = solve(0.0, 0.0, 21.0, T, 150.0, limits, v_terminal_min=20.0)
     assert _fixed_terminal(0.0, 0.0, 21.0, T, 150.0, limits, 20.0, None) is None
     v_end = kept.terminal_state()[1]
-    assert v_end > free.terminal_state()[1] + 3.0  # (4.6-5.3 m/s faster here)
+    assert v_end > free.terminal_state()[1] + 3.0  # (3.8-5.2 m/s faster here)
     assert _fixed_terminal(0.0, 0.0, 21.0, T, 150.0, limits, v_end + 0.2, None) is None
     assert kept.position_at(T) == pytest.approx(150.0) and not kept.violations(limits)
     p, v, u = kept.state(np.linspace(0.0, T, 20001))  # on a fine grid too

@@ -560,11 +560,9 @@ def solve(
     if best is not None and best.case == "unconstrained":
         return best
     if best is None and v_terminal_max is not None:
-        for name, candidate in _terminal_candidates(t0, p0, v0, tm, pz, limits, v_terminal_max):
-            if candidate is None or candidate.violations(limits, v_terminal_max):
-                continue
-            if best is None or candidate.cost() < best.cost() - 1e-12:
-                best = Trajectory(candidate.arcs, name)
+        best = _fixed_terminal(
+            t0, p0, v0, tm, pz, limits, v_terminal_max, v_terminal_max, label="terminal_speed"
+        )
     return best
 
 
@@ -572,15 +570,18 @@ CROSSING_SPEED_RESOLUTION_MPS = 0.1
 """How close to the highest feasible crossing speed `_fastest_crossing` ends [m/s]."""
 
 
-def _fixed_terminal(t0, p0, v0, tm, pz, limits, v_end, v_terminal_max) -> Trajectory | None:
+def _fixed_terminal(
+    t0, p0, v0, tm, pz, limits, v_end, v_terminal_max, label: str = "crossing_speed"
+) -> Trajectory | None:
     """The cheapest feasible trajectory of the fixed-terminal-speed families ending at v_end,
-    its case named ``...crossing_speed``; None if none is feasible."""
+    its case named with ``label`` for the terminal speed (``...crossing_speed`` for a crossing
+    speed, ``...terminal_speed`` for the SRZ's cap); None if none is feasible."""
     kept = None
     for name, candidate in _terminal_candidates(t0, p0, v0, tm, pz, limits, v_end):
         if candidate is None or candidate.violations(limits, v_terminal_max):
             continue
         if kept is None or candidate.cost() < kept.cost() - 1e-12:
-            kept = Trajectory(candidate.arcs, name.replace("terminal_speed", "crossing_speed"))
+            kept = Trajectory(candidate.arcs, name.replace("terminal_speed", label))
     return kept
 
 
@@ -594,12 +595,18 @@ def _fastest_crossing(
     then speeding up again within its control zone may not take long enough. The free
     optimum then crosses slowly, at v_min for a long delay, and a slow crossing holds every
     vehicle after it back by max(S, delta + l) / v (3 s at 5 m/s instead of 1.5 s at 20 m/s
-    in the roundabout): delays beget slower crossings and a queue. The speeds reachable at
-    (tm, pz) within the limits form an interval (the reachable set of the double integrator
-    under box constraints is convex), so bisection on the speed finds its upper end within
-    the two fixed-terminal families; the result is feasible by construction, and not always
-    the exact upper end: a shape braking to v_min, cruising and speeding up again reaches
-    faster ones after long delays, and was tried and not kept (docs/coordination.md).
+    in the roundabout): delays beget slower crossings and a queue.
+
+    The bisection assumes that the two fixed-terminal-speed families (`_terminal_candidates`)
+    are feasible from v_low up to some speed and not above it. The speeds reachable at
+    (tm, pz) within the limits do form an interval (the reachable set of the double
+    integrator under box constraints is convex), but these two shapes reach only a band of
+    it, which need not extend down to v_low: when no midpoint falls into the band, the result
+    is None and the CAV keeps the free optimum (3 of 1,226 random delayed cases in a review;
+    where a midpoint falls in, the result was within 0.1 m/s of the band's top). The result
+    is always feasible; it is the fastest of these shapes, not of every shape (one braking to
+    v_min, cruising and speeding up again reaches faster ones after long delays; tried and
+    not kept, docs/coordination.md).
     """
     found = None
     while v_high - v_low > CROSSING_SPEED_RESOLUTION_MPS:
@@ -625,7 +632,9 @@ WINDOW_RESOLUTION_S = 1e-3
 search looks for a window of accepted ones [s]. Such windows can be a few milliseconds wide
 (braking at u_min through the whole zone behind a slow CAV): at 10 ms, the search missed them
 and the CAV drove without a plan (docs/coordination.md: at 100 % CAVs, seeds 1-5, the high
-volume's coordinated share 78.7 % with 10 ms, 90.9 % with 1 ms, 88.2 % with 0.1 ms)."""
+volume's coordinated share 78.7 % with 10 ms, 90.9 % with 1 ms, 88.2 % with 0.1 ms, which
+finds every window 1 ms finds: near capacity a few changed plans move a whole hour, so part
+of the difference between those two is that variation, not the resolution)."""
 
 
 def earliest_feasible(
