@@ -108,7 +108,6 @@ def main() -> None:
         print(f"policy {policy}:")
         print(markdown_table((100 * shares).round(1).reset_index()))
         per_seed = table[(table.policy == policy) & (table.zone == "all")]
-        spread = per_seed.groupby("volume")["coordinated_share"].agg(["min", "max"])
         print(
             "per seed (all zones): "
             + "; ".join(
@@ -119,7 +118,7 @@ def main() -> None:
                 )
                 + " %"
                 for v in volumes
-                if v in spread.index
+                if v in set(per_seed.volume)
             )
         )
         means = per_seed.groupby("volume")[["travel_time_mean_s", "fuel_economy_km_per_l"]]

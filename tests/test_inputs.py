@@ -7,6 +7,7 @@ Never another exception, never a traceback, never a half-written directory.
 
 from __future__ import annotations
 
+import copy as copy_module
 import math
 import subprocess
 import sys
@@ -38,20 +39,12 @@ LEAVES = _leaves(MCITY)
 
 
 def _with(data: dict, path: tuple, value) -> dict:
-    copy = _deep_copy(data)
+    copy = copy_module.deepcopy(data)
     node = copy
     for key in path[:-1]:
         node = node[key]
     node[path[-1]] = value
     return copy
-
-
-def _deep_copy(data):
-    if isinstance(data, dict):
-        return {k: _deep_copy(v) for k, v in data.items()}
-    if isinstance(data, list):
-        return [_deep_copy(v) for v in data]
-    return data
 
 
 ODD_VALUES = st.one_of(
@@ -76,8 +69,9 @@ def test_any_value_in_any_field_is_either_valid_or_one_sentence(path, value):
         assert "\n" not in message.strip() and message.startswith("generated.toml")
         return
     # accepted: every number in it is finite (NaN and infinities are refused everywhere)
-    for leaf in _leaves(scenario.model_dump(mode="json")):
-        node = scenario.model_dump(mode="json")
+    dumped = scenario.model_dump(mode="json")
+    for leaf in _leaves(dumped):
+        node = dumped
         for key in leaf:
             node = node[key]
         if isinstance(node, float):
@@ -153,7 +147,7 @@ def test_a_generated_corridor_is_refused_in_one_sentence_or_runs_without_collisi
 ):
     from cavcoord.simulation import RunConfig, simulate
 
-    data = _deep_copy(MCITY)
+    data = copy_module.deepcopy(MCITY)
     for (section, key), factor in changes:
         data[section][key] = round(data[section][key] * factor, 3)
     folder = tmp_path_factory.mktemp("corridor")

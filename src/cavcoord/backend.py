@@ -285,15 +285,3 @@ class TraciBackend:
             self.connection = None
         if self._process is not None and self._process.poll() is None:
             self._process.wait(timeout=30)
-
-
-BACKENDS = ("libsumo", "traci")
-
-
-def make_backend(name: str = "libsumo") -> Backend:
-    """A backend by name: ``libsumo`` or ``traci`` (plain ``sumo`` over the socket)."""
-    if name == "libsumo":
-        return LibsumoBackend()
-    if name == "traci":
-        return TraciBackend()
-    raise ValueError(f"unknown backend {name!r}: use one of {', '.join(BACKENDS)}")
