@@ -384,7 +384,9 @@ def test_switch_gaps_are_bumper_to_bumper_also_when_gamma_is_not_cc0(scenario, t
     rows = []
     for policy in POLICIES:  # (the full policy switches less often: both are pooled)
         apart = with_policy(with_vehicles(scenario, gamma_m=2.5), policy)
-        config = RunConfig(apart, "high", 100, 1, 600.0, record_interval_s=0.1)
+        # (at 100 % the full policy hardly switches on the main road: behind human drivers)
+        penetration = 100 if policy == "legacy" else 50
+        config = RunConfig(apart, "high", penetration, 1, 600.0, record_interval_s=0.1)
         result = simulate(config, tmp_path / policy)
         events = _events(result)
         t = _trajectories(result).set_index(["vehicle_id", "time_s"])
@@ -471,8 +473,11 @@ def test_yields_and_order_changes_happen_and_stay_safe(full_cav, mixed, penetrat
     if penetration == 50:
         assert (yields.lost_reason == "yield_to_hdv").any()
     # re-sequencing: CAVs placed before others they could not wait for, and those displaced
+    # (at 100 %; at 50 % the merge's FIFO order, with main-road CAVs slowed where they may
+    # have to wait, almost never needs it: coordination.priority_slow_down)
     resequenced = cav[cav.plan.str.startswith("resequenced")]
-    assert len(resequenced) >= 10
     assert (cav.order_changes > 0).sum() > len(resequenced)  # the displaced ones count too
-    assert (resequenced.zone == "merge").any()
+    if penetration == 100:
+        assert len(resequenced) >= 10
+        assert (resequenced.zone == "merge").any()
     assert result.meta["collisions"] == 0

@@ -506,6 +506,16 @@ class Coordination(_Frozen):
         "free terminal speed is lower ends at this speed instead ('full' policy; 0: the "
         "study's free terminal speed everywhere) [m/s]",
     )
+    priority_slow_down: bool = Field(
+        True,
+        description="a CAV of a zone's priority approach that cannot wait within its control "
+        "zone at its speed limit (the merge's main road at 40 m/s) slows down before that "
+        "zone, when a vehicle of the other approach is upstream of the merging zone or the "
+        "vehicle ahead is slower, to the speed from which it can slow to v_min within the "
+        "zone at u_min (30.4 m/s), and the zone is scheduled FIFO ('full' policy; false: such "
+        "CAVs keep their limit, and the other approach leaves room for them and lets them go "
+        "first where they can, the rule before 2026-12-21)",
+    )
 
 
 class Scenario(_Frozen):

@@ -43,9 +43,9 @@ MAIN = [
 RAMP = [_RouteZone("merge", "ramp", 83.0, 233.0, 263.0, LIMITS, None)]
 
 
-def _layer(policy, kinds, routes, controller=None, **options):
+def _layer(policy, kinds, routes, controller=None, zones=(MERGE, SRZ), **options):
     return ControlLayer(
-        zones=[MERGE, SRZ],
+        zones=list(zones),
         route_zones={"main": MAIN, "ramp": RAMP},
         vehicle_ids=np.array([f"{kind}{i}" for i, kind in enumerate(kinds)]),
         routes=np.array(routes),
@@ -281,7 +281,8 @@ def test_a_cav_slowed_before_the_merge_is_let_go_when_it_enters_without_a_plan()
 
 def test_a_cav_slowed_before_the_merge_is_taken_over_by_its_plan_on_entry():
     layer, _ = _main_road_cav_behind_a_ramp_cav()
-    commands = _step(layer, 4.0, [0, 1], [163.5, 251.0], [20.0, 37.0], {})
+    target = layer._approaching[1][0]  # it enters at the speed it was slowed to
+    commands = _step(layer, 4.0, [0, 1], [163.5, 251.0], [20.0, target], {})
     assert [mode for _, _, mode in _commands_of(commands, "cav1")] == [MODE_PLAN]
     assert layer.active[1].mode is Mode.PLANNED and 1 not in layer._approaching
 
@@ -314,6 +315,116 @@ def test_the_slow_down_before_the_merge_leaves_a_cav_under_emergency_braking_alo
     layer._next_approach = 0.0
     [(_, _, mode)] = _commands_of(layer._approach(0.4), "cav1")
     assert mode == MODE_APPROACH and 1 in layer._approaching
+
+
+# ------------------------------------------ arriving able to wait (priority_slow_down)
+
+# as built for the corridor with coordination.priority_slow_down: no priority approach, FIFO
+MERGE_FIFO = ZoneSpec(
+    "merge", "merge", 30.0, frozenset({frozenset(("main", "ramp"))}), True, LENGTH, None
+)
+CAN_WAIT = (LIMITS.v_min**2 - 2.0 * U_MIN * 150.0) ** 0.5  # 30.41 m/s
+
+
+def _waiting_layer(kinds, routes, policy="full"):
+    return _layer(policy, kinds, routes, zones=(MERGE_FIFO, SRZ), priority_slow_down=True)
+
+
+def _drive(layer, present, positions, speeds, until, leaders=None):
+    """Step the vehicles at their commanded speeds (the others at theirs) from t = 0 to
+    ``until``; returns each step's commands of vehicle 'cav<last>' (and, with ``every``, all
+    of them, not only its speed commands before its zone)."""
+    positions, speeds = list(positions), list(speeds)
+    seen, every = [], []
+    vid = f"cav{present[-1]}"
+    for n in range(int(round(until / 0.1))):
+        commands = _step(layer, n * 0.1, present, positions, speeds, leaders or {})
+        every += _commands_of(commands, vid)
+        own = [c for c in _commands_of(commands, vid) if c[2] == MODE_APPROACH]
+        seen.append(own)
+        if own:
+            speeds[-1] = own[0][1]
+        positions = [p + v * 0.1 for p, v in zip(positions, speeds, strict=True)]
+    layer.test_commands = every
+    return seen, positions[-1], speeds[-1]
+
+
+def test_a_lone_main_road_cav_is_not_slowed_before_the_merge():
+    layer = _waiting_layer(["cav"], ["main"])
+    seen, position, speed = _drive(layer, [0], [0.0], [40.0], 6.0)
+    assert not any(seen) and speed == 40.0 and position > 239.0
+    assert layer._decided[0]  # it passed the last point from which it could have slowed
+    assert layer.entry_caps == {"ramp": pytest.approx(27.2947, abs=1e-3)}  # no cap on it
+
+
+@pytest.mark.parametrize("reason", ["ramp_vehicle", "slower_ahead"])
+def test_a_main_road_cav_that_may_have_to_wait_slows_to_where_it_can(reason):
+    """A ramp vehicle upstream of its merging zone, or a slower vehicle ahead on the main
+    road: the CAV at 40 m/s brakes at |u_min| to 30.4 m/s (from where it can slow to v_min
+    within the 150 m of its control zone) and keeps that speed to the zone."""
+    if reason == "ramp_vehicle":
+        layer = _waiting_layer(["hdv", "cav"], ["ramp", "main"])
+        start, speeds = [0.0, 0.0], [5.0, 40.0]  # (still before its control zone at 6 s)
+    else:
+        layer = _waiting_layer(["hdv", "cav"], ["main", "main"])
+        start, speeds = [150.0, 0.0], [38.0, 40.0]
+    seen, position, speed = _drive(layer, [0, 1], start, speeds, 6.0)
+    commanded = [c[0][1] for c in seen if c]
+    assert commanded[0] == pytest.approx(40.0 + U_MIN * 0.1)  # at |u_min| from the first step
+    assert min(commanded) == pytest.approx(CAN_WAIT) and position < 250.0
+    assert speed == pytest.approx(CAN_WAIT)
+    # there W99 takes over, with that speed as its maximum (a speed command would push it
+    # into a queue ahead of it)
+    after = [c for c in layer.test_commands if c[2] != MODE_APPROACH]
+    assert after == [
+        ("cav1", pytest.approx(CAN_WAIT), MODE_MAX_SPEED),
+        ("cav1", -1.0, MODE_RELEASE),
+    ]
+    # at its control zone the maximum speed is lifted and its plan takes over
+    ahead = start[0] + 6.1 * speeds[0]
+    commands = _step(layer, 6.1, [0, 1], [ahead, 250.5], [speeds[0], CAN_WAIT], {})
+    assert [c[2] for c in _commands_of(commands, "cav1")] == [MODE_MAX_SPEED, MODE_PLAN]
+    assert _commands_of(commands, "cav1")[0][1] == layer.cav_max_speed
+    assert 1 not in layer._approaching and 1 not in layer._waiting_capped
+
+
+def test_a_main_road_cav_past_its_decision_point_keeps_its_speed():
+    """From 40 m/s, braking at |u_min| to 30.4 m/s takes 113 m: a ramp vehicle that appears
+    when the CAV is closer to its control zone than that no longer slows it (it entered the
+    ramp later, and reaches its own control zone after the CAV reaches its own)."""
+    layer = _waiting_layer(["cav", "hdv"], ["main", "ramp"])
+    _step(layer, 0.0, [0], [130.0], [40.0], {})
+    assert layer._decided[0]
+    commands = _step(layer, 0.1, [0, 1], [134.0, 0.0], [40.0, 27.0], {})
+    assert _commands_of(commands, "cav0") == [] and 0 not in layer._approaching
+
+
+def test_the_slow_down_is_the_full_policys_and_replaces_the_order_by_earliest_arrival():
+    legacy = _waiting_layer(["hdv", "cav"], ["ramp", "main"], policy="legacy")
+    seen, _, speed = _drive(legacy, [0, 1], [10.0, 0.0], [20.0, 40.0], 3.0)
+    assert not any(seen) and speed == 40.0
+    # a layer whose merge still names the main road its priority approach keeps the old rule
+    old = _layer("full", ["hdv", "cav"], ["ramp", "main"], priority_slow_down=True)
+    assert old._waits == []
+
+
+def test_the_corridor_built_with_the_slow_down_schedules_its_merge_fifo():
+    from cavcoord.control.layer import build_control_layer
+    from cavcoord.demand import generate_demand
+    from cavcoord.network import build_network
+    from cavcoord.scenario import load_scenario, with_settings
+    from cavcoord.simulation import load_corridor
+
+    for settings, priority in (([], None), (["coordination.priority_slow_down=false"], "main")):
+        scenario = with_settings(load_scenario("mcity"), settings)
+        corridor = load_corridor(scenario, build_network(scenario))
+        demand = generate_demand(scenario, "high", 100.0, 1, 60.0)
+        layer = build_control_layer(scenario, corridor, demand)
+        assert {z.name: z.priority for z in layer.zones}["merge"] == priority
+        assert set(layer.entry_caps) == {"ramp"}
+        assert len(layer._waits) == (1 if priority is None else 0)
+        if priority is None:
+            assert layer._waits[0][2] == pytest.approx(CAN_WAIT)
 
 
 # ------------------------------------------------- arriving coordinable without a plan
@@ -475,3 +586,19 @@ def test_coverage_counts_cav_passages_that_crossed_and_gives_the_causes_of_the_o
     assert table.loc["roundabout", "passages"] == 1  # the unfinished one does not count
     assert table.loc["all", "coordinated"] == 2 and table.loc["all", "lost_infeasible"] == 1
     assert "lost_unfinished" not in table.columns
+
+
+def test_a_slowed_cav_caught_in_a_queue_is_not_pushed_to_its_target_speed():
+    """Slowing down behind a queue, a CAV falls below 30.4 m/s before the slow-down has
+    brought it there: it is handed to W99 with 30.4 m/s as its maximum speed at once (a speed
+    command of 30.4 m/s would push it into the queue: contacts at 50 % with IDM drivers)."""
+    layer = _waiting_layer(["hdv", "cav"], ["ramp", "main"])
+    commands = _step(layer, 0.0, [0, 1], [0.0, 0.0], [5.0, 40.0], {})
+    assert _commands_of(commands, "cav1") == [("cav1", pytest.approx(39.7), MODE_APPROACH)]
+    commands = _step(layer, 0.1, [0, 1], [0.5, 4.0], [5.0, 12.0], {})  # braking behind a queue
+    assert _commands_of(commands, "cav1") == [
+        ("cav1", pytest.approx(CAN_WAIT), MODE_MAX_SPEED),
+        ("cav1", -1.0, MODE_RELEASE),
+    ]
+    commands = _step(layer, 0.2, [0, 1], [1.0, 5.0], [5.0, 11.0], {})
+    assert _commands_of(commands, "cav1") == []  # W99 drives it, under that maximum

@@ -11,10 +11,11 @@ from cavcoord.control.coordinator import (
     ZoneCoordinator,
     ZoneEntry,
     ZoneSpec,
+    gap_slack,
     rear_end_safe,
 )
 from cavcoord.control.schedule import Crossing, delta, hdv_estimate, merging_time
-from cavcoord.control.trajectory import Limits, Trajectory, chain_arcs, solve
+from cavcoord.control.trajectory import Limits, Trajectory, chain_arcs, solve, with_exit
 
 L, S, GAMMA, PHI, V_MIN, V_MAX = 150.0, 30.0, 1.5, 1.2, 2.0, 25.0
 
@@ -386,3 +387,49 @@ def test_gaps_across_approaches_are_measured_past_the_point_where_the_lanes_join
     joined, joined_slack = check(10.78, 8.88)
     assert naive and 0.5 < naive_slack < 1.9
     assert not joined and joined_slack == pytest.approx(naive_slack - 1.9)
+
+
+def test_with_the_full_policy_the_joined_lane_gap_holds_from_where_the_ramp_cav_joins():
+    """Full policy: a ramp CAV crosses at 6 s and speeds up on the shared lane; a main-road CAV
+    (30.4 m/s) merges at 7.15 s. From where the ramp CAV reaches the point where the lanes join
+    (24 m past its merging-zone entry) the main-road CAV is behind it on that lane, before it
+    reaches that point itself; the gap there is 3 m short of delta, though from its own arrival
+    there on it holds. The check refuses the plan (until 2026-12-21 it began at our own
+    arrival there and accepted it); merging later, the gap holds throughout."""
+    spec = ZoneSpec(
+        "merge",
+        "merge",
+        S,
+        frozenset({frozenset(("main", "ramp"))}),
+        joins_lane=True,
+        vehicle_length_m=5.0,
+    )
+    limits = Limits(-3.0, 1.5, 5.0, 40.0)
+    join = 24.0
+
+    def exit_rule(exit_m):
+        return lambda t: with_exit(t, exit_m, None, 40.0, 2.4, 3.0, 1.5)
+
+    ramp = solve(0.0, 83.0, 22.0, 6.0, 233.0, limits)
+    lead = exit_rule(263.0)(ramp)
+    crossed = Crossing("r1", "cav", "ramp", 6.0, ramp.terminal_state()[1], lead, 233.0, join)
+    offset = (400.0 + join) - (233.0 + join)
+
+    def verdict(tm):
+        candidate = solve(1.0, 250.0, 30.4, tm, 400.0, limits)
+        entry = ZoneEntry(
+            "m1", spec, "main", 1.0, 250.0, 30.4, 400.0, limits, None, GAMMA, PHI, (crossed,),
+            join, through_crossing=True, exit_rule=exit_rule(430.0),
+        )  # fmt: skip
+        own = exit_rule(430.0)(candidate)
+        v_m = candidate.terminal_state()[1]
+        lead_join, own_join = 6.0 + join / crossed.v_m, tm + join / v_m
+        before = gap_slack(own, lead, offset, 5.0, GAMMA, PHI, lead_join, own_join)
+        after = gap_slack(own, lead, offset, 5.0, GAMMA, PHI, own_join, tm + S / v_m)
+        return rear_end_safe(entry, candidate), before, after
+
+    safe, before, after = verdict(7.15)
+    assert before < -2.5 and after > 0  # short of delta only before our own join
+    assert not safe
+    safe, before, after = verdict(8.0)
+    assert before > 0 and after > 0 and safe

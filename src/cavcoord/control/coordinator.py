@@ -61,6 +61,10 @@ class ZoneSpec:
     joins_lane: bool = False  # conflicting approaches continue on one lane after the zone
     vehicle_length_m: float = 0.0  # l, for bumper-to-bumper gaps [m]
     priority: str | None = None  # the approach with the right of way (the main road, the ring)
+    # the approach whose lane continues past the merging zone (the main road, the ring; the
+    # other approach joins it): the rear-end gap of its CAVs to a conflicting CAV that crossed
+    # ahead counts from where that one joins their lane
+    through: str | None = None
 
     def conflicting(self, a: str, b: str) -> bool:
         """Whether vehicles from approaches a and b conflict laterally in the merging zone."""
@@ -272,10 +276,7 @@ class RearEndCheck:
         if self.crossed is not None:
             start = max(self.crossed.tm, candidate.t0)
             if entry.through_crossing:
-                # the gap to the conflicting CAV ahead is a same-lane gap once we are on the
-                # lane both share too: from where we reach the point where the lanes join
-                v_m = candidate.terminal_state()[1]
-                start = max(start, candidate.tm + entry.join_m / max(v_m, 0.1))
+                start = max(start, joined_lane_from(entry, candidate, self.crossed))
             slack = gap_slack(
                 own, self.crossed.trajectory, self._offset(self.crossed), length,
                 gamma, phi, start, end,
@@ -311,6 +312,22 @@ class RearEndCheck:
         compare past the point where the two lanes join (the same for vehicles of one
         approach; at the roundabout the circulating lane reaches it 1.9 m later)."""
         return (self.entry.pz + self.entry.join_m) - (other.pz + other.join_m)
+
+
+def joined_lane_from(entry: ZoneEntry, candidate: Trajectory, crossed: Crossing) -> float:
+    """When the gap to the conflicting CAV that crossed just ahead becomes a same-lane gap (full
+    policy) [s]. On the joining approach (the ramp, the roundabout's entry), once we reach the
+    point where the lanes join; on the approach whose lane continues (``ZoneSpec.through``: the
+    main road, the ring), once it reaches that point: from then on we are behind it on our
+    own lane, even before our merging zone. (Until 2026-12-21 both counted from our own
+    arrival there, and a main-road CAV was seen 10 cm short of delta behind a ramp CAV that
+    had joined its lane just before it. Counting from the other's arrival on the joining
+    approach too would hold a ramp CAV behind a faster main-road one to up to 6.6 m more
+    than the recursion's headway, while it is still on its own lane: measured at 100 %, the
+    high volume, seed 1, the first 30 min, 39 of 632 accepted merge plans.)"""
+    if entry.approach == entry.zone.through:
+        return crossed.tm + crossed.join_m / max(crossed.v_m, 0.1)
+    return candidate.tm + entry.join_m / max(candidate.terminal_state()[1], 0.1)
 
 
 def gap_slack(

@@ -113,6 +113,7 @@ REGAIN_DELAY_S = 1.0  # ... and merges at most this much later than at its prese
 TRUSTED_CHECK_S = 0.45  # a CAV behind a compatible announced plan looks again after this [s]
 APPROACH_INTERVAL_S = 0.5  # how often a CAV before an inflexible zone checks its entry speed
 APPROACH_DECEL_MPS2 = 1.5  # how hard it slows there [m/s^2]
+SLOWER_AHEAD_MPS = 1.0  # a vehicle ahead this much slower may make a CAV wait [m/s]
 CEILING_MARGIN_MPS = 0.5  # a CAV driving W99 this close to the SRZ-approach profile is capped
 CEILING_INTERVAL_S = 0.5  # how often CAVs on that stretch are looked at
 
@@ -288,6 +289,10 @@ class ControlLayer:
     leader_tolerance_m: float = 0.5  # coordination.leader_tolerance_m
     # coordination.crossing_speed_mps [m/s]: None keeps the free terminal speed everywhere
     crossing_speed: float | None = None
+    # coordination.priority_slow_down: CAVs of a priority approach that cannot wait at its
+    # limit slow down before the zone when they may have to wait (`_slow_down`); the zone's
+    # spec then names no priority approach (`build_control_layer`)
+    priority_slow_down: bool = False
     # told (vehicle index, new mode) whenever a vehicle's mode changes, and (index, None) when
     # it leaves its zone: read-only, for a view such as the GUI's colours (None: nobody)
     mode_listener: Callable[[int, Mode | None], None] | None = None
@@ -405,8 +410,41 @@ class ControlLayer:
         self._approach_routes = (
             [e for es in self._priority_routes.values() for e in es] if self.full else []
         )
-        # CAVs slowed there: their entry speed and where their control zone starts [m/s, m]
-        self._approaching: dict[int, tuple[float, float]] = {}
+        # CAVs slowed there: their entry speed, where their control zone starts, how hard
+        # they brake [m/s, m, m/s^2], and whether `_slow_down` slowed them
+        self._approaching: dict[int, tuple[float, float, float, bool]] = {}
+        # full policy with priority_slow_down: the stretches before a zone whose priority
+        # approach cannot wait at its limit (`_can_wait`), where its CAVs slow down to the speed
+        # from which they can when they may have to wait (`_slow_down`): route code, the zone
+        # on that route, that speed [m/s], the other approach's route codes and the starts of
+        # their merging zones [m]; and the CAVs that have decided
+        self._waits: list[tuple[int, _RouteZone, float, np.ndarray, np.ndarray]] = []
+        if self.full and self.priority_slow_down:
+            for route, zones in self.route_zones.items():
+                if not zones:
+                    continue
+                rz = zones[0]
+                spec = self.coordinators[rz.name].spec
+                length = rz.merge_start - rz.control_start
+                if rz.approach != PRIORITY[spec.kind] or spec.priority == rz.approach:
+                    continue
+                if _can_wait(rz.limits, length):
+                    continue
+                others = [
+                    (routes.index(r), z.merge_start)
+                    for r, zs in self.route_zones.items()
+                    for z in zs
+                    if z.name == rz.name and z.approach != rz.approach
+                ]
+                cap = math.sqrt(rz.limits.v_min**2 - 2.0 * self.u_min * length)
+                others.sort()
+                codes = np.array([c for c, _ in others], dtype=np.int64)
+                starts = np.array([m for _, m in others], dtype=float)
+                self._waits.append((routes.index(route), rz, cap, codes, starts))
+        self._decided = np.zeros(len(self.routes), dtype=bool)
+        # those that reached that speed: driving W99 with it as their maximum speed up to
+        # their control zone [m]
+        self._waiting_capped: dict[int, float] = {}
         # full policy: per route, the stretches before a speed cap (from the merging-zone exit
         # of the zone before the SRZ to its control zone: route code, start, end [m], arrival
         # speed [m/s]) where CAVs driving W99 get a falling maximum speed (`_ceiling`), and
@@ -446,6 +484,8 @@ class ControlLayer:
                 rz = zones[0]
                 if rz.approach == self.coordinators[rz.name].spec.priority:
                     continue  # its vehicles cannot wait anyway: the others leave them room
+                if any(w[0] == routes.index(route) for w in self._waits):
+                    continue  # they slow down when they may have to wait (`_slow_down`)
                 length = rz.merge_start - rz.control_start
                 cap = math.sqrt(rz.limits.v_min**2 + 2.0 * decel * length)
                 if cap < rz.limits.v_max:
@@ -524,8 +564,10 @@ class ControlLayer:
             commands += self._braking_guard(index, speeds, leader, previous_speeds)
             if self._ceilings:
                 commands += self._ceiling(now)
-        approach_due = bool(self._approach_routes) and (
-            bool(self._approaching) or now >= self._next_approach
+        if self._waits:
+            self._slow_down(index, positions, speeds)
+        approach_due = bool(self._approaching) or (
+            bool(self._approach_routes) and now >= self._next_approach
         )
         upstream_due = bool(self._priority) and index is not self._upstream_index
         if not (self._controlled or self._regainable or approach_due or upstream_due):
@@ -859,20 +901,79 @@ class ControlLayer:
                     ceiling = prz.limits.v_max if slowed else v
                     target = self._entry_speed(now, route, prz, float(positions[j]), v, ceiling)
                     if target is not None and (slowed or target < v - 0.05):
-                        self._approaching[k] = (target, prz.control_start)
+                        self._approaching[k] = (
+                            target,
+                            prz.control_start,
+                            APPROACH_DECEL_MPS2,
+                            False,
+                        )
                     elif slowed:
                         del self._approaching[k]
                         commands.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
-        for k, (target, control_start) in list(self._approaching.items()):
+        for k, (target, control_start, decel, waits) in list(self._approaching.items()):
             j = self._slot[k]  # (`vehicle_left` drops those out of the network)
             if positions[j] >= control_start:  # in its zone: its plan takes over, or W99
                 del self._approaching[k]
                 if k not in self._controlled:
                     commands.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
                 continue
-            commanded = max(target, float(speeds[j]) - APPROACH_DECEL_MPS2 * self.step_s)
+            v = float(speeds[j])
+            if waits and v <= target + 1e-3:
+                # slowed down to where it can wait (`_slow_down`): W99 follows its leader
+                # from here, with that speed as its maximum (a speed command would push it
+                # into a queue ahead once it drives slower than the target)
+                del self._approaching[k]
+                self._waiting_capped[k] = control_start
+                commands.append((self.vehicle_ids[k], target, MODE_MAX_SPEED))
+                commands.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
+                continue
+            commanded = max(target, v - decel * self.step_s)
             commands.append((self.vehicle_ids[k], commanded, MODE_APPROACH))
         return commands
+
+    def _slow_down(self, index: np.ndarray, positions: np.ndarray, speeds: np.ndarray) -> None:
+        """Arrive able to wait (full policy, ``priority_slow_down``): a CAV on the stretch
+        before a zone whose priority approach cannot wait at its limit (the merge's main road
+        at 40 m/s over 150 m) slows down, at |u_min| with SUMO's checks on, to the speed from
+        which it can slow to v_min within the control zone (30.4 m/s), if it may have to wait
+        there: a vehicle of the other approach is upstream of its merging zone, or the vehicle
+        ahead of it before the merging zone is slower than it (by `SLOWER_AHEAD_MPS`). Looked
+        at every step until the last point from which that braking still ends before the
+        control zone; a CAV that passes it without a reason keeps its speed, and then no
+        vehicle of the other approach can come before it in the FIFO order unless it drives
+        faster than the other approach's entry cap (27.3 m/s on the ramp; from insertion
+        there to the control zone 100 m take 3.7 s, from the decision point on the main road
+        3.1 s). Everywhere else the zone is scheduled FIFO, as the study's zones are: so
+        slowed, the approach can wait, and the order by earliest arrival with its
+        reservations is not needed. A lone CAV is not slowed."""
+        codes = self._route_code[index]
+        b = -self.u_min
+        for code, rz, cap, other_codes, other_starts in self._waits:
+            deciding = (
+                (codes == code)
+                & self._is_cav[index]
+                & ~self._decided[index]
+                & (positions < rz.control_start)
+            )
+            if not deciding.any():
+                continue
+            at = np.searchsorted(other_codes, codes)  # (other_codes is sorted: one per route)
+            at = np.minimum(at, len(other_codes) - 1)
+            other = (other_codes[at] == codes) & (positions < other_starts[at])
+            waits = bool(other.any())
+            lane = np.flatnonzero((codes == code) & (positions < rz.merge_start))
+            lane = lane[np.argsort(positions[lane])]
+            for j in np.flatnonzero(deciding):
+                k, v, p = int(index[j]), float(speeds[j]), float(positions[j])
+                place = int(np.searchsorted(positions[lane], p, side="right"))
+                slower = place < len(lane) and speeds[lane[place]] < v - SLOWER_AHEAD_MPS
+                if v > cap and (waits or slower):
+                    self._approaching[k] = (cap, rz.control_start, b, True)
+                    self._decided[k] = True
+                elif p + max(v * v - cap * cap, 0.0) / (2.0 * b) + 2.0 * v * self.step_s >= (
+                    rz.control_start
+                ):
+                    self._decided[k] = True  # it passes at its speed
 
     def _entry_speed(self, now, route, prz: _RouteZone, position, v, ceiling) -> float | None:
         """The highest entry speed into the control zone, up to ``ceiling``, from which a CAV
@@ -919,8 +1020,10 @@ class ControlLayer:
                     return False
             if ahead is None or slowest.tm <= ahead.tm:
                 return True
-            joined = slowest.tm + prz.join_m / max(slowest.terminal_state()[1], 0.1)
-            return keeps(follower, ahead, joined, end)
+            # (behind it on the shared lane from where it reaches the point where the lanes
+            # join, as in the planner's check)
+            joined = ahead.tm + ahead.join_m / max(ahead.v_m, 0.1)
+            return keeps(follower, ahead, max(joined, now), end)
 
         if fits(ceiling):
             return None
@@ -990,10 +1093,13 @@ class ControlLayer:
         offset = self._leader(now, gap, own.position_at(now), announced).offset_m
         start = max(now, own.recovery_end or now)  # the recovery itself was checked by the planner
         if _conflicting(leader_act, act):
-            # a CAV of the other approach is on our lane once we reach the point where the
-            # lanes join (as in the planner's check)
-            rz = act.route_zone
-            start = max(now, act.plan.tm + rz.join_m / max(act.plan.v_m, 0.1))
+            # a CAV of the other approach is on our lane from where one of us joins the other's
+            # (as in the planner's check, `joined_lane_from`)
+            spec = self.coordinators[act.route_zone.name].spec
+            plan, rz = act.plan, act.route_zone
+            if rz.approach == spec.through:
+                plan, rz = leader_act.plan, leader_act.route_zone
+            start = max(now, plan.tm + rz.join_m / max(plan.v_m, 0.1))
         ok = keeps_gap(
             own,
             announced,
@@ -1335,6 +1441,8 @@ class ControlLayer:
         if previous is not None:  # still holding for a CAV behind in the zone before
             self._leave_zone(previous, now)
         route = self.routes[k]
+        if self._waiting_capped.pop(k, None) is not None:  # its control zone: lifted
+            self._pending.append((self.vehicle_ids[k], self.cav_max_speed, MODE_MAX_SPEED))
         if route in self.entry_caps and rz is self.route_zones[route][0] and self._is_cav[k]:
             # its entry cap has done its work: its plan (and W99 after it) take over
             self._pending.append((self.vehicle_ids[k], self.cav_max_speed, MODE_MAX_SPEED))
@@ -1459,6 +1567,7 @@ class ControlLayer:
         self._emergency.discard(k)
         self._approaching.pop(k, None)
         self._capped.pop(k, None)
+        self._waiting_capped.pop(k, None)
         act = self.active.get(k)
         if act is not None:
             self._leave_zone(act, math.nan, release=False)
@@ -1553,26 +1662,39 @@ def _limits_between(spans, start_m: float, end_m: float) -> list[float]:
     ]
 
 
-def _inflexible_priority(zone, route_zones: dict[str, list[_RouteZone]]) -> str | None:
-    """The zone's priority approach if its vehicles cannot wait: one arriving at the limit
-    cannot slow to v_min within the control zone at u_min (the merge's main road at 40 m/s:
-    1,575 > 900 m^2/s^2); the CAVs of the other approach then leave room for its vehicles
-    still upstream, and its CAVs go first when they can (full policy). None otherwise: at the
-    roundabout the ring's vehicles (25 m/s) can wait, and giving them the first slots starves
-    the entry."""
+def _can_wait(limits: Limits, length: float) -> bool:
+    """Whether a vehicle entering a control zone of this ``length`` at the limit can slow to
+    v_min within it at u_min (the merge's main road at 40 m/s over 150 m cannot:
+    1,575 > 900 m^2/s^2; from 30.4 m/s it can)."""
+    return limits.v_max**2 - limits.v_min**2 <= -2.0 * limits.u_min * length
+
+
+def _inflexible_priority(
+    zone, route_zones: dict[str, list[_RouteZone]], slow_down: bool = False
+) -> str | None:
+    """The zone's priority approach if its vehicles cannot wait (`_can_wait`); the CAVs of
+    the other approach then leave room for its vehicles still upstream, and its CAVs go first
+    when they can (full policy). None otherwise: at the roundabout the ring's vehicles
+    (25 m/s) can wait, and giving them the first slots starves the entry.
+
+    With ``slow_down`` (scenario field ``coordination.priority_slow_down``) the CAVs of a route
+    that reaches the zone first slow down before it when they may have to wait
+    (`ControlLayer._slow_down`): such routes do not make the approach inflexible."""
     approach = PRIORITY[zone.kind]
     for zones in route_zones.values():
-        for rz in zones:
-            if rz.name == zone.name and rz.approach == approach:
-                limits, length = rz.limits, rz.merge_start - rz.control_start
-                if limits.v_max**2 - limits.v_min**2 > -2.0 * limits.u_min * length:
-                    return approach
+        for place, rz in enumerate(zones):
+            if rz.name != zone.name or rz.approach != approach or (slow_down and place == 0):
+                continue
+            if not _can_wait(rz.limits, rz.merge_start - rz.control_start):
+                return approach
     return None
 
 
 def build_control_layer(scenario, corridor, demand, controller: Controller | None = None):
     """A control layer for a scenario's corridor and a run's demand table."""
     v = scenario.vehicles
+    coordination = scenario.coordination
+    slow_down = coordination.policy == "full" and coordination.priority_slow_down
     route_zones: dict[str, list[_RouteZone]] = {}
     joins = corridor.join_offsets()
     for route, route_zone_list in corridor.route_zones.items():
@@ -1607,7 +1729,8 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
                 # after the merge and the roundabout entry both approaches share one lane
                 joins_lane=True,
                 vehicle_length_m=v.length_m,
-                priority=_inflexible_priority(zone, route_zones),
+                priority=_inflexible_priority(zone, route_zones, slow_down),
+                through=PRIORITY[zone.kind],
             )
         )
     return ControlLayer(
@@ -1632,4 +1755,5 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
         },
         leader_tolerance_m=scenario.coordination.leader_tolerance_m,
         crossing_speed=scenario.coordination.crossing_speed_mps,
+        priority_slow_down=slow_down,
     )
