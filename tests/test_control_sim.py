@@ -9,7 +9,7 @@ from helpers import deterministic_drivers, lone_vehicle, with_vehicles
 
 from cavcoord.control.layer import LOST_REASONS, approach_of
 from cavcoord.network import build_network, load_corridor
-from cavcoord.scenario import POLICIES, with_policy
+from cavcoord.scenario import POLICIES, with_policy, with_settings
 from cavcoord.simulation import RunConfig, run_to_directory, simulate
 
 pytestmark = pytest.mark.sumo
@@ -481,3 +481,30 @@ def test_yields_and_order_changes_happen_and_stay_safe(full_cav, mixed, penetrat
         assert len(resequenced) >= 10
         assert (resequenced.zone == "merge").any()
     assert result.meta["collisions"] == 0
+
+
+def test_main_road_cavs_slowed_before_the_merge_get_feasible_plans(scenario, tmp_path):
+    """Arrive able to wait (coordination.priority_slow_down): at 100 %, the high volume, seed 2,
+    20 minutes, main-road CAVs that may have to wait enter the merge's control zone at 30.4 m/s
+    and get feasible plans; with the rule before (40 m/s, the order by earliest arrival) some
+    cannot wait for a slow ramp CAV ahead and drive without a plan, and the merge's coordinated
+    share is lower. A lone CAV is not slowed (test_lone_cav_drives_at_the_limits_...)."""
+    found = {}
+    for slow in ("true", "false"):
+        variant = with_settings(scenario, [f"coordination.priority_slow_down={slow}"])
+        config = RunConfig(variant, "high", 100, 2, 1200.0, record_interval_s=10.0)
+        result = simulate(config, tmp_path / slow)
+        assert result.meta["collisions"] == 0
+        events = _events(result)
+        merge = events[(events.zone == "merge") & (events.kind == "cav")]
+        merge = merge[merge.lost_reason != "unfinished"]
+        main = merge[merge.approach == "main"]
+        found[slow] = (
+            merge.coordinated.mean(),
+            (main.lost_reason == "infeasible").sum(),
+            (main.v0_mps <= 30.45).mean(),
+        )
+    share, infeasible, slowed = found["true"]
+    assert share >= 0.95 and share > found["false"][0] + 0.1
+    assert infeasible <= 1 < found["false"][1]
+    assert slowed > 0.5 and found["false"][2] < 0.2  # most entries slowed, with the rule before few
