@@ -12,10 +12,11 @@ from cavcoord.control.coordinator import (
     ZoneEntry,
     ZoneSpec,
     gap_slack,
+    joined_lane_from,
     rear_end_safe,
 )
 from cavcoord.control.schedule import Crossing, delta, hdv_estimate, merging_time
-from cavcoord.control.trajectory import Limits, Trajectory, chain_arcs, solve, with_exit
+from cavcoord.control.trajectory import Arc, Limits, Trajectory, chain_arcs, solve
 
 L, S, GAMMA, PHI, V_MIN, V_MAX = 150.0, 30.0, 1.5, 1.2, 2.0, 25.0
 
@@ -389,47 +390,59 @@ def test_gaps_across_approaches_are_measured_past_the_point_where_the_lanes_join
     assert not joined and joined_slack == pytest.approx(naive_slack - 1.9)
 
 
-def test_with_the_full_policy_the_joined_lane_gap_holds_from_where_the_ramp_cav_joins():
-    """Full policy: a ramp CAV crosses at 6 s and speeds up on the shared lane; a main-road CAV
-    (30.4 m/s) merges at 7.15 s. From where the ramp CAV reaches the point where the lanes join
-    (24 m past its merging-zone entry) the main-road CAV is behind it on that lane, before it
-    reaches that point itself; the gap there is 3 m short of delta, though from its own arrival
-    there on it holds. The check refuses the plan (until 2026-12-21 it began at our own
-    arrival there and accepted it); merging later, the gap holds throughout."""
-    spec = ZoneSpec(
-        "merge",
-        "merge",
-        S,
-        frozenset({frozenset(("main", "ramp"))}),
-        joins_lane=True,
-        vehicle_length_m=5.0,
-    )
-    limits = Limits(-3.0, 1.5, 5.0, 40.0)
-    join = 24.0
+def test_with_the_full_policy_a_main_road_cavs_gap_counts_from_where_the_ramp_cav_joins():
+    """Full policy, a pair seen at 100 %, the high volume, seed 1 (903 s): a main-road CAV
+    entered its control zone at 30.4 m/s behind a ramp CAV that crossed 1.4 s before it and
+    joined the main road's lane (18.39 m past its merging-zone entry) while the main-road CAV
+    was still 23 m before its own merging zone. From then on the main-road CAV is behind it on
+    its own lane: its plan was 10 cm short of delta there, and only from its own arrival at
+    that point, where the check began until 2026-12-21, did the gap hold. The main road's lane
+    continues (``ZoneSpec.through``): its gap counts from the ramp CAV's join; the ramp's side
+    counts from its own (`joined_lane_from`)."""
+    own_arcs = (
+        Arc(903.0, 908.2557689289175, 251.0183177431658, 30.4138126514911,
+            -1.1801303821486486, 0.22454000510857866),
+        Arc(908.2557689289175, 909.3541644297628, 400.0, 27.312566354206886, 0.0, 0.0),
+        Arc(909.3541644297628, 909.9542955731056, 430.0, 27.312566354206886, 1.5, 0.0),
+    )  # fmt: skip
+    lead = Trajectory(
+        (
+            Arc(900.5, 902.1, 85.05834397955394, 24.98698249361062, -3.0, 0.0),
+            Arc(902.1, 906.7821975992466, 121.19751596933094, 20.18698249361055, 1.5, 0.0),
+            Arc(906.7821975992466, 906.8171183205529, 232.15918770574015, 27.21027889248044,
+                1.5, -42.95443919506721),
+            Arc(906.8171183205529, 907.9185826668512, 233.11, 27.236469433460176, 0.0, 0.0),
+            Arc(907.9185826668512, 908.5694450906917, 263.11, 27.236469433460176, 1.5, 0.0),
+        ),
+        "crossing_speed",
+    )  # fmt: skip
+    candidate = Trajectory(own_arcs[:1], "unconstrained")
+    own = Trajectory(own_arcs, "unconstrained")
+    join = 18.39
+    crossed = Crossing("ramp.103", "cav", "ramp", 906.8171183205529, 27.236469433460176,
+                       lead, 233.11, join)  # fmt: skip
+    offset = (400.0 + join) - (233.11 + join)
+    lead_join = crossed.tm + join / crossed.v_m
+    own_join = candidate.tm + join / 27.312566354206886
+    assert lead_join < own_join
+    before = gap_slack(own, lead, offset, 5.0, GAMMA, PHI, lead_join, own_join)
+    after = gap_slack(own, lead, offset, 5.0, GAMMA, PHI, own_join, own.tm)
+    assert -0.2 < before < -0.05 and after > 0  # short of delta only before our own join
 
-    def exit_rule(exit_m):
-        return lambda t: with_exit(t, exit_m, None, 40.0, 2.4, 3.0, 1.5)
-
-    ramp = solve(0.0, 83.0, 22.0, 6.0, 233.0, limits)
-    lead = exit_rule(263.0)(ramp)
-    crossed = Crossing("r1", "cav", "ramp", 6.0, ramp.terminal_state()[1], lead, 233.0, join)
-    offset = (400.0 + join) - (233.0 + join)
-
-    def verdict(tm):
-        candidate = solve(1.0, 250.0, 30.4, tm, 400.0, limits)
-        entry = ZoneEntry(
-            "m1", spec, "main", 1.0, 250.0, 30.4, 400.0, limits, None, GAMMA, PHI, (crossed,),
-            join, through_crossing=True, exit_rule=exit_rule(430.0),
+    def safe(through):
+        spec = ZoneSpec(
+            "merge", "merge", S, frozenset({frozenset(("main", "ramp"))}), joins_lane=True,
+            vehicle_length_m=5.0, through=through,
         )  # fmt: skip
-        own = exit_rule(430.0)(candidate)
-        v_m = candidate.terminal_state()[1]
-        lead_join, own_join = 6.0 + join / crossed.v_m, tm + join / v_m
-        before = gap_slack(own, lead, offset, 5.0, GAMMA, PHI, lead_join, own_join)
-        after = gap_slack(own, lead, offset, 5.0, GAMMA, PHI, own_join, tm + S / v_m)
-        return rear_end_safe(entry, candidate), before, after
+        entry = ZoneEntry(
+            "main.118", spec, "main", 903.0, 251.0183177431658, 30.4138126514911, 400.0,
+            Limits(-3.0, 1.5, 5.0, 40.0), None, GAMMA, PHI, (crossed,), join,
+            through_crossing=True, exit_rule=lambda _: own, commit_end_m=430.0,
+        )  # fmt: skip
+        assert joined_lane_from(entry, candidate, crossed) == pytest.approx(
+            lead_join if through == "main" else own_join
+        )
+        return rear_end_safe(entry, candidate)
 
-    safe, before, after = verdict(7.15)
-    assert before < -2.5 and after > 0  # short of delta only before our own join
-    assert not safe
-    safe, before, after = verdict(8.0)
-    assert before > 0 and after > 0 and safe
+    assert not safe("main")  # the main road's lane continues: refused
+    assert safe(None)  # counted from our own join (the rule before): accepted
