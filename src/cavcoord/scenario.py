@@ -514,7 +514,7 @@ class Coordination(_Frozen):
         "vehicle ahead is slower, to the speed from which it can slow to v_min within the "
         "zone at u_min (30.4 m/s), and the zone is scheduled FIFO ('full' policy; false: such "
         "CAVs keep their limit, and the other approach leaves room for them and lets them go "
-        "first where they can, the rule before 2026-12-21)",
+        "first where they can, the order used from 2026-12-13 to 2026-12-18)",
     )
 
 

@@ -332,8 +332,8 @@ def _waiting_layer(kinds, routes, policy="full"):
 
 def _drive(layer, present, positions, speeds, until, leaders=None):
     """Step the vehicles at their commanded speeds (the others at theirs) from t = 0 to
-    ``until``; returns each step's commands of vehicle 'cav<last>' (and, with ``every``, all
-    of them, not only its speed commands before its zone)."""
+    ``until``; returns each step's speed commands before its zone of vehicle 'cav<last>', and
+    keeps all of its commands in ``layer.test_commands``."""
     positions, speeds = list(positions), list(speeds)
     seen, every = [], []
     vid = f"cav{present[-1]}"
@@ -397,6 +397,41 @@ def test_a_main_road_cav_past_its_decision_point_keeps_its_speed():
     assert layer._decided[0]
     commands = _step(layer, 0.1, [0, 1], [134.0, 0.0], [40.0, 27.0], {})
     assert _commands_of(commands, "cav0") == [] and 0 not in layer._approaching
+
+
+def test_the_decision_is_open_until_the_last_point_from_which_the_braking_still_fits():
+    """125 m before its control zone at 40 m/s (braking to 30.4 m/s takes 113 m, plus two
+    steps' travel) a CAV is still open: a ramp vehicle appearing then slows it."""
+    layer = _waiting_layer(["cav", "hdv"], ["main", "ramp"])
+    _step(layer, 0.0, [0], [125.0], [40.0], {})
+    assert not layer._decided[0]
+    commands = _step(layer, 0.1, [0, 1], [129.0, 0.0], [40.0, 27.0], {})
+    assert _commands_of(commands, "cav0") == [("cav0", pytest.approx(39.7), MODE_APPROACH)]
+
+
+@pytest.mark.parametrize("other", ["slower_behind", "ramp_vehicle_past_its_merging_zone"])
+def test_no_reason_to_wait_no_slow_down(other):
+    """A slower vehicle behind it, or a ramp vehicle already in its merging zone, does not
+    make a main-road CAV wait."""
+    if other == "slower_behind":
+        layer = _waiting_layer(["hdv", "cav"], ["main", "main"])
+        start, speeds = [-50.0, 0.0], [30.0, 40.0]
+    else:
+        layer = _waiting_layer(["hdv", "cav"], ["ramp", "main"])
+        start, speeds = [240.0, 0.0], [25.0, 40.0]
+    seen, _, speed = _drive(layer, [0, 1], start, speeds, 4.0)
+    assert not any(seen) and speed == 40.0
+
+
+def test_a_cav_held_by_the_braking_guard_is_left_to_it_and_decides_after():
+    layer = _waiting_layer(["hdv", "cav"], ["ramp", "main"])
+    index, positions, speeds = np.array([0, 1]), np.array([0.0, 0.0]), np.array([5.0, 40.0])
+    layer._emergency.add(1)  # the braking guard holds it
+    layer._slow_down(index, positions, speeds)
+    assert 1 not in layer._approaching and not layer._decided[1]
+    layer._emergency.discard(1)  # let go: now it is slowed
+    layer._slow_down(index, positions, speeds)
+    assert layer._approaching[1][0] == pytest.approx(CAN_WAIT) and layer._decided[1]
 
 
 def test_the_slow_down_is_the_full_policys_and_replaces_the_order_by_earliest_arrival():

@@ -939,13 +939,13 @@ class ControlLayer:
         there: a vehicle of the other approach is upstream of its merging zone, or the vehicle
         ahead of it before the merging zone is slower than it (by `SLOWER_AHEAD_MPS`). Looked
         at every step until the last point from which that braking still ends before the
-        control zone; a CAV that passes it without a reason keeps its speed, and then no
-        vehicle of the other approach can come before it in the FIFO order unless it drives
-        faster than the other approach's entry cap (27.3 m/s on the ramp; from insertion
-        there to the control zone 100 m take 3.7 s, from the decision point on the main road
-        3.1 s). Everywhere else the zone is scheduled FIFO, as the study's zones are: so
-        slowed, the approach can wait, and the order by earliest arrival with its
-        reservations is not needed. A lone CAV is not slowed."""
+        control zone; a CAV that passes it without a reason keeps its speed, and then no CAV
+        of the other approach can come before it in the FIFO order (on the ramp CAVs are
+        capped at 27.3 m/s: from insertion there to the control zone 100 m take 3.7 s, from
+        the decision point on the main road 3.0 s; a ramp HDV at 40 m/s can). The zone is
+        scheduled FIFO, as the study's zones are: so slowed, the approach can wait, and the
+        order by earliest arrival with its reservations is not needed. A lone CAV is not
+        slowed. A CAV that a guard holds (`_held`) is left to it and decides later."""
         codes = self._route_code[index]
         b = -self.u_min
         for code, rz, cap, other_codes, other_starts in self._waits:
@@ -957,14 +957,18 @@ class ControlLayer:
             )
             if not deciding.any():
                 continue
-            at = np.searchsorted(other_codes, codes)  # (other_codes is sorted: one per route)
-            at = np.minimum(at, len(other_codes) - 1)
-            other = (other_codes[at] == codes) & (positions < other_starts[at])
-            waits = bool(other.any())
+            waits = False
+            if len(other_codes):
+                at = np.searchsorted(other_codes, codes)  # (sorted: one per route)
+                at = np.minimum(at, len(other_codes) - 1)
+                other = (other_codes[at] == codes) & (positions < other_starts[at])
+                waits = bool(other.any())
             lane = np.flatnonzero((codes == code) & (positions < rz.merge_start))
             lane = lane[np.argsort(positions[lane])]
             for j in np.flatnonzero(deciding):
                 k, v, p = int(index[j]), float(speeds[j]), float(positions[j])
+                if self._held(k):
+                    continue  # (the braking or creep guard has it; it decides after)
                 place = int(np.searchsorted(positions[lane], p, side="right"))
                 slower = place < len(lane) and speeds[lane[place]] < v - SLOWER_AHEAD_MPS
                 if v > cap and (waits or slower):
