@@ -326,8 +326,14 @@ def joined_lane_from(entry: ZoneEntry, candidate: Trajectory, crossed: Crossing)
     than the recursion's headway, while it is still on its own lane: measured at 100 %, the
     high volume, seed 1, the first 30 min, 39 of 632 accepted merge plans.)"""
     if entry.approach == entry.zone.through:
-        return crossed.tm + crossed.join_m / max(crossed.v_m, 0.1)
-    return candidate.tm + entry.join_m / max(candidate.terminal_state()[1], 0.1)
+        return join_time(crossed.tm, crossed.join_m, crossed.v_m)
+    return join_time(candidate.tm, entry.join_m, candidate.terminal_state()[1])
+
+
+def join_time(tm: float, join_m: float, v_m: float) -> float:
+    """When a CAV merging at tm with speed v_m reaches the point ``join_m`` past its
+    merging-zone entry where the lanes join [s]."""
+    return tm + join_m / max(v_m, 0.1)
 
 
 def gap_slack(

@@ -77,6 +77,7 @@ from cavcoord.control.coordinator import (
     ZoneCoordinator,
     ZoneSpec,
     gap_slack,
+    join_time,
     keeps_gap,
 )
 from cavcoord.control.schedule import Reservation, delta
@@ -410,9 +411,9 @@ class ControlLayer:
         self._approach_routes = (
             [e for es in self._priority_routes.values() for e in es] if self.full else []
         )
-        # CAVs slowed there: their entry speed, where their control zone starts, how hard
-        # they brake [m/s, m, m/s^2], and whether `_slow_down` slowed them
-        self._approaching: dict[int, tuple[float, float, float, bool]] = {}
+        # CAVs slowed there: their entry speed, where their control zone starts [m/s, m], and
+        # whether `_slow_down` slowed them (at |u_min|; the rule before: APPROACH_DECEL_MPS2)
+        self._approaching: dict[int, tuple[float, float, bool]] = {}
         # full policy with priority_slow_down: the stretches before a zone whose priority
         # approach cannot wait at its limit (`_can_wait`), where its CAVs slow down to the speed
         # from which they can when they may have to wait (`_slow_down`): route code, the zone
@@ -436,15 +437,15 @@ class ControlLayer:
                     for z in zs
                     if z.name == rz.name and z.approach != rz.approach
                 ]
-                cap = math.sqrt(rz.limits.v_min**2 - 2.0 * self.u_min * length)
+                cap = _wait_speed(rz.limits, -self.u_min, length)
                 others.sort()
                 codes = np.array([c for c, _ in others], dtype=np.int64)
                 starts = np.array([m for _, m in others], dtype=float)
                 self._waits.append((routes.index(route), rz, cap, codes, starts))
         self._decided = np.zeros(len(self.routes), dtype=bool)
         # those that reached that speed: driving W99 with it as their maximum speed up to
-        # their control zone [m]
-        self._waiting_capped: dict[int, float] = {}
+        # their control zone
+        self._waiting_capped: set[int] = set()
         # full policy: per route, the stretches before a speed cap (from the merging-zone exit
         # of the zone before the SRZ to its control zone: route code, start, end [m], arrival
         # speed [m/s]) where CAVs driving W99 get a falling maximum speed (`_ceiling`), and
@@ -487,7 +488,7 @@ class ControlLayer:
                 if any(w[0] == routes.index(route) for w in self._waits):
                     continue  # they slow down when they may have to wait (`_slow_down`)
                 length = rz.merge_start - rz.control_start
-                cap = math.sqrt(rz.limits.v_min**2 + 2.0 * decel * length)
+                cap = _wait_speed(rz.limits, decel, length)
                 if cap < rz.limits.v_max:
                     self.entry_caps[route] = cap
         self._cursor = np.zeros(count, dtype=np.int64)
@@ -901,16 +902,11 @@ class ControlLayer:
                     ceiling = prz.limits.v_max if slowed else v
                     target = self._entry_speed(now, route, prz, float(positions[j]), v, ceiling)
                     if target is not None and (slowed or target < v - 0.05):
-                        self._approaching[k] = (
-                            target,
-                            prz.control_start,
-                            APPROACH_DECEL_MPS2,
-                            False,
-                        )
+                        self._approaching[k] = (target, prz.control_start, False)
                     elif slowed:
                         del self._approaching[k]
                         commands.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
-        for k, (target, control_start, decel, waits) in list(self._approaching.items()):
+        for k, (target, control_start, waits) in list(self._approaching.items()):
             j = self._slot[k]  # (`vehicle_left` drops those out of the network)
             if positions[j] >= control_start:  # in its zone: its plan takes over, or W99
                 del self._approaching[k]
@@ -923,10 +919,11 @@ class ControlLayer:
                 # from here, with that speed as its maximum (a speed command would push it
                 # into a queue ahead once it drives slower than the target)
                 del self._approaching[k]
-                self._waiting_capped[k] = control_start
+                self._waiting_capped.add(k)
                 commands.append((self.vehicle_ids[k], target, MODE_MAX_SPEED))
                 commands.append((self.vehicle_ids[k], -1.0, MODE_RELEASE))
                 continue
+            decel = -self.u_min if waits else APPROACH_DECEL_MPS2
             commanded = max(target, v - decel * self.step_s)
             commands.append((self.vehicle_ids[k], commanded, MODE_APPROACH))
         return commands
@@ -972,7 +969,7 @@ class ControlLayer:
                 place = int(np.searchsorted(positions[lane], p, side="right"))
                 slower = place < len(lane) and speeds[lane[place]] < v - SLOWER_AHEAD_MPS
                 if v > cap and (waits or slower):
-                    self._approaching[k] = (cap, rz.control_start, b, True)
+                    self._approaching[k] = (cap, rz.control_start, True)
                     self._decided[k] = True
                 elif p + max(v * v - cap * cap, 0.0) / (2.0 * b) + 2.0 * v * self.step_s >= (
                     rz.control_start
@@ -1026,7 +1023,7 @@ class ControlLayer:
                 return True
             # (behind it on the shared lane from where it reaches the point where the lanes
             # join, as in the planner's check)
-            joined = ahead.tm + ahead.join_m / max(ahead.v_m, 0.1)
+            joined = join_time(ahead.tm, ahead.join_m, ahead.v_m)
             return keeps(follower, ahead, max(joined, now), end)
 
         if fits(ceiling):
@@ -1103,7 +1100,7 @@ class ControlLayer:
             plan, rz = act.plan, act.route_zone
             if rz.approach == spec.through:
                 plan, rz = leader_act.plan, leader_act.route_zone
-            start = max(now, plan.tm + rz.join_m / max(plan.v_m, 0.1))
+            start = max(now, join_time(plan.tm, rz.join_m, plan.v_m))
         ok = keeps_gap(
             own,
             announced,
@@ -1445,7 +1442,8 @@ class ControlLayer:
         if previous is not None:  # still holding for a CAV behind in the zone before
             self._leave_zone(previous, now)
         route = self.routes[k]
-        if self._waiting_capped.pop(k, None) is not None:  # its control zone: lifted
+        if k in self._waiting_capped:  # its control zone: the maximum speed is lifted
+            self._waiting_capped.discard(k)
             self._pending.append((self.vehicle_ids[k], self.cav_max_speed, MODE_MAX_SPEED))
         if route in self.entry_caps and rz is self.route_zones[route][0] and self._is_cav[k]:
             # its entry cap has done its work: its plan (and W99 after it) take over
@@ -1571,7 +1569,7 @@ class ControlLayer:
         self._emergency.discard(k)
         self._approaching.pop(k, None)
         self._capped.pop(k, None)
-        self._waiting_capped.pop(k, None)
+        self._waiting_capped.discard(k)
         act = self.active.get(k)
         if act is not None:
             self._leave_zone(act, math.nan, release=False)
@@ -1666,11 +1664,18 @@ def _limits_between(spans, start_m: float, end_m: float) -> list[float]:
     ]
 
 
+def _wait_speed(limits: Limits, decel: float, length: float) -> float:
+    """The highest control-zone entry speed from which braking at ``decel`` reaches v_min
+    within the zone's ``length``: sqrt(v_min^2 + 2 decel L) [m/s] (30.4 m/s at |u_min| over
+    150 m, 27.3 m/s at 2.4 m/s^2)."""
+    return math.sqrt(limits.v_min**2 + 2.0 * decel * length)
+
+
 def _can_wait(limits: Limits, length: float) -> bool:
     """Whether a vehicle entering a control zone of this ``length`` at the limit can slow to
     v_min within it at u_min (the merge's main road at 40 m/s over 150 m cannot:
     1,575 > 900 m^2/s^2; from 30.4 m/s it can)."""
-    return limits.v_max**2 - limits.v_min**2 <= -2.0 * limits.u_min * length
+    return limits.v_max <= _wait_speed(limits, -limits.u_min, length)
 
 
 def _inflexible_priority(
