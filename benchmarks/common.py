@@ -11,15 +11,16 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 
-def timed(command: list[str]) -> tuple[float, float]:
-    """Wall time [s] and peak resident memory [MB] of a child process.
+def timed(command: list[str], env: dict[str, str] | None = None) -> tuple[float, float]:
+    """Wall time [s] and peak resident memory [MB] of a child process (``env``: its
+    environment, default ours).
 
     The child's stderr goes to a file, not a pipe, so that a run printing many SUMO warnings
     cannot block on a full pipe while we wait for it.
     """
     with tempfile.TemporaryFile() as errors:
         start = time.perf_counter()
-        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=errors)
+        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=errors, env=env)
         _, status, usage = os.wait4(process.pid, 0)
         wall = time.perf_counter() - start
         if os.waitstatus_to_exitcode(status) != 0:
