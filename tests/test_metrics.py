@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import pytest
 
 from cavcoord.metrics import (
     changes_against_baseline,
+    queues,
     run_metrics,
     speed_profile,
     summarise,
@@ -203,3 +205,35 @@ def test_stop_and_go_counts_halts_speed_spread_and_the_traction_share():
     expected_sd = (np.std(speeds["a"], ddof=1) + 0.0) / 2
     assert measures["speed_sd_mps"] == pytest.approx(expected_sd)
     assert measures["traction_share"] == pytest.approx(40 / 150)
+
+
+def test_queues_count_the_vehicles_due_but_not_yet_inserted_exactly():
+    nan = float("nan")
+    vehicles = pd.DataFrame(
+        {
+            "route": ["a", "a", "a", "a", "b"],
+            "scheduled_s": [0.0, 1.0, 2.0, 3.0, 4.0],
+            "depart_s": [0.0, 5.0, 5.5, nan, 4.0],  # a vehicle inserted at once never waited
+            "unserved": [False, False, False, True, False],
+        }
+    )
+    vehicles["insertion_delay_s"] = vehicles["depart_s"] - vehicles["scheduled_s"]
+    standing = pa.table(
+        {
+            "route": pa.array(["a", "a", "a", "b", "a"]).dictionary_encode(),
+            "time_s": [1.0, 1.0, 2.0, 2.0, 2.0],
+            "speed_mps": [0.0, 0.05, 0.0, 3.0, 1.0],  # 'b' and the last 'a' are moving
+        }
+    )
+    found = queues(vehicles, standing)
+    # due at 1, 2, 3 and not inserted before 5: three wait from t = 3 on
+    assert found["a"] == {
+        "waiting_max": 3,
+        "waiting_max_at_s": 3.0,
+        "waiting_at_end": 1,
+        "insertion_delay_max_s": 4.0,  # due at 1, inserted at 5
+        "halted_max": 2,
+    }
+    assert found["b"]["waiting_max"] == 0 and found["b"]["waiting_at_end"] == 0
+    assert found["b"]["halted_max"] == 0
+    assert "halted_max" not in queues(vehicles)["a"]  # without trajectories

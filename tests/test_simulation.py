@@ -15,7 +15,13 @@ from helpers import deterministic_drivers, lone_vehicle
 
 from cavcoord.network import ROUTE_MAIN, build_network, load_corridor, sumo_binary
 from cavcoord.scenario import scenario_from_dict
-from cavcoord.simulation import RunConfig, RunError, check_output_dir, simulate
+from cavcoord.simulation import (
+    RunConfig,
+    RunError,
+    check_output_dir,
+    run_to_directory,
+    simulate,
+)
 
 pytestmark = pytest.mark.sumo
 
@@ -413,3 +419,46 @@ def test_a_setting_reaches_the_simulation_and_one_that_changes_nothing_changes_n
     pd.testing.assert_frame_equal(base, same)
     arrived = base["status"] == "arrived"
     assert not base.loc[arrived, "travel_time_s"].equals(slow.loc[arrived, "travel_time_s"])
+
+
+@pytest.mark.parametrize("penetration", [0.0, 100.0])
+def test_twice_the_high_volume_runs_to_the_end_and_reports_its_queues(
+    scenario, tmp_path, penetration
+):
+    """Overload (issue 14, item 3): twice the high volume on every road. The run ends, no
+    vehicle collides, and the queues are reported per road; at 0 % (creep guard off: the very
+    run the replay repeats) the vehicles still waiting for insertion at the end are the ones
+    SUMO's own statistics count as waiting."""
+    data = scenario.model_dump(mode="json")
+    high = data["demand"]["volumes"]["high"]
+    data["demand"]["volumes"]["double"] = {k: 2 * v for k, v in high.items()}
+    data["vehicles"]["hdv_creep_guard"] = False
+    overloaded = scenario_from_dict(data, "test")
+    duration = 900.0
+    config = RunConfig(overloaded, "double", penetration, 1, duration, record_interval_s=1.0)
+    result = run_to_directory(config, tmp_path / "run")
+    meta = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert meta["simulated_s"] == pytest.approx(duration)
+    assert meta["collisions"] == 0
+    v = result.vehicles
+    queues = meta["queues"]
+    assert set(queues) == set(v["route"])
+    for road, group in v.groupby("route"):
+        queue = queues[road]
+        assert queue["waiting_at_end"] == group["unserved"].sum()
+        assert queue["waiting_max"] >= queue["waiting_at_end"]
+        delays = group["insertion_delay_s"].dropna()
+        assert queue["insertion_delay_max_s"] == pytest.approx(delays.max())
+    # the test route's start is blocked: hundreds wait, and a long queue stands on the road
+    assert queues[ROUTE_MAIN]["waiting_at_end"] > 20
+    assert queues[ROUTE_MAIN]["halted_max"] > 20
+    if penetration == 0.0:
+        stats = tmp_path / "stats.xml"
+        replay = tmp_path / "run" / "sumo" / "replay.sumocfg"
+        subprocess.run(
+            [sumo_binary(), "-c", str(replay), "--statistic-output", str(stats)],
+            check=True,
+            capture_output=True,
+        )
+        counts = next(sumolib.xml.parse(str(stats), "vehicles"))
+        assert int(counts.waiting) == sum(q["waiting_at_end"] for q in queues.values())

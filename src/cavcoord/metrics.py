@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from cavcoord.fuel import fuel_economy_km_per_l, km_per_l_to_mpg
 from cavcoord.network import ROUTE_MAIN
@@ -352,3 +354,61 @@ def coverage(events: pd.DataFrame) -> pd.DataFrame:
     lost_columns = sorted(c for c in table.columns if c.startswith("lost_"))
     table[lost_columns] = table[lost_columns].fillna(0).astype(int)
     return table[columns + lost_columns]
+
+
+HALTED_MPS = 0.1  # a vehicle slower than this stands in a queue [m/s] (SUMO's halting speed)
+
+
+def queues(vehicles: pd.DataFrame, trajectories: pa.Table | None = None) -> dict[str, dict]:
+    """Per road (route): how long its queues grew, for the overloaded runs in particular.
+
+    - ``waiting_max``: the most vehicles that were due (``scheduled_s`` passed) but not yet
+      inserted at one time, with ``waiting_max_at_s``; SUMO holds them outside the network
+      while the road's start is blocked, so this is the queue that does not fit on the road;
+    - ``waiting_at_end``: those still waiting when the run ended (its unserved vehicles);
+    - ``insertion_delay_max_s``: the longest a vehicle waited to be inserted (None if none was);
+    - ``halted_max``: the most vehicles of the road standing (slower than `HALTED_MPS`) in the
+      network at one recorded time, from the trajectories (at their record interval; absent
+      without them).
+    The waiting counts come from every vehicle's scheduled and actual insertion times, exactly
+    (not sampled).
+    """
+    halted = _halted_max(trajectories) if trajectories is not None else None
+    result = {}
+    for route, group in vehicles.groupby("route", sort=True):
+        due = group["scheduled_s"].to_numpy(dtype=float)
+        departed = group["depart_s"].to_numpy(dtype=float)
+        departed = departed[np.isfinite(departed)]
+        # the waiting count steps up at each scheduled time and down at each insertion; at a
+        # tie the insertion comes first (a vehicle inserted at once never waited)
+        times = np.concatenate([departed, due])
+        steps = np.concatenate([-np.ones(len(departed)), np.ones(len(due))])
+        order = np.lexsort((steps, times))
+        waiting = np.cumsum(steps[order])
+        peak = int(np.argmax(waiting)) if len(waiting) else 0
+        delays = group["insertion_delay_s"].to_numpy(dtype=float)
+        delays = delays[np.isfinite(delays)]
+        row = {  # (None where there is no value: run.json is strict JSON)
+            "waiting_max": max(int(waiting[peak]), 0) if len(waiting) else 0,
+            "waiting_max_at_s": float(times[order][peak]) if len(waiting) else None,
+            "waiting_at_end": int(group["unserved"].sum()),
+            "insertion_delay_max_s": float(delays.max()) if len(delays) else None,
+        }
+        if halted is not None:
+            row["halted_max"] = halted.get(str(route), 0)
+        result[str(route)] = row
+    return result
+
+
+def _halted_max(trajectories: pa.Table) -> dict[str, int]:
+    """Per route, the most of its vehicles standing at one recorded time (pyarrow, no copy of
+    the trajectories into pandas)."""
+    standing = trajectories.filter(pc.less(trajectories["speed_mps"], HALTED_MPS))
+    if standing.num_rows == 0:
+        return {}
+    standing = standing.select(["route", "time_s"]).cast(
+        pa.schema([("route", pa.string()), ("time_s", pa.float64())])
+    )
+    counts = standing.group_by(["route", "time_s"]).aggregate([([], "count_all")])
+    peaks = counts.group_by("route").aggregate([("count_all", "max")])
+    return dict(zip(peaks["route"].to_pylist(), peaks["count_all_max"].to_pylist(), strict=True))

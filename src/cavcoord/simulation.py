@@ -44,7 +44,7 @@ from cavcoord.control.layer import (
 from cavcoord.demand import KIND_CAV, KIND_HDV, generate_demand, vehicle_types, write_routes
 from cavcoord.errors import UserError
 from cavcoord.fuel import SEGMENT_M, FuelMeter, RoutePieces, fuel_economy_km_per_l
-from cavcoord.metrics import coverage, run_metrics
+from cavcoord.metrics import coverage, queues, run_metrics
 from cavcoord.network import (
     Corridor,
     NetworkFiles,
@@ -469,6 +469,7 @@ def simulate(
         "controller": getattr(layer.controller, "name", type(layer.controller).__name__),
         "coordination_policy": scenario.coordination.policy,
         "coverage": coverage_summary(events.to_pandas()),
+        "queues": queues(vehicles, trajectories),
     }
     return RunResult(
         vehicles=vehicles,
@@ -780,13 +781,21 @@ def summary_lines(result: RunResult) -> list[str]:
     """A short human summary: served/unserved per route, travel times, collisions."""
     v = result.vehicles
     lines = []
+    queued = result.meta.get("queues", {})
     for route, group in v.groupby("route", sort=False):
         served = int((~group["unserved"]).sum())
         unserved = int(group["unserved"].sum())
         share = unserved / len(group) if len(group) else 0.0
+        queue = queued.get(str(route))
         lines.append(
             f"route {route:<10} vehicles {len(group):5d}  served {served:5d}  "
             f"unserved {unserved:4d} ({share:.1%})"
+            + (
+                f"  queue: up to {queue['waiting_max']} waiting to enter, "
+                f"{queue.get('halted_max', 0)} standing"
+                if queue
+                else ""
+            )
         )
     main = run_metrics(v).set_index("kind").loc["all"]  # every test-route vehicle, no warm-up
     if main["arrived"]:
