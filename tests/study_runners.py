@@ -32,3 +32,12 @@ def silently_failing_runner(task: RunTask) -> dict:
     if _hits(task):
         return manifest_row(task.point, task.run_dir, "failed", error="quietly refused")
     return run_task(task)
+
+
+def hanging_runner(task: RunTask) -> dict:
+    """The real run, except that one grid point never returns (a run that hangs)."""
+    if _hits(task):
+        import time
+
+        time.sleep(3600.0)
+    return run_task(task)

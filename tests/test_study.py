@@ -561,6 +561,35 @@ def test_a_crashing_worker_fails_only_its_run(tmp_path, runner, error):
 
 
 @pytest.mark.sumo
+def test_a_run_that_hangs_is_stopped_at_the_timeout_and_resume_completes_the_study(
+    tiny_study, tmp_path
+):
+    """A run past the study's run_timeout_s is recorded as failed with a clear error, the
+    others finish, nothing half-written stays, and --resume completes the study with the
+    results of an undisturbed one."""
+    import study_runners
+
+    out = tmp_path / "hang"
+    store, resolved = open_study(
+        out, resolve_study(load_study("paper", {**TINY, "run_timeout_s": 40.0})), resume=False
+    )
+    manifest = execute_study(store, resolved, workers=2, runner=study_runners.hanging_runner)
+    manifest = manifest.set_index(["volume", "penetration"])
+    hung = manifest.loc[("low", 50.0)]
+    assert hung["status"] == "failed" and "run_timeout_s" in hung["error"]
+    assert "stopped after 40 s" in (out / "logs" / "low-p050-s1.txt").read_text()
+    assert (manifest.drop(index=("low", 50.0))["status"] == "ok").all()
+    assert not [p for p in (out / "runs").iterdir() if p.name.startswith(".")]
+    # the timeout is not part of the study's identity: the resume may lift it
+    result = CliRunner().invoke(app, ["study", "--out", str(out), "--resume", "-q"])
+    assert result.exit_code == 0, result.output
+    resumed = pq.read_table(out / "manifest.parquet").to_pandas()
+    assert len(resumed) == 6 and (resumed["status"] == "ok").all()
+    assert not (out / "logs" / "low-p050-s1.txt").exists()
+    _assert_same_results(out, tiny_study[0])
+
+
+@pytest.mark.sumo
 def test_dask_cluster_gives_the_results_of_the_local_pool(tiny_study, tmp_path):
     from distributed import LocalCluster
 

@@ -232,6 +232,13 @@ def study(
     dask: Annotated[
         str | None, typer.Option("--dask", help="address of a Dask scheduler to run on")
     ] = None,
+    run_timeout: Annotated[
+        float | None,
+        typer.Option(
+            help="wall time after which a run is stopped and recorded as failed [s] "
+            "(run_timeout_s; may change on --resume)"
+        ),
+    ] = None,
     resume: Annotated[bool, typer.Option(help="finish a stopped study in --out")] = False,
     report: Annotated[bool, typer.Option(help="write the report at the end")] = True,
     policy: PolicyOption = None,
@@ -252,6 +259,7 @@ def study(
         "duration_s": duration,
         "warmup_s": warmup,
         "record_interval_s": record_interval,
+        "run_timeout_s": run_timeout,
     }
     if workers is not None and dask is not None:
         _fail(

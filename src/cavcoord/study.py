@@ -112,6 +112,12 @@ class Study(_Frozen):
     record_interval_s: float = Field(
         1.0, gt=0, description="trajectory sampling interval kept on disk [s]"
     )
+    run_timeout_s: float | None = Field(
+        None,
+        gt=0,
+        description="wall time after which a run is stopped and recorded as failed [s]; "
+        "none if unset (not part of the study's identity: a resume may change it)",
+    )
     variants: list[Variant] = Field(
         default_factory=list,
         description="variants of the scenario, each run on the whole grid besides 'default'",
@@ -224,6 +230,7 @@ class ResolvedStudy:
         data = self.study.model_dump(mode="json")
         data.pop("scenario")  # a name or path; the content is what counts
         data.pop("description")
+        data.pop("run_timeout_s")  # how long a run may take changes no result
         data["scenario_hash"] = self.scenario.content_hash()
         return data
 
@@ -563,7 +570,7 @@ def _open_store(
                 f"{out} holds a different study ({differing} differ): resume it without "
                 "options that change it, or choose another --out."
             )
-        return store, stored
+        return store, resolved  # the same study; fields outside its identity as given
     if resume:
         raise StudyError(f"{out} holds no study to resume: leave out --resume to start one.")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -643,6 +650,7 @@ class _Sweep:
             [p for p in self.grid if self.rows.get(p, {}).get("status") != "ok"], resolved
         )
         self.tasks = {point: store.task(resolved, point) for point in self.todo}
+        self.timeout_s = resolved.study.run_timeout_s
         self.write()
 
     def write(self) -> None:
@@ -666,11 +674,39 @@ class _Sweep:
             _write_log(log, row["error"] + "\n")
         self.rows[point] = {**row, "run_dir": self.store.relative_run_dir(point)}
 
+    def _stop_overdue(self, pool, in_flight, started, pending) -> list[GridPoint]:
+        """Record every run in flight longer than the study's run_timeout_s as failed and
+        stop it. A local pool's workers are killed (all of them: a process pool cannot stop
+        one task), and the other runs in flight go back to the front of the queue, as they
+        would after any restart; a Dask worker's run is cancelled if it has not started (a
+        running one finishes in its worker, and its result is ignored)."""
+        now = time.monotonic()
+        stopped = []
+        for future, point in list(in_flight.items()):
+            if now - started[future] < self.timeout_s:
+                continue
+            del in_flight[future]
+            future.cancel()
+            error = (
+                f"stopped after {self.timeout_s:g} s of wall time (the study's run_timeout_s); "
+                "raise it (cavcoord study --run-timeout) and resume the study to rerun it"
+            )
+            task = self.tasks[point]
+            row = manifest_row(point, task.run_dir, "failed", now - started[future], error)
+            _write_log(self.store.log_path(point), error + "\n")
+            self.rows[point] = {**row, "run_dir": self.store.relative_run_dir(point)}
+            stopped.append(point)
+        if pool.local:
+            pool.kill()
+            self.store.remove_stale_staging()  # what the killed runs had half written
+        return stopped
+
     def run(self, pool: _Pool, runner: Runner, on_result: ProgressHook | None) -> None:
         """Fill the workers, record each result as it comes."""
         pending = list(self.todo)
         broken: dict[GridPoint, int] = {}
         in_flight: dict[cf.Future, GridPoint] = {}
+        started: dict[cf.Future, float] = {}  # when each run was handed to a free worker
         try:
             while pending or in_flight:
                 while pending and len(in_flight) < pool.slots:
@@ -683,12 +719,20 @@ class _Sweep:
                     except BrokenProcessPool:
                         break  # a worker died just now; the runs in flight report it below
                     in_flight[future] = pending.pop(0)
+                    started[future] = time.monotonic()
                 if not in_flight:
                     pool.restart()  # broken before anything could be submitted
                     continue
-                done, _ = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
+                wait_s = None
+                if self.timeout_s is not None:
+                    first_deadline = min(started[f] for f in in_flight) + self.timeout_s
+                    wait_s = max(first_deadline - time.monotonic(), 0.0)
+                done, _ = cf.wait(in_flight, timeout=wait_s, return_when=cf.FIRST_COMPLETED)
                 finished_now = []
                 restart = False
+                if not done:  # a run is past the study's run_timeout_s
+                    finished_now = self._stop_overdue(pool, in_flight, started, pending)
+                    restart = pool.local
                 for future in done:
                     point = in_flight.pop(future)
                     if isinstance(future.exception(), BrokenProcessPool):
@@ -707,6 +751,8 @@ class _Sweep:
                         pending.insert(0, point)
                         del in_flight[future]
                     pool.restart()
+                for future in [f for f in started if f not in in_flight]:
+                    del started[future]
                 self.write()
                 if on_result is not None:
                     finished = len(self.grid) - len(pending) - len(in_flight)
@@ -772,6 +818,7 @@ class _Pool:
     def __init__(self, workers: int, dask_address: str | None):
         self._workers = workers
         self._client = None
+        self.local = dask_address is None
         if dask_address is None:
             self.slots = workers
             self._executor = self._local()
@@ -812,6 +859,14 @@ class _Pool:
 
     def submit(self, fn: Runner, task: RunTask) -> cf.Future:
         return self._executor.submit(fn, task)
+
+    def kill(self) -> None:
+        """Kill the local pool's worker processes (a run past its timeout cannot be stopped
+        any other way); the runs in flight then fail with BrokenProcessPool."""
+        # (ProcessPoolExecutor keeps its processes in a private mapping; there is no public
+        # way to stop one task)
+        for process in list(getattr(self._executor, "_processes", {}).values()):
+            process.kill()
 
     def restart(self) -> None:
         """A fresh local pool after a worker died (a Dask executor never breaks this way)."""
