@@ -589,6 +589,51 @@ def test_a_run_that_hangs_is_stopped_at_the_timeout_and_resume_completes_the_stu
     _assert_same_results(out, tiny_study[0])
 
 
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1.5 MB tmpfs (root only; skipped where it cannot be mounted), and how to grow it."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    made = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1500k", "tmpfs", str(mount)], capture_output=True
+    )
+    if made.returncode != 0:
+        pytest.skip("no tmpfs can be mounted here (needs root)")
+
+    def grow() -> None:
+        subprocess.run(["mount", "-o", "remount,size=200m", str(mount)], check=True)
+
+    yield mount, grow
+    subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+@pytest.mark.sumo
+def test_a_full_disk_fails_runs_in_one_sentence_and_resume_completes_the_study(
+    tiny_study, small_disk
+):
+    """A disk that fills during a study: the runs that cannot be written are failed with the
+    system's error, the command ends with one sentence and exit code 1 (no traceback, also
+    when the report cannot be written), and once there is space --resume completes the study
+    with the results of an undisturbed one."""
+    mount, grow = small_disk
+    out = mount / "study"
+    command = [sys.executable, "-m", "cavcoord.cli", "study", "--out", str(out), *TINY_CLI, "-q"]
+    full = subprocess.run(command, capture_output=True, text=True)
+    assert full.returncode == 1, full.stderr
+    assert "Traceback" not in full.stderr
+    assert "No space left on device" in full.stderr.splitlines()[-1]
+    manifest = pq.read_table(out / "manifest.parquet").to_pandas()
+    failed = manifest[manifest["status"] == "failed"]
+    assert len(failed) and failed["error"].str.contains("No space left on device").all()
+    grow()
+    resumed = subprocess.run([*command[:-1], "--resume", "-q"], capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    manifest = pq.read_table(out / "manifest.parquet").to_pandas()
+    assert len(manifest) == 6 and (manifest["status"] == "ok").all()
+    assert not [p for p in (out / "runs").iterdir() if p.name.startswith(".")]
+    _assert_same_results(out, tiny_study[0])
+
+
 @pytest.mark.sumo
 def test_dask_cluster_gives_the_results_of_the_local_pool(tiny_study, tmp_path):
     from distributed import LocalCluster

@@ -360,9 +360,28 @@ def _variant_label(row: dict) -> str:
     return "" if variant == DEFAULT_VARIANT else f"{variant} "
 
 
+def os_error_sentence(exc: OSError) -> str:
+    """One sentence for a file-system error that ends a command (a full disk, a file that
+    cannot be written): what failed and where, and what to do."""
+    what = exc.strerror or str(exc).splitlines()[-1].strip() or type(exc).__name__
+    if exc.errno is not None and f"errno {exc.errno}" not in what.lower():
+        what += f" (errno {exc.errno})"
+    paths = [str(p) for p in (exc.filename, exc.filename2) if p]
+    where = f" ({' -> '.join(paths)})" if paths else ""
+    return (
+        f"a file operation failed{where}: {what}; finished runs are kept "
+        "(free space and rerun; a study finishes with --resume)."
+    )
+
+
 def main() -> None:
-    """Console-script entry point."""
-    app()
+    """Console-script entry point: a file-system error (a full disk) is one sentence and exit
+    code 1, not a traceback."""
+    try:
+        app()
+    except OSError as exc:
+        err.print(f"error: {os_error_sentence(exc)}", highlight=False, markup=False, soft_wrap=True)
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":
