@@ -546,9 +546,10 @@ def test_the_log_of_a_rerun_describes_its_latest_attempt(tmp_path):
     [("crashing_runner", "BrokenProcessPool"), ("raising_runner", "injected failure")],
     ids=["worker-dies", "worker-raises"],
 )
-def test_a_crashing_worker_fails_only_its_run(tmp_path, runner, error):
+def test_a_crashing_worker_fails_only_its_run(tiny_study, tmp_path, runner, error):
     """A worker that dies, or a runner that raises in the worker outside the run itself:
-    that run is failed, with the error in the manifest and in its log; the others finish."""
+    that run is failed, with the error in the manifest and in its log; the others finish, and
+    --resume completes the study with the results of an undisturbed one."""
     import study_runners
 
     out = tmp_path / "crash"
@@ -558,6 +559,10 @@ def test_a_crashing_worker_fails_only_its_run(tmp_path, runner, error):
     assert crashed["status"] == "failed" and error in crashed["error"]
     assert error in (out / "logs" / "low-p050-s1.txt").read_text()
     assert (manifest.drop(index=("low", 50.0))["status"] == "ok").all()
+    store, resolved = open_study(out, None, resume=True)
+    resumed = execute_study(store, resolved, workers=2)
+    assert (resumed["status"] == "ok").all() and len(resumed) == 6
+    _assert_same_results(out, tiny_study[0])
 
 
 @pytest.mark.sumo
