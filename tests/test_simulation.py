@@ -269,6 +269,51 @@ def test_run_directory_follows_the_output_contract(high_run, scenario):
     assert meta["coverage"]["coordinated_share"] is None
 
 
+def _documented_columns(name: str, first_only: bool = False) -> set[str]:
+    """The names in backticks of one file's row of the output contract (docs/outputs.md),
+    after the file's own name; ``first_only``: those of the first such group."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parent.parent / "docs" / "outputs.md").read_text()
+    start = text.index(f"| `{name}` |")
+    end = text.find("\n| `", start + 1)
+    row = text[start : end if end > 0 else None]
+    names = set()
+    groups = re.findall(r"`([^`]*)`", row)[1:]
+    for group in groups[:1] if first_only else groups:
+        for item in group.split(","):
+            word = re.match(r"\s*([a-z][a-z0-9_]*)", item)
+            if word:
+                names.add(word.group(1))
+    return names
+
+
+@pytest.mark.parametrize(
+    "name", ["vehicles", "trajectories", "events", "collisions", "fuel_segments"]
+)
+def test_every_column_of_every_table_is_in_the_output_contract(high_run, name):
+    """docs/outputs.md names every column each table has (a new column must be documented),
+    and for the tables listed in one group, exactly those."""
+    out, _ = high_run
+    columns = set(pq.read_table(out / f"{name}.parquet").column_names)
+    documented = _documented_columns(f"{name}.parquet")
+    assert columns - documented == set()
+    if name in ("vehicles", "trajectories", "collisions"):
+        assert _documented_columns(f"{name}.parquet", first_only=True) == columns
+
+
+def test_every_key_of_run_json_is_in_the_output_contract(high_run):
+    out, _ = high_run
+    meta = json.loads((out / "run.json").read_text())
+    documented = _documented_columns("run.json")
+    assert set(meta) - documented == set()
+    for nested in ("coverage", "queues"):
+        assert nested in documented
+    queue = next(iter(meta["queues"].values()))
+    assert set(queue) - documented == set()
+
+
 def test_replay_configuration_reproduces_the_baseline_traffic(plain_w99_run, tmp_path):
     """Bare SUMO on the replay files gives the same trips, when no creep guard acts."""
     out, result = plain_w99_run
