@@ -507,3 +507,30 @@ def test_twice_the_high_volume_runs_to_the_end_and_reports_its_queues(
         )
         counts = next(sumolib.xml.parse(str(stats), "vehicles"))
         assert int(counts.waiting) == sum(q["waiting_at_end"] for q in queues.values())
+
+
+def test_ctrl_c_during_a_run_writes_nothing_and_exits_130(tmp_path):
+    """SIGINT while `cavcoord run` simulates: exit code 130, one sentence, and neither the
+    run directory nor its hidden staging folder is left behind."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "cavcoord.cli", "run", "--out", str(out), "--quiet"]
+        + ["--penetration", "100", "--duration", "3600"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    deadline = time.monotonic() + 120.0
+    while not list(tmp_path.glob(".run.partial-*/sumo/run.rou.xml")):  # SUMO's inputs written
+        assert process.poll() is None and time.monotonic() < deadline, "the run never started"
+        time.sleep(0.1)
+    time.sleep(1.0)  # inside the simulation loop
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 130
+    assert err.strip().splitlines() == ["interrupted: nothing was written."]
+    assert list(tmp_path.iterdir()) == []

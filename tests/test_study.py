@@ -640,6 +640,45 @@ def test_a_full_disk_fails_runs_in_one_sentence_and_resume_completes_the_study(
 
 
 @pytest.mark.sumo
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        ("study.json", "study.json cannot be read"),
+        ("manifest.parquet", "manifest.parquet cannot be read"),
+        ("run", "is missing or damaged"),
+    ],
+)
+def test_a_damaged_study_directory_is_one_sentence_and_says_how_to_mend_it(
+    tiny_study, tmp_path, damage, message
+):
+    """A damaged study.json, manifest or run directory: --resume and report give one
+    sentence (exit 2), never a traceback; where the sentence says to remove the damaged
+    manifest, --resume then takes every finished run over without running it again."""
+    import shutil
+
+    out = tmp_path / "damaged"
+    shutil.copytree(tiny_study[0], out)
+    if damage == "run":
+        (out / "runs" / "low-p050-s1" / "vehicles.parquet").unlink()
+    else:
+        (out / damage).write_bytes(b"{not what it was")
+    for args in (["study", "--out", str(out), "--resume", "-q"], ["report", str(out)]):
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 2 and "Traceback" not in result.output, result.output
+        errors = [line for line in result.output.splitlines() if line.startswith("error: ")]
+        assert len(errors) == 1 and message in errors[0] and errors[0].endswith(".")
+        assert errors[0] == result.output.strip().splitlines()[-1]  # the last word
+    if damage == "manifest.parquet":
+        (out / damage).unlink()
+        written = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/run.json")}
+        result = CliRunner().invoke(app, ["study", "--out", str(out), "--resume", "-q"])
+        assert result.exit_code == 0, result.output
+        assert "6 of 6 runs already finished" in result.output
+        assert (pq.read_table(out / "manifest.parquet").to_pandas()["status"] == "ok").all()
+        assert {p: p.stat().st_mtime_ns for p in written} == written  # none simulated again
+
+
+@pytest.mark.sumo
 def test_dask_cluster_gives_the_results_of_the_local_pool(tiny_study, tmp_path):
     from distributed import LocalCluster
 

@@ -467,7 +467,14 @@ class StudyStore:
     def read_manifest(self) -> pd.DataFrame:
         if not self.manifest_path.is_file():
             return _empty_manifest()
-        manifest = pq.read_table(self.manifest_path).to_pandas()
+        try:
+            manifest = pq.read_table(self.manifest_path).to_pandas()
+        except (pa.ArrowException, OSError) as exc:
+            raise StudyError(
+                f"{self.manifest_path} cannot be read ({type(exc).__name__}): remove it and "
+                "resume the study with --resume, which takes the finished runs over from their "
+                "directories."
+            ) from None
         if "variant" not in manifest:  # written before studies had variants
             manifest.insert(0, "variant", DEFAULT_VARIANT)
         return manifest
