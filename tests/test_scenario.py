@@ -75,6 +75,29 @@ def test_show_output_loads_back_equal(scenario, tmp_path):
     assert scenario_from_dict(tomllib.loads(scenario_to_toml(changed)), "x") == changed
 
 
+def test_scenario_plot_draws_the_corridor_and_refuses_what_it_cannot_write(tmp_path):
+    """`cavcoord scenario plot` writes figure F1 (a real image, not an empty canvas, with
+    the corridor drawn in several colours); an unknown format or scenario is one sentence."""
+    import matplotlib.image
+    import numpy as np
+
+    out = tmp_path / "deep" / "F1.png"
+    result = cli("scenario", "plot", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    image = matplotlib.image.imread(out)
+    assert image.ndim == 3 and image.shape[0] > 300 and image.shape[1] > 600
+    colours = {tuple(px) for px in np.round(image[..., :3].reshape(-1, 3), 1)}
+    assert len(colours) > 10  # roads, zones and labels, not a blank canvas
+    for args, words in (
+        (("--out", str(tmp_path / "F1.txt")), "a figure file ends in one of"),
+        (("nowhere", "--out", str(tmp_path / "F1.png")), "nowhere"),
+    ):
+        bad = cli("scenario", "plot", *args)
+        assert bad.returncode == 2 and "Traceback" not in bad.stderr
+        lines = bad.stderr.strip().splitlines()
+        assert len(lines) == 1 and words in lines[0], lines
+
+
 def test_content_hash_changes_with_content(scenario):
     other = scenario_from_dict(
         {**scenario.model_dump(mode="json"), "roundabout": {"radius_m": 21.0}}, "x"

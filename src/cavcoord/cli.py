@@ -93,9 +93,17 @@ def scenario_plot(
     ),
 ) -> None:
     """Draw the corridor map with its control and merging zones (figure F1)."""
+    from matplotlib.figure import Figure
+
     from cavcoord.network import build_network, load_corridor
     from cavcoord.plot import plot_corridor
 
+    formats = Figure().canvas.get_supported_filetypes()
+    if out.suffix.lstrip(".").lower() not in formats:
+        _fail(
+            f"--out {out}: a figure file ends in one of "
+            f"{', '.join('.' + f for f in sorted(formats))}."
+        )
     try:
         scenario = load_scenario(file)
         files = build_network(scenario)
