@@ -690,6 +690,32 @@ def test_dask_cluster_gives_the_results_of_the_local_pool(tiny_study, tmp_path):
     _assert_same_results(tmp_path / "dask", tiny_study[0])
 
 
+ONE_RUN_CLI = ["--volumes", "low", "--penetrations", "0", "--seeds", "1", "--duration", "120"]
+ONE_RUN_CLI += ["--warmup", "10", "-q"]
+
+
+@pytest.mark.sumo
+def test_the_cli_runs_a_study_on_a_dask_scheduler_and_names_one_it_cannot_reach(tmp_path):
+    """`cavcoord study --dask ADDRESS`: the command line's path to a cluster (a local one
+    here), and one sentence (exit 2) for an address where no scheduler answers."""
+    from distributed import LocalCluster
+
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        args = ["study", "--out", str(tmp_path / "dask"), "--dask", cluster.scheduler_address]
+        result = CliRunner().invoke(app, [*args, *ONE_RUN_CLI])
+    assert result.exit_code == 0, result.output
+    manifest = pq.read_table(tmp_path / "dask" / "manifest.parquet").to_pandas()
+    assert len(manifest) == 1 and (manifest["status"] == "ok").all()
+    args = ["study", "--out", str(tmp_path / "nowhere"), "--dask", "tcp://127.0.0.1:9"]
+    result = CliRunner().invoke(app, [*args, *ONE_RUN_CLI])
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert result.output.strip().splitlines()[-1] == (
+        "error: cannot reach the Dask scheduler at tcp://127.0.0.1:9 (OSError)."
+    )
+
+
 def test_dask_workers_with_several_threads_are_refused(tmp_path):
     from distributed import LocalCluster
 
