@@ -695,6 +695,34 @@ ONE_RUN_CLI += ["--warmup", "10", "-q"]
 
 
 @pytest.mark.sumo
+def test_a_dask_worker_that_dies_fails_only_its_run(tiny_study, tmp_path):
+    """A run that kills its Dask worker every time: the scheduler gives up on it (Dask's
+    KilledWorker) and it is recorded as failed; the cluster's other runs finish, and a resume
+    on the local pool completes the study with the results of an undisturbed one."""
+    import dask
+    import study_runners
+    from distributed import LocalCluster
+
+    out = tmp_path / "lost"
+    with (
+        dask.config.set({"distributed.scheduler.allowed-failures": 0}),  # give up at once
+        LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        ) as cluster,
+    ):
+        manifest = _run_study(
+            out, dask_address=cluster.scheduler_address, runner=study_runners.crashing_runner
+        )
+    manifest = manifest.set_index(["volume", "penetration"])
+    lost = manifest.loc[("low", 50.0)]
+    assert lost["status"] == "failed" and "KilledWorker" in lost["error"], lost["error"]
+    assert (manifest.drop(index=("low", 50.0))["status"] == "ok").all()
+    store, resolved = open_study(out, None, resume=True)
+    assert (execute_study(store, resolved, workers=2)["status"] == "ok").all()
+    _assert_same_results(out, tiny_study[0])
+
+
+@pytest.mark.sumo
 def test_the_cli_runs_a_study_on_a_dask_scheduler_and_names_one_it_cannot_reach(tmp_path):
     """`cavcoord study --dask ADDRESS`: the command line's path to a cluster (a local one
     here), and one sentence (exit 2) for an address where no scheduler answers."""
