@@ -15,8 +15,8 @@ from cavcoord.simulation import RunConfig, run_to_directory, simulate
 pytestmark = pytest.mark.sumo
 
 
-def _run(scenario, penetration, out, duration=3600.0, record=0.1, seed=1):
-    config = RunConfig(scenario, "high", penetration, seed, duration, record_interval_s=record)
+def _run(scenario, penetration, out, duration=3600.0, record=0.1, seed=1, volume="high"):
+    config = RunConfig(scenario, volume, penetration, seed, duration, record_interval_s=record)
     return run_to_directory(config, out)
 
 
@@ -25,6 +25,13 @@ def full_cav(scenario, tmp_path_factory):
     """100 % CAVs at the high volume for a simulated hour."""
     out = tmp_path_factory.mktemp("cav") / "p100"
     return out, _run(scenario, 100, out)
+
+
+@pytest.fixture(scope="module")
+def medium_cav(scenario, tmp_path_factory):
+    """100 % CAVs at the medium volume for a simulated hour, on another seed (2)."""
+    out = tmp_path_factory.mktemp("cav") / "medium-p100-s2"
+    return out, _run(scenario, 100, out, seed=2, volume="medium")
 
 
 @pytest.fixture(scope="module")
@@ -149,11 +156,23 @@ def _merging_zone_occupancy(trajectories, corridor, zone):
     return pd.concat(rows)
 
 
-@pytest.mark.parametrize("penetration", [100, 50])
+def test_at_the_medium_volume_on_another_seed_every_zone_is_coordinated_and_safe(medium_cav):
+    """Issue 11's target at the medium volume (95 % of the CAV passages of every zone on a
+    plan), zero collisions, and no passage without a plan for want of one, on seed 2."""
+    _, result = medium_cav
+    assert result.meta["collisions"] == 0
+    zones = result.meta["coverage"]["zones"]
+    assert set(zones) == {"merge", "speed_reduction", "roundabout"}
+    for zone, figures in zones.items():
+        assert figures["coordinated_share"] >= 0.95, (zone, figures)
+
+
+@pytest.mark.parametrize("penetration", [100, 50, "medium"])
 def test_no_two_coordinated_cavs_from_conflicting_approaches_share_a_merging_zone(
-    full_cav, mixed, scenario, penetration
+    full_cav, mixed, medium_cav, scenario, penetration
 ):
-    _, result = full_cav if penetration == 100 else mixed[penetration]
+    runs = {100: full_cav, "medium": medium_cav}
+    _, result = runs[penetration] if penetration in runs else mixed[penetration]
     corridor = load_corridor(scenario, build_network(scenario))
     events = _events(result)
     trajectories = _trajectories(result)
@@ -163,7 +182,7 @@ def test_no_two_coordinated_cavs_from_conflicting_approaches_share_a_merging_zon
         crossed = _coordinated(events)
         crossed = crossed[crossed.zone == zone]
         coordinated = inside[inside.vehicle_id.isin(crossed.vehicle_id)]
-        assert len(coordinated) > (200 if penetration == 100 else 100)  # not vacuous
+        assert len(coordinated) > (100 if penetration == 50 else 200)  # not vacuous
         approaches = coordinated.groupby("time_s")["approach"].nunique()
         assert (approaches <= 1).all(), approaches[approaches > 1].head()
 
