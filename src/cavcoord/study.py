@@ -681,7 +681,7 @@ class _Sweep:
             _write_log(log, row["error"] + "\n")
         self.rows[point] = {**row, "run_dir": self.store.relative_run_dir(point)}
 
-    def _stop_overdue(self, pool, in_flight, started, pending) -> list[GridPoint]:
+    def _stop_overdue(self, pool, in_flight, started) -> list[GridPoint]:
         """Record every run in flight longer than the study's run_timeout_s as failed and
         stop it. A local pool's workers are killed (all of them: a process pool cannot stop
         one task), and the other runs in flight go back to the front of the queue, as they
@@ -703,7 +703,7 @@ class _Sweep:
             _write_log(self.store.log_path(point), error + "\n")
             self.rows[point] = {**row, "run_dir": self.store.relative_run_dir(point)}
             stopped.append(point)
-        if pool.local:
+        if stopped and pool.local:
             pool.kill()
             self.store.remove_stale_staging()  # what the killed runs had half written
         return stopped
@@ -737,9 +737,9 @@ class _Sweep:
                 done, _ = cf.wait(in_flight, timeout=wait_s, return_when=cf.FIRST_COMPLETED)
                 finished_now = []
                 restart = False
-                if not done:  # a run is past the study's run_timeout_s
-                    finished_now = self._stop_overdue(pool, in_flight, started, pending)
-                    restart = pool.local
+                if not done:  # a run is past the study's run_timeout_s (or about to be)
+                    finished_now = self._stop_overdue(pool, in_flight, started)
+                    restart = pool.local and bool(finished_now)
                 for future in done:
                     point = in_flight.pop(future)
                     if isinstance(future.exception(), BrokenProcessPool):
