@@ -290,7 +290,16 @@ def _documented_columns(name: str, first_only: bool = False) -> set[str]:
 
 
 @pytest.mark.parametrize(
-    "name", ["vehicles", "trajectories", "events", "collisions", "fuel_segments"]
+    "name",
+    [
+        "vehicles",
+        "trajectories",
+        "events",
+        "collisions",
+        "fuel_segments",
+        "safety",
+        "encroachments",
+    ],
 )
 def test_every_column_of_every_table_is_in_the_output_contract(high_run, name):
     """docs/outputs.md names every column each table has (a new column must be documented),
@@ -308,10 +317,11 @@ def test_every_key_of_run_json_is_in_the_output_contract(high_run):
     meta = json.loads((out / "run.json").read_text())
     documented = _documented_columns("run.json")
     assert set(meta) - documented == set()
-    for nested in ("coverage", "queues"):
+    for nested in ("coverage", "queues", "safety"):
         assert nested in documented
     queue = next(iter(meta["queues"].values()))
     assert set(queue) - documented == set()
+    assert set(meta["safety"]["hdv"]["merge"]) - documented == set()
 
 
 def test_replay_configuration_reproduces_the_baseline_traffic(plain_w99_run, tmp_path):

@@ -22,7 +22,15 @@ import pandas as pd
 from cavcoord.errors import UserError
 from cavcoord.scenario import Scenario
 
-RUN_TABLES = ("vehicles", "trajectories", "events", "collisions", "fuel_segments")
+RUN_TABLES = (
+    "vehicles",
+    "trajectories",
+    "events",
+    "collisions",
+    "fuel_segments",
+    "safety",
+    "encroachments",
+)
 
 
 class ApiError(UserError):
@@ -86,6 +94,17 @@ class Run:
     def fuel_segments(self) -> pd.DataFrame:
         """Where each vehicle used its fuel: cruise and traction per piece of its route."""
         return _read_parquet(self.folder / "fuel_segments.parquet")
+
+    @cached_property
+    def safety(self) -> pd.DataFrame:
+        """The surrogate safety measures per vehicle kind and zone (`cavcoord.safety`)."""
+        return _read_parquet(self.folder / "safety.parquet")
+
+    @cached_property
+    def encroachments(self) -> pd.DataFrame:
+        """The post-encroachment time of every vehicle that entered a shared merging zone
+        after a vehicle of another approach."""
+        return _read_parquet(self.folder / "encroachments.parquet")
 
     def metrics(self, warmup_s: float = 0.0) -> pd.DataFrame:
         """The run's figures per vehicle kind (`cavcoord.metrics.run_metrics`) for the test

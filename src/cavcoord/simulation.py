@@ -52,9 +52,10 @@ from cavcoord.network import (
     load_corridor,
 )
 from cavcoord.recorder import TrajectoryBuffer
+from cavcoord.safety import SafetyMeter, safety_summary
 from cavcoord.scenario import Scenario
 
-OUTPUT_FORMAT_VERSION = "4"
+OUTPUT_FORMAT_VERSION = "5"
 MAX_SEED = 2**31 - 1  # SUMO takes its seed as a 32-bit signed integer
 DEFAULT_SPEED_MODE = 31  # SUMO's default: all safety checks on
 
@@ -172,6 +173,9 @@ class RunResult:
     meta: dict = field(default_factory=dict)
     # per vehicle and piece of its route: cruise and traction fuel (`route_pieces`)
     fuel_segments: pa.Table | None = None
+    # surrogate safety measures per kind and zone, and the merging zones' PET (cavcoord.safety)
+    safety: pa.Table | None = None
+    encroachments: pa.Table | None = None
 
 
 def sumo_arguments(scenario: Scenario, seed: int, duration_s: float) -> list[str]:
@@ -302,6 +306,17 @@ def simulate(
     pieces, piece_table = route_pieces(corridor, demand["route"].to_numpy())
     fuel = FuelMeter(count, scenario.simulation.step_s, scenario.fuel, pieces=pieces)
     collisions: dict[tuple[str, str], dict] = {}
+    vehicle_spec = scenario.vehicles
+    safety = SafetyMeter(
+        corridor,
+        demand["route"].to_numpy(),
+        demand["kind"].to_numpy(),
+        vehicle_spec.length_m,
+        vehicle_spec.gamma_m,
+        vehicle_spec.phi_s,
+        vehicle_spec.u_min_mps2,
+        step_s,
+    )
 
     controlled: dict[str, int] = {}  # CAVs under our speed commands -> their speed mode
     perf_counter = time.perf_counter
@@ -390,6 +405,7 @@ def simulate(
                     start_speed = previous.copy()
                     start_speed[new] = speed[new]
                 fuel.add(index, start_speed, speed, position)
+                safety.step(now, index, position, speed, start_speed)
                 if step % record_every == 0:
                     # SUMO's acceleration is the last step's speed change over the step, so it
                     # is derived from the speeds read anyway; a vehicle inserted in this step
@@ -446,6 +462,10 @@ def simulate(
     fuel_segments = _fuel_segment_table(demand, fuel, piece_table, vehicles["unserved"].to_numpy())
     trajectories = _trajectory_table(buffer, demand, corridor)
     events = _event_table(layer.events)
+    encroachments = safety.encroachments(demand["vehicle_id"].to_numpy())
+    safety_table = safety.table(encroachments)
+    for column, values in safety.per_vehicle().items():
+        vehicles[column] = values
     meta = {
         "format_version": OUTPUT_FORMAT_VERSION,
         **config.identity(),
@@ -470,6 +490,7 @@ def simulate(
         "coordination_policy": scenario.coordination.policy,
         "coverage": coverage_summary(events.to_pandas()),
         "queues": queues(vehicles, trajectories),
+        "safety": safety_summary(safety_table.to_pandas()),
     }
     return RunResult(
         vehicles=vehicles,
@@ -478,6 +499,8 @@ def simulate(
         collisions=_collision_table(list(collisions.values())),
         meta=meta,
         fuel_segments=fuel_segments,
+        safety=safety_table,
+        encroachments=encroachments,
     )
 
 
@@ -774,6 +797,9 @@ def write_tables(result: RunResult, folder: Path) -> None:
     pq.write_table(result.collisions, folder / "collisions.parquet")
     if result.fuel_segments is not None:
         pq.write_table(result.fuel_segments, folder / "fuel_segments.parquet")
+    if result.safety is not None:
+        pq.write_table(result.safety, folder / "safety.parquet")
+        pq.write_table(result.encroachments, folder / "encroachments.parquet")
     (folder / "run.json").write_text(json.dumps(result.meta, indent=2, sort_keys=True) + "\n")
 
 
@@ -820,6 +846,7 @@ def summary_lines(result: RunResult) -> list[str]:
         f"collisions: {result.meta['collisions']}"
         + (f" ({by_cav} caused by a CAV, {into_cav} HDV into CAV)" if len(collisions) else "")
     )
+    lines += safety_lines(result.meta.get("safety", {}))
     covered = result.meta.get("coverage", {})
     if covered.get("passages"):
         zones = ", ".join(
@@ -838,4 +865,41 @@ def summary_lines(result: RunResult) -> list[str]:
     lines.append(
         f"wall time {result.meta['wall_s']:.1f} s for {result.meta['simulated_s']:g} s simulated"
     )
+    return lines
+
+
+def safety_lines(safety: dict) -> list[str]:
+    """The run summary's lines on the surrogate safety measures (`cavcoord.safety`), per
+    vehicle kind present, over the whole route; the minimum PET per shared zone."""
+    kinds = [k for k in ("hdv", "cav") if safety.get(k, {}).get("all", {}).get("vehicle_time_s")]
+    if not kinds:
+        return []
+
+    def each(measure: str, fmt: str, scale: float = 1.0) -> str:
+        parts = []
+        for kind in kinds:
+            value = safety[kind]["all"][measure]
+            parts.append(f"{kind.upper()} " + ("-" if value is None else fmt.format(scale * value)))
+        return ", ".join(parts)
+
+    lines = [
+        "safety: min gap/delta "
+        + each("min_gap_ratio", "{:.2f}")
+        + "; time below delta "
+        + each("below_delta_share", "{:.1f} %", 100),
+        "  min TTC "
+        + each("min_ttc_s", "{:.2f} s")
+        + "; TTC < 3 s "
+        + each("ttc_below_3_share", "{:.2f} %", 100)
+        + "; hardest braking "
+        + each("hardest_braking_mps2", "{:.1f} m/s^2"),
+    ]
+    pets = [
+        f"{zone} {'-' if z['pet_min_s'] is None else format(z['pet_min_s'], '.2f') + ' s'}"
+        f" ({z['pet_pairs']} pairs)"
+        for zone, z in safety.get("all", {}).items()
+        if zone != "all" and z["pet_pairs"]
+    ]
+    if pets:
+        lines.append("  min post-encroachment time: " + ", ".join(pets))
     return lines
