@@ -87,6 +87,8 @@ class StudyResults:
     variant_changes: pd.DataFrame = field(default_factory=pd.DataFrame)
     variant_coverage: pd.DataFrame = field(default_factory=pd.DataFrame)
     stop_and_go: pd.DataFrame = field(default_factory=pd.DataFrame)
+    # volume, penetration, seed + cavcoord.safety.SAFETY_COLUMNS (runs that have the table)
+    safety: pd.DataFrame = field(default_factory=pd.DataFrame)
 
     @property
     def has_variants(self) -> bool:
@@ -105,7 +107,7 @@ def gather(folder: Path) -> StudyResults:
     resolved = store.load_definition()
     manifest = store.read_manifest()
     warmup = resolved.study.warmup_s
-    runs, profiles, times, covered, places, stops = [], [], [], [], [], []
+    runs, profiles, times, covered, places, stops, safety = [], [], [], [], [], [], []
     for row in manifest[manifest["status"] == "ok"].itertuples(index=False):
         run_dir = store.resolve(row.run_dir)
         main = row.variant == DEFAULT_VARIANT
@@ -123,6 +125,8 @@ def gather(folder: Path) -> StudyResults:
             stops.append({"variant": row.variant, **key, **measures})
         if not main:
             continue
+        if (run_dir / "safety.parquet").exists():
+            safety.append(pq.read_table(run_dir / "safety.parquet").to_pandas().assign(**key))
         if (run_dir / "fuel_segments.parquet").exists():
             segments = pq.read_table(run_dir / "fuel_segments.parquet").to_pandas()
             places.append(fuel_by_segment(vehicles, segments, warmup).assign(**key))
@@ -154,6 +158,7 @@ def gather(folder: Path) -> StudyResults:
         variant_changes=changes,
         variant_coverage=all_coverage,
         stop_and_go=pd.DataFrame(stops),
+        safety=pd.concat(safety, ignore_index=True) if safety else pd.DataFrame(),
     )
 
 
@@ -606,6 +611,68 @@ def coverage_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
     return pd.DataFrame(rows), long
 
 
+def safety_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The surrogate safety measures per volume and penetration rate, seeds pooled (minima
+    over the seeds' runs, times as shares of the vehicle-time), for HDVs and CAVs over their
+    whole routes, and the smallest post-encroachment time at each shared zone over all
+    vehicles (`cavcoord.safety`); the long form has every kind and zone."""
+    table = results.safety
+    if table.empty:
+        return pd.DataFrame(), pd.DataFrame()
+    keys = ["volume", "penetration", "kind", "zone"]
+    grouped = table.groupby(keys, sort=False)
+    long = grouped[
+        [
+            "vehicle_time_s",
+            "following_time_s",
+            "below_delta_s",
+            "ttc_below_1_5_s",
+            "ttc_below_3_s",
+            "braking_beyond_u_min_s",
+            "pet_pairs",
+            "pet_below_1_s",
+        ]
+    ].sum()
+    lows = grouped[["min_gap_ratio", "min_ttc_s", "hardest_braking_mps2", "pet_min_s"]].min()
+    long = long.join(lows).reset_index()
+    long = long[long["vehicle_time_s"] > 0]
+    shares = {
+        "below_delta_s": "below_delta_pct",
+        "ttc_below_1_5_s": "ttc_below_1_5_pct",
+        "ttc_below_3_s": "ttc_below_3_pct",
+        "braking_beyond_u_min_s": "braking_beyond_u_min_pct",
+    }
+    for column, share in shares.items():
+        long[share] = 100 * long[column] / long["vehicle_time_s"]
+    shared = [
+        z
+        for z in dict.fromkeys(long["zone"])
+        if z != "all" and long.loc[long["zone"] == z, "pet_pairs"].sum() > 0
+    ]
+    rows = []
+    for volume in _volumes(results):
+        part = long[long["volume"] == volume]
+        for penetration in sorted(part["penetration"].unique()):
+            cell = part[part["penetration"] == penetration].set_index(["kind", "zone"])
+            row = {"volume": volume, "penetration": f"{penetration:g}"}
+            for kind in ("hdv", "cav"):
+                if (kind, "all") not in cell.index:
+                    continue
+                c = cell.loc[(kind, "all")]
+                k = kind.upper()
+                row[f"{k} min gap/delta"] = _fmt(c["min_gap_ratio"])
+                row[f"{k} below delta [%]"] = _fmt(c["below_delta_pct"], 1)
+                row[f"{k} min TTC [s]"] = _fmt(c["min_ttc_s"])
+                row[f"{k} TTC < 3 s [%]"] = _fmt(c["ttc_below_3_pct"], 2)
+                row[f"{k} hardest braking [m/s^2]"] = _fmt(c["hardest_braking_mps2"], 1)
+                row[f"{k} braking beyond u_min [%]"] = _fmt(c["braking_beyond_u_min_pct"], 3)
+            for zone in shared:
+                if ("all", zone) in cell.index:
+                    row[f"min PET {zone} [s]"] = _fmt(cell.loc[("all", zone), "pet_min_s"])
+            rows.append(row)
+    return pd.DataFrame(rows).fillna(""), long
+
+
 SENSITIVITY_RATES = (50.0, 100.0)
 """The penetration rates the sensitivity section compares the variants at (those the study
 has; else its highest)."""
@@ -903,6 +970,18 @@ def write_report(folder: Path) -> Path:
             "Coordination coverage [%]: CAV zone passages that crossed the merging zone on a "
             "plan within 0.2 s of its t^m, per zone (seeds pooled), and the main causes of the "
             "others",
+            shown,
+            long,
+        )
+    shown, long = safety_table(results)
+    if not long.empty:
+        table(
+            "safety",
+            "Surrogate safety measures from every step (seeds pooled): per kind over the whole "
+            "route, the smallest gap / delta and the time below 1, the smallest time-to-"
+            "collision and the time below 3 s, the hardest braking and the time braking beyond "
+            "u_min; the smallest post-encroachment time at each shared zone (negative: two "
+            "approaches inside at once); every kind and zone in safety.csv (docs/safety.md)",
             shown,
             long,
         )

@@ -44,6 +44,7 @@ LOOKAHEAD_M = 300.0  # leader search distance [m], as the control layer's
 TTC_THRESHOLDS_S = (1.5, 3.0)
 CLOSING_MPS = 0.01  # a TTC counts while the follower closes in faster than this [m/s]
 OUTSIDE = "between zones"
+BATCH_STEPS = 600  # steps measured together in one NumPy pass
 ROUTE_BIG = 1.0e7  # route code x this + position: one sorted key over all routes [m]
 
 SAFETY_COLUMNS = {
@@ -120,25 +121,34 @@ class LaneLeaders:
         self._lookahead = lookahead_m
 
     def find(
-        self, route_code: np.ndarray, position: np.ndarray, length: np.ndarray
+        self,
+        route_code: np.ndarray,
+        position: np.ndarray,
+        length: np.ndarray,
+        group: np.ndarray | None = None,
+        groups: int = 1,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(leader slot or -1, net gap [m] or inf) for every vehicle (slot = array position).
+        """(leader row or -1, net gap [m] or inf) for every row.
 
         ``route_code`` indexes the routes given at construction, ``position`` is each front
-        bumper's distance along its route and ``length`` each vehicle's length [m].
+        bumper's distance along its route and ``length`` each vehicle's length [m]. Rows of
+        different ``group`` (0 .. groups - 1: the steps of a batch) never lead each other.
         """
         n = len(position)
         leader = np.full(n, -1, dtype=np.int64)
         gap = np.full(n, np.inf)
         if n == 0:
             return leader, gap
+        if group is None:
+            group = np.zeros(n, dtype=np.int64)
         span = np.searchsorted(self._key, route_code * ROUTE_BIG + position, side="right") - 1
         span = np.minimum(span, self._last[route_code])
         lane = self._lane[span]
         local = position - self._start[span]
-        order = np.lexsort((local, lane))
-        lane_sorted, local_sorted = lane[order], local[order]
-        same = lane_sorted[1:] == lane_sorted[:-1]
+        slot = group * (self.lane_count + 1) + lane  # one per step and lane
+        order = np.lexsort((local, slot))
+        slot_sorted, local_sorted = slot[order], local[order]
+        same = slot_sorted[1:] == slot_sorted[:-1]
         followers, leaders = order[:-1][same], order[1:][same]
         leader[followers] = leaders
         gap[followers] = local[leaders] - length[leaders] - local[followers]
@@ -147,22 +157,24 @@ class LaneLeaders:
         front[:-1] = ~same
         rear = np.ones(n, dtype=bool)
         rear[1:] = ~same
-        rear_local = np.full(self.lane_count + 1, np.inf)  # the last entry: "no span"
-        rear_slot = np.full(self.lane_count + 1, -1, dtype=np.int64)
-        rear_local[lane_sorted[rear]] = local_sorted[rear]
-        rear_slot[lane_sorted[rear]] = order[rear]
+        width = self.lane_count + 1  # the last lane: "no span"
+        rear_local = np.full(groups * width, np.inf)
+        rear_row = np.full(groups * width, -1, dtype=np.int64)
+        rear_local[slot_sorted[rear]] = local_sorted[rear]
+        rear_row[slot_sorted[rear]] = order[rear]
         heads = order[front]
-        ahead = self._next[span[heads]]  # (heads, width)
+        ahead = self._next[span[heads]]  # (heads, spans ahead)
         ahead_lane = np.where(ahead >= 0, self._lane[ahead], self.lane_count)
-        reach = self._next_offset[span[heads]] + rear_local[ahead_lane]
+        ahead_slot = group[heads, None] * width + ahead_lane
+        reach = self._next_offset[span[heads]] + rear_local[ahead_slot]
         best = np.argmin(reach, axis=1)
         rows = np.arange(len(heads))
         found = np.isfinite(reach[rows, best])
         heads, best, rows = heads[found], best[found], rows[found]
-        slots = rear_slot[ahead_lane[rows, best]]
-        net = reach[rows, best] - length[slots] - local[heads]
+        ahead_rows = rear_row[ahead_slot[rows, best]]
+        net = reach[rows, best] - length[ahead_rows] - local[heads]
         near = net <= self._lookahead
-        leader[heads[near]] = slots[near]
+        leader[heads[near]] = ahead_rows[near]
         gap[heads[near]] = net[near]
         return leader, gap
 
@@ -223,12 +235,18 @@ class SafetyMeter:
                     z = z_of[zone.name]
                     marks += [(zone.merge_start_m, z, 0), (zone.merge_end_m, z, 1)]
             self._boundaries.append(sorted(marks))
-        self._next_mark = np.zeros(count, dtype=np.int64)  # index into the route's marks
-        self.next_boundary = np.array(
-            [self._mark_position(int(c), 0) for c in self.route_code], dtype=np.float64
-        )
+        width = max(1, max(len(m) for m in self._boundaries))
+        self._marks = np.full((len(self.route_names), width), np.inf)
+        self._mark_zone = np.zeros((len(self.route_names), width), dtype=np.int64)
+        self._mark_exit = np.zeros((len(self.route_names), width), dtype=np.int64)
+        for code, marks in enumerate(self._boundaries):
+            for j, (mark, zone, which) in enumerate(marks):
+                self._marks[code, j] = mark
+                self._mark_zone[code, j] = zone
+                self._mark_exit[code, j] = which
         self.last_position = np.full(count, np.nan)
         self.crossings: dict[tuple[int, int], list[float]] = {}  # (vehicle, zone) -> [in, out]
+        self._batch: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
 
     @staticmethod
     def _shared_zones(corridor: Corridor) -> dict[str, dict[str, str]]:
@@ -243,10 +261,6 @@ class SafetyMeter:
                 approach.setdefault(zone.name, {})[route] = lane
         return {z: a for z, a in approach.items() if len(set(a.values())) > 1}
 
-    def _mark_position(self, code: int, j: int) -> float:
-        marks = self._boundaries[code]
-        return marks[j][0] if j < len(marks) else math.inf
-
     def step(
         self,
         now: float,
@@ -257,57 +271,83 @@ class SafetyMeter:
     ) -> None:
         """Add one step: the vehicles in the network (demand index), their positions and
         speeds after the step, and their speeds before it (the speed after it for a vehicle
-        inserted in this step) [m, m/s]; ``now`` is the step's time label [s]."""
+        inserted in this step) [m, m/s]; ``now`` is the step's time label [s]. The steps are
+        measured in batches of `BATCH_STEPS` (one NumPy pass over all their rows); the arrays
+        must not be changed afterwards (the run loop makes new ones every step)."""
+        self._batch.append((now, index, position, speed, start_speed))
+        if len(self._batch) >= BATCH_STEPS:
+            self._measure()
+
+    def _measure(self) -> None:
+        """Measure the batched steps at once: every row is a vehicle at a step."""
+        batch, self._batch = self._batch, []
+        if not batch:
+            return
         dt = self.step_s
+        counts = np.array([len(b[1]) for b in batch])
+        index = np.concatenate([b[1] for b in batch])
+        if not len(index):
+            return
+        now = np.repeat(np.array([b[0] for b in batch]), counts)
+        group = np.repeat(np.arange(len(batch)), counts)
+        position = np.concatenate([b[2] for b in batch])
+        speed = np.concatenate([b[3] for b in batch])
+        start_speed = np.concatenate([b[4] for b in batch])
+        cells = len(self.vehicle_time)
         codes = self.route_code[index]
         zone = self._zone_code[
             np.searchsorted(self._zone_cut, codes * ROUTE_BIG + position, side="right") - 1
         ]
         cell = index * self.zones + zone
-        self.vehicle_time[cell] += dt
+        self.vehicle_time += dt * np.bincount(cell, minlength=cells)
         accel = (speed - start_speed) / dt
-        self.hardest[cell] = np.minimum(self.hardest[cell], accel)
-        self.beyond_u_min[cell[accel < self.u_min - 1e-6]] += dt
-        leader, gap = self.leaders.find(codes, position, self.length[index])
+        np.minimum.at(self.hardest, cell, accel)
+        self.beyond_u_min += dt * np.bincount(cell[accel < self.u_min - 1e-6], minlength=cells)
+        leader, gap = self.leaders.find(codes, position, self.length[index], group, len(batch))
         has = leader >= 0
-        if has.any():
-            f = cell[has]
-            v = speed[has]
-            g = gap[has]
-            self.following_time[f] += dt
-            ratio = g / (self.gamma + self.phi * v)
-            self.min_ratio[f] = np.minimum(self.min_ratio[f], ratio)
-            self.below_delta[f[ratio < 1.0]] += dt
-            closing = v - speed[leader[has]]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ttc = np.where(closing > CLOSING_MPS, np.maximum(g, 0.0) / closing, np.inf)
-            self.min_ttc[f] = np.minimum(self.min_ttc[f], ttc)
-            for below, threshold in zip(self.ttc_below, TTC_THRESHOLDS_S, strict=True):
-                below[f[ttc < threshold]] += dt
-        crossed = np.flatnonzero(position >= self.next_boundary[index])
-        for j in crossed.tolist():
-            self._cross(now, int(index[j]), float(position[j]))
-        self.last_position[index] = position
+        f, v, g = cell[has], speed[has], gap[has]
+        self.following_time += dt * np.bincount(f, minlength=cells)
+        ratio = g / (self.gamma + self.phi * v)
+        np.minimum.at(self.min_ratio, f, ratio)
+        self.below_delta += dt * np.bincount(f[ratio < 1.0], minlength=cells)
+        closing = v - speed[leader[has]]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ttc = np.where(closing > CLOSING_MPS, np.maximum(g, 0.0) / closing, np.inf)
+        np.minimum.at(self.min_ttc, f, ttc)
+        for below, threshold in zip(self.ttc_below, TTC_THRESHOLDS_S, strict=True):
+            below += dt * np.bincount(f[ttc < threshold], minlength=cells)
+        self._crossings(now, index, codes, position)
 
-    def _cross(self, now: float, k: int, p: float) -> None:
-        code = int(self.route_code[k])
-        marks = self._boundaries[code]
-        before = self.last_position[k]
-        while self._next_mark[k] < len(marks) and marks[self._next_mark[k]][0] <= p:
-            mark, zone, which = marks[self._next_mark[k]]
-            if math.isnan(before) or p <= before:  # inserted past it: no crossing seen
-                at = math.nan
-            else:
-                at = now - self.step_s + self.step_s * (mark - before) / (p - before)
-            self.crossings.setdefault((k, zone), [math.nan, math.nan])[which] = at
-            self._next_mark[k] += 1
-        self.next_boundary[k] = self._mark_position(code, int(self._next_mark[k]))
+    def _crossings(self, now, index, codes, position) -> None:
+        """Record where the batch's rows crossed a shared merging zone's entry or exit,
+        interpolated within the step (a vehicle inserted past a mark is not seen crossing)."""
+        order = np.argsort(index, kind="stable")  # by vehicle, then step
+        k, p, c, t = index[order], position[order], codes[order], now[order]
+        before = np.empty_like(p)
+        before[1:] = p[:-1]
+        first = np.ones(len(k), dtype=bool)
+        first[1:] = k[1:] != k[:-1]
+        before[first] = self.last_position[k[first]]
+        last = np.ones(len(k), dtype=bool)
+        last[:-1] = first[1:]
+        self.last_position[k[last]] = p[last]
+        for j in range(self._marks.shape[1]):
+            mark = self._marks[c, j]
+            hit = np.flatnonzero((before < mark) & (p >= mark))
+            for r in hit.tolist():
+                m, b = mark[r], before[r]
+                at = t[r] - self.step_s + self.step_s * (m - b) / (p[r] - b)
+                key = (int(k[r]), int(self._mark_zone[c[r], j]))
+                self.crossings.setdefault(key, [math.nan, math.nan])[self._mark_exit[c[r], j]] = (
+                    float(at)
+                )
 
     # ------------------------------------------------------------------ results
 
     def encroachments(self, vehicle_ids: np.ndarray) -> pa.Table:
         """One row per vehicle that entered a shared merging zone after a vehicle of another
         approach had entered it (`ENCROACHMENT_COLUMNS`)."""
+        self._measure()
         rows = []
         by_zone: dict[int, list[tuple[float, float, int]]] = {}
         for (k, zone), (entry, leave) in self.crossings.items():
@@ -348,6 +388,7 @@ class SafetyMeter:
     def per_vehicle(self) -> dict[str, np.ndarray]:
         """Each vehicle's minimum gap ratio and TTC and its hardest braking over its whole
         route (NaN where it never had a leader, or never moved in the network)."""
+        self._measure()
         shape = (-1, self.zones)
 
         def lowest(values: np.ndarray) -> np.ndarray:
@@ -363,6 +404,7 @@ class SafetyMeter:
     def table(self, encroachments: pa.Table) -> pa.Table:
         """The measures per vehicle kind ('all', 'hdv', 'cav') and zone (each zone, between
         zones, and 'all') (`SAFETY_COLUMNS`)."""
+        self._measure()
         pet = encroachments.to_pandas()
         zone_of = np.tile(np.arange(self.zones), len(self.route_code))
         kind_of = np.repeat(self.kinds, self.zones)
