@@ -11,6 +11,7 @@ from cavcoord.report import (
     absolute_table,
     coverage_table,
     critical_penetration,
+    safety_table,
     table_t1,
 )
 
@@ -132,3 +133,41 @@ def test_the_coverage_table_pools_seeds_per_zone_and_names_the_main_causes():
     assert row["main causes (passages)"] == "infeasible 3, yield_to_cav 1"
     merge = long[long.zone == "merge"].iloc[0]
     assert merge["passages"] == 20 and merge["lost_infeasible"] == 3
+
+
+def test_the_safety_table_pools_seeds_with_minima_and_time_shares():
+    """Minima over the seeds' runs; times summed over them, as shares of the vehicle-time."""
+    rows = []
+    for seed, (ratio, below, ttc, pet) in enumerate(
+        [(0.8, 10.0, 2.0, 1.5), (0.6, 30.0, 4.0, -0.2)], 1
+    ):
+        for kind in ("hdv", "cav"):
+            for zone in ("merge", "all"):
+                rows.append(
+                    {"volume": "high", "penetration": 50.0, "seed": seed, "kind": kind,
+                     "zone": zone, "vehicle_time_s": 100.0, "following_time_s": 90.0,
+                     "min_gap_ratio": ratio if kind == "hdv" else 1.0, "below_delta_s": below,
+                     "min_ttc_s": ttc, "ttc_below_1_5_s": 0.0, "ttc_below_3_s": below / 2,
+                     "hardest_braking_mps2": -3.0 * seed, "braking_beyond_u_min_s": seed,
+                     "pet_pairs": 5, "pet_min_s": pet, "pet_p5_s": pet, "pet_median_s": 3.0,
+                     "pet_below_1_s": int(pet < 1)}
+                )  # fmt: skip
+    for kind in ("all",):
+        for zone in ("merge", "all"):
+            rows.append(
+                {**rows[0], "kind": kind, "zone": zone, "pet_min_s": -0.2, "vehicle_time_s": 200.0}
+            )
+    results = _results({("high", 50.0): [1.0, 2.0]})
+    results.safety = pd.DataFrame(rows)
+    shown, long = safety_table(results)
+    row = shown.iloc[0]
+    assert row["HDV min gap/delta"] == "0.60"  # the smaller seed's
+    assert row["CAV min gap/delta"] == "1.00"
+    assert row["HDV below delta [%]"] == "20.0"  # 40 s of 200 s
+    assert row["HDV min TTC [s]"] == "2.00"
+    assert row["HDV TTC < 3 s [%]"] == "10.00"
+    assert row["HDV hardest braking [m/s^2]"] == "-6.0"
+    assert row["HDV braking beyond u_min [%]"] == "1.500"  # 3 s of 200 s
+    assert row["min PET merge [s]"] == "-0.20"
+    cav = long[(long.kind == "cav") & (long.zone == "merge")].iloc[0]
+    assert cav["pet_pairs"] == 10 and cav["pet_below_1_s"] == 1

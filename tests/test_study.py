@@ -53,6 +53,7 @@ TABLES = [
     "travel_time_change",
     "average_speed_change",
     "fuel_places",
+    "safety",
     "fuel_economy_sumo_change",
 ]
 FIGURES = ["F1", "F2", "F3", "F4", "F5", "F6", "F7", "travel_time_distribution"]

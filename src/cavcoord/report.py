@@ -670,7 +670,10 @@ def safety_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
                 if ("all", zone) in cell.index:
                     row[f"min PET {zone} [s]"] = _fmt(cell.loc[("all", zone), "pet_min_s"])
             rows.append(row)
-    return pd.DataFrame(rows).fillna(""), long
+    shown = pd.DataFrame(rows)
+    pets = [c for c in shown.columns if c.startswith("min PET")]
+    kinds = [c for k in ("HDV", "CAV") for c in shown.columns if c.startswith(f"{k} ")]
+    return shown[["volume", "penetration", *kinds, *pets]].fillna(""), long
 
 
 SENSITIVITY_RATES = (50.0, 100.0)
