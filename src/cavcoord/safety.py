@@ -44,7 +44,7 @@ LOOKAHEAD_M = 300.0  # leader search distance [m], as the control layer's
 TTC_THRESHOLDS_S = (1.5, 3.0)
 CLOSING_MPS = 0.01  # a TTC counts while the follower closes in faster than this [m/s]
 OUTSIDE = "between zones"
-BATCH_STEPS = 600  # steps measured together in one NumPy pass
+BATCH_STEPS = 300  # steps measured in one NumPy pass (30 s; a few MB at 3x the high volume)
 ROUTE_BIG = 1.0e7  # route code x this + position: one sorted key over all routes [m]
 
 SAFETY_COLUMNS = {
