@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 import tomli_w
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
 from cavcoord.errors import UserError
@@ -142,6 +142,14 @@ GEOMETRY = [
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
 @given(st.lists(st.tuples(st.sampled_from(GEOMETRY), st.floats(0.2, 2.5)), min_size=1, max_size=3))
+# found by this test: an 18.75 m control zone at the roundabout ran, with four collisions in two
+# minutes; such a zone is refused now (the roundabout check of Scenario._ordered_layout)
+@example(
+    changes=[
+        (("roundabout", "control_zone_length_m"), 0.5),
+        (("roundabout", "control_zone_length_m"), 0.25),
+    ]
+)
 def test_a_generated_corridor_is_refused_in_one_sentence_or_runs_without_collision(
     tmp_path_factory, changes
 ):

@@ -239,6 +239,14 @@ def test_a_bad_setting_is_one_sentence_and_exit_2(setting, fragment):
         ),
         (["vehicles.imperfection.awareness=0"], "must be greater than 0"),
         (["vehicles.eidm.speed=3"], "unknown key 'vehicles.eidm.speed'"),
+        (
+            ["roundabout.control_zone_length_m=99.9"],
+            "roundabout.control_zone_length_m = 99.9 is shorter than the 100 m",
+        ),
+        (
+            ["vehicles.v_min_mps=8", "roundabout.control_zone_length_m=92"],
+            "shorter than the 93.5 m",
+        ),
     ],
 )
 def test_hdv_model_and_imperfection_values_are_checked(settings, fragment):

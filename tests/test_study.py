@@ -291,6 +291,51 @@ def test_tiny_study_end_to_end(tiny_study):
     assert html.count("data:image/png;base64,") == len(FIGURES)
 
 
+@pytest.fixture(scope="module")
+def sixty_study(tmp_path_factory):
+    """A study at 0 and 60 % CAVs (high volume, one seed, 10 min), the rate of T1 and F6's
+    second panel that the tiny study lacks; its report is drawn with SVG text kept as text."""
+    import matplotlib
+
+    from cavcoord.report import write_report
+
+    out = tmp_path_factory.mktemp("study") / "sixty"
+    grid = {**TINY, "volumes": ["high"], "penetrations_pct": [0.0, 60.0]}
+    store, resolved = open_study(out, resolve_study(load_study("paper", grid)), resume=False)
+    execute_study(store, resolved, workers=2)
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
+        write_report(out)
+    return out
+
+
+def _economy(out: Path, name: str) -> float:
+    """Fuel economy of a run's arrived test-route vehicles after the 60 s warm-up [km/L]."""
+    v = pq.read_table(out / "runs" / name / "vehicles.parquet").to_pandas()
+    v = v[(v["route"] == "main") & (v["scheduled_s"] >= 60) & (v["status"] == "arrived")]
+    return v["distance_m"].sum() / v["fuel_ml"].sum()
+
+
+@pytest.mark.sumo
+def test_t1_and_f6_show_the_60_percent_runs(sixty_study):
+    """T1's 60 % row holds the change computed from the two runs; F6's 60 % panel draws the
+    HDVs and CAVs of that rate, its 50 % panel says the rate is not in the study."""
+    out = sixty_study
+    t1 = pd.read_csv(out / "tables" / "T1.csv")
+    row = t1[t1["penetration"] == 60].iloc[0]
+    expected = 100 * (_economy(out, "high-p060-s1") / _economy(out, "high-p000-s1") - 1)
+    assert row["mean"] == pytest.approx(expected, rel=1e-9)
+    shown = (out / "tables" / "T1.md").read_text()
+    assert f"| 60 | {expected:.2f} |" in shown
+    svg = (out / "figures" / "F6.svg").read_text()
+    texts = re.findall(r"<text[^>]*>([^<]*)</text>", svg)
+    assert "HDVs at 60 %" in texts and "CAVs at 60 %" in texts
+    assert "60 % CAVs" in texts and "50 % CAVs (rate not in the study)" in texts
+    assert "HDVs at 50 %" not in texts
+    # each drawn line is a path with many vertices: baseline, HDVs and CAVs at 60 %
+    long_paths = [d for d in re.findall(r'<path d="([^"]*)"', svg) if d.count("L") > 50]
+    assert len(long_paths) >= 4  # the baseline in both panels, HDVs and CAVs at 60 %
+
+
 @pytest.mark.sumo
 def test_report_tables_match_the_runs(tiny_study):
     """The fuel-economy change in the table is the one computed from the two run tables."""

@@ -575,6 +575,21 @@ class Scenario(_Frozen):
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        # A CAV entering the roundabout's control zone at its speed limit must be able to
+        # slow to v_min before the merging zone, as the plans' slowest trajectory does; in a
+        # shorter zone CAVs that enter fast get no plan and reach the junction too fast to
+        # give way (a generated corridor with 18.75 m had four collisions in two minutes).
+        # Nothing slows CAVs before this zone; at the merge the main road slows to a speed
+        # worked out from the zone's length and the ramp is capped likewise.
+        v = self.vehicles
+        needed = (r.speed_limit_mps**2 - v.v_min_mps**2) / (-2.0 * v.u_min_mps2)
+        if r.control_zone_length_m < needed - 1e-9:
+            raise ValueError(
+                f"roundabout.control_zone_length_m = {r.control_zone_length_m:g} is shorter "
+                f"than the {needed:.4g} m in which a CAV entering at the roundabout's speed "
+                f"limit ({r.speed_limit_mps:g} m/s) slows to vehicles.v_min_mps "
+                f"({v.v_min_mps:g} m/s) at vehicles.u_min_mps2 ({v.u_min_mps2:g} m/s^2)"
+            )
         return self
 
     # --- derived geometry (nominal; the built network is measured in network.py) ---
