@@ -8,14 +8,14 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
+from cavcoord.network import build_network, load_corridor
+from cavcoord.scenario import load_scenario
+
 # Property tests draw the same examples on every run, so that CI is repeatable; set
 # CAVCOORD_HYPOTHESIS=explore (with --hypothesis-seed=N for a given draw) to search afresh.
 settings.register_profile("deterministic", derandomize=True)
 settings.register_profile("explore", derandomize=False)
 settings.load_profile(os.environ.get("CAVCOORD_HYPOTHESIS", "deterministic"))
-
-from cavcoord.network import build_network, load_corridor
-from cavcoord.scenario import load_scenario
 
 
 @pytest.fixture(scope="session", autouse=True)
