@@ -87,8 +87,10 @@ class StudyResults:
     variant_changes: pd.DataFrame = field(default_factory=pd.DataFrame)
     variant_coverage: pd.DataFrame = field(default_factory=pd.DataFrame)
     stop_and_go: pd.DataFrame = field(default_factory=pd.DataFrame)
-    # volume, penetration, seed + cavcoord.safety.SAFETY_COLUMNS (runs that have the table)
+    # volume, penetration, seed + cavcoord.safety.SAFETY_COLUMNS (runs that have the table),
+    # and every variant's, with a variant column
     safety: pd.DataFrame = field(default_factory=pd.DataFrame)
+    variant_safety: pd.DataFrame = field(default_factory=pd.DataFrame)
 
     @property
     def has_variants(self) -> bool:
@@ -123,10 +125,11 @@ def gather(folder: Path) -> StudyResults:
         if row.penetration == 0:
             measures = stop_and_go(vehicles, trajectories, warmup)
             stops.append({"variant": row.variant, **key, **measures})
+        if (run_dir / "safety.parquet").exists():
+            table = pq.read_table(run_dir / "safety.parquet").to_pandas()
+            safety.append(table.assign(variant=row.variant, **key))
         if not main:
             continue
-        if (run_dir / "safety.parquet").exists():
-            safety.append(pq.read_table(run_dir / "safety.parquet").to_pandas().assign(**key))
         if (run_dir / "fuel_segments.parquet").exists():
             segments = pq.read_table(run_dir / "fuel_segments.parquet").to_pandas()
             places.append(fuel_by_segment(vehicles, segments, warmup).assign(**key))
@@ -158,7 +161,8 @@ def gather(folder: Path) -> StudyResults:
         variant_changes=changes,
         variant_coverage=all_coverage,
         stop_and_go=pd.DataFrame(stops),
-        safety=pd.concat(safety, ignore_index=True) if safety else pd.DataFrame(),
+        safety=default(pd.concat(safety, ignore_index=True)) if safety else pd.DataFrame(),
+        variant_safety=pd.concat(safety, ignore_index=True) if safety else pd.DataFrame(),
     )
 
 

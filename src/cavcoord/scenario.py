@@ -518,6 +518,52 @@ class Coordination(_Frozen):
     )
 
 
+class Communication(_Frozen):
+    """Imperfect communication between the coordinator and the CAVs (issue 14; off by
+    default): what the CAVs learn of the human drivers' positions and speeds arrives late,
+    noisy, or not at all (`cavcoord.control.communication`). Every fault is bounded, and with
+    ``margins`` the CAVs' yield checks widen with the declared bounds."""
+
+    delay_s: float = Field(
+        0.0, ge=0, le=5, description="fixed delay between a measurement and its use [s]"
+    )
+    delay_jitter_s: float = Field(
+        0.0,
+        ge=0,
+        le=5,
+        description="a random extra delay per message, uniform between 0 and this [s]",
+    )
+    position_noise_m: float = Field(
+        0.0, ge=0, le=20, description="standard deviation of the measured HDV positions [m]"
+    )
+    speed_noise_mps: float = Field(
+        0.0, ge=0, le=10, description="standard deviation of the measured HDV speeds [m/s]"
+    )
+    noise_bound_sigmas: float = Field(
+        3.0, gt=0, le=10, description="the Gaussian noise is cut off at this many deviations"
+    )
+    loss: float = Field(
+        0.0, ge=0, lt=1, description="probability that a step's message is lost (none hears it)"
+    )
+    max_losses_in_a_row: int = Field(
+        10, ge=0, le=100, description="after this many lost messages the next one arrives"
+    )
+    margins: bool = Field(
+        True,
+        description="the yield checks allow for the declared bounds (false: they take the "
+        "measurements as exact, for the mutation check)",
+    )
+
+    @property
+    def perfect(self) -> bool:
+        """Whether the CAVs know the HDVs' states exactly and at once (the study's
+        Assumption 1)."""
+        return not (
+            self.delay_s or self.delay_jitter_s or self.position_noise_m
+            or self.speed_noise_mps or self.loss
+        )  # fmt: skip
+
+
 class Scenario(_Frozen):
     """One corridor with its vehicles and demand."""
 
@@ -534,6 +580,10 @@ class Scenario(_Frozen):
     fuel: Fuel = Field(default_factory=Fuel, description="fuel consumption model")
     coordination: Coordination = Field(
         default_factory=Coordination, description="the coordination policy of the CAVs"
+    )
+    communication: Communication = Field(
+        default_factory=Communication,
+        description="imperfect communication of the HDVs' states to the CAVs (off by default)",
     )
 
     @model_validator(mode="after")
@@ -644,7 +694,12 @@ class Scenario(_Frozen):
 
     def content_hash(self) -> str:
         """SHA-256 of the scenario's canonical JSON (stable across runs and machines)."""
-        text = json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        data = self.model_dump(mode="json")
+        if self.communication == Communication():
+            # (left out at its defaults: the section came later, and every run before it
+            # keeps its identity)
+            data.pop("communication")
+        text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
 
 

@@ -288,7 +288,7 @@ def simulate(
         demand = generate_demand(
             scenario, config.volume, config.penetration_pct, config.seed, config.duration_s
         )
-    layer = build_control_layer(scenario, corridor, demand, controller)
+    layer = build_control_layer(scenario, corridor, demand, controller, seed=config.seed)
     files = write_sumo_files(config, network, demand, sumo_folder, layer.entry_caps)
     step_s = scenario.simulation.step_s
     steps = int(round(config.duration_s / step_s))

@@ -66,6 +66,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from cavcoord.control.communication import Channel, Margins
 from cavcoord.control.coordinator import (
     COMMIT_HORIZON_S,
     COMMIT_S,
@@ -82,6 +83,7 @@ from cavcoord.control.coordinator import (
 )
 from cavcoord.control.schedule import Reservation, delta
 from cavcoord.control.trajectory import Arc, Limits, Trajectory, chain_arcs, with_exit
+from cavcoord.demand import vehicle_types
 from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT
 from cavcoord.scenario import POLICIES
 
@@ -297,6 +299,10 @@ class ControlLayer:
     # told (vehicle index, new mode) whenever a vehicle's mode changes, and (index, None) when
     # it leaves its zone: read-only, for a view such as the GUI's colours (None: nobody)
     mode_listener: Callable[[int, Mode | None], None] | None = None
+    # imperfect communication of the HDVs' states (scenario communication; None: perfect) and
+    # the error bounds the yield checks allow for (None: measurements taken as exact)
+    channel: Channel | None = None
+    margins: Margins | None = None
     coordinators: dict[str, ZoneCoordinator] = field(init=False)
     next_boundary: np.ndarray = field(init=False)
     _cursor: np.ndarray = field(init=False)
@@ -555,9 +561,29 @@ class ControlLayer:
             self._index_seen = index
         if self.full:
             self._previous_of = _ByVehicle(previous_speeds, self._slot)
-        crossed = np.flatnonzero(positions >= self.next_boundary[index])
-        for j in crossed:
-            self._handle_boundaries(now, int(index[j]), float(positions[j]), float(speeds[j]))
+        # what the CAVs know of the HDVs (exact unless the communication is imperfect): their
+        # zone entries, the yield checks and the vehicles upstream use it
+        heard_p, heard_v = positions, speeds
+        if self.channel is not None:
+            heard_p, heard_v = self.channel.view(now, index, positions, speeds)
+        self._heard = (index, heard_p, heard_v)
+        self._heard_of = None
+        if self.margins is None:
+            crossed = np.flatnonzero(heard_p >= self.next_boundary[index])
+            for j in crossed:
+                self._handle_boundaries(now, int(index[j]), float(heard_p[j]), float(heard_v[j]))
+        else:
+            # an HDV is taken into a zone as soon as it may truly be in it, and out of it
+            # only once it surely has left (`Margins`); CAVs know their own positions
+            m = self.margins
+            hdv = ~self._is_cav[index]
+            ahead = np.where(hdv, heard_p + m.ahead_m(heard_v), heard_p)
+            back = np.where(hdv, heard_p - m.position_m, heard_p)
+            for j in np.flatnonzero(ahead >= self.next_boundary[index]):
+                self._handle_boundaries(
+                    now, int(index[j]), float(heard_p[j]), float(heard_v[j]),
+                    float(ahead[j]), float(back[j]),
+                )  # fmt: skip
         commands = self._pending
         self._pending = []
         commands += self._creep_guard(index, speeds, leader, previous_speeds)
@@ -588,7 +614,7 @@ class ControlLayer:
             commands += self._approach(now)
         if upstream_due:
             self._upstream_index = index
-            self._new_upstream(now, positions_of, speed_of)
+            self._new_upstream(now, *self._heard_dicts(positions_of, speed_of))
         commands += self._pending  # the releases and decelerations of this step's switches
         self._pending = []
         return commands
@@ -1348,6 +1374,19 @@ class ControlLayer:
             0.0, -b * self.step_s + math.sqrt((b * self.step_s) ** 2 + 2 * b * room)
         )
 
+    def _heard_dicts(self, positions_of, speed_of):
+        """The positions and speeds by vehicle as the CAVs know them (`_heard`): the given
+        exact ones when the communication is perfect."""
+        if self.channel is None:
+            return positions_of, speed_of
+        if self._heard_of is None:
+            _, p, v = self._heard
+            self._heard_of = (
+                _ByVehicle(p.tolist(), self._slot),
+                _ByVehicle(v.tolist(), self._slot),
+            )
+        return self._heard_of
+
     def _yield_foe(self, now, act, plan, positions_of, speed_of) -> int | None:
         """An uncoordinated conflicting vehicle that may be in the merging zone with us on
         ``plan``, or None.
@@ -1355,6 +1394,8 @@ class ControlLayer:
         With the full policy a CAV of the approach with the right of way does not yield to
         one that can still stop before the merging zone: that one gives way by SUMO's
         right-of-way rules (`_gives_way`)."""
+        positions_of, speed_of = self._heard_dicts(positions_of, speed_of)
+        margins = self.margins
         rz = act.route_zone
         window = None  # our occupancy, worked out only when there is a foe to compare with
         priority = self.full and rz.approach == PRIORITY[self.coordinators[rz.name].spec.kind]
@@ -1374,7 +1415,17 @@ class ControlLayer:
                 window_start, window_end = window
                 v = max(speed, 0.5)
                 orz = other.route_zone
-                if position >= orz.merge_start:
+                if margins is not None:
+                    # the foe's occupancy for every true state the bounds allow: as early as
+                    # it can be there (furthest along, fastest), as late as it can leave
+                    # (furthest back, slowest, predicted at 0.5 m/s at the least)
+                    ahead = position + margins.ahead_m(speed)
+                    fast = max(margins.fastest_mps(speed), 0.5)
+                    back = position - margins.position_m
+                    slow = max(margins.slowest_mps(speed), 0.5)
+                    start = now + max(0.0, orz.merge_start - ahead) / fast
+                    end = now + (orz.merge_end - back + self.vehicle_length) / slow
+                elif position >= orz.merge_start:
                     start, end = now, now + (orz.merge_end - position + self.vehicle_length) / v
                 else:
                     start = now + (orz.merge_start - position) / v
@@ -1393,12 +1444,16 @@ class ControlLayer:
         when that gap acceptance, which sees the CAV's approach, lets it; before, a stopped
         ramp CAV within 2 m of its line counted as one that cannot stop, and every main-road
         CAV yielded to it in turn."""
+        margins = self.margins
+        if margins is not None:  # the furthest along and fastest it may truly be
+            position, speed = position + margins.ahead_m(speed), margins.fastest_mps(speed)
         if speed < WAITING_SPEED_MPS and position < rz.merge_start:
             return True  # waiting at its yield line: it goes only when SUMO judges the gap
         room = rz.merge_start - position - speed * self.step_s - GIVE_WAY_MARGIN_M
         if room < 0.0 or speed * speed > -2.0 * self.u_min * room:
             return False
-        braking = self._acceleration(k, speed) < -BRAKING_LEADER_MPS2
+        # (braking is told from the speeds of two steps: not from reports that may be stale)
+        braking = self.channel is None and self._acceleration(k, speed) < -BRAKING_LEADER_MPS2
         return braking or speed * speed <= -self.u_min * room
 
     def _skipped(self, rz: _RouteZone) -> frozenset[str]:
@@ -1407,7 +1462,7 @@ class ControlLayer:
         so its merging time does not wait for them."""
         if not self.full or rz.approach != PRIORITY[self.coordinators[rz.name].spec.kind]:
             return frozenset()
-        _, positions, speeds = self._network
+        _, positions, speeds = self._heard
         skipped = []
         for foe in self._foes[_key(rz)]:
             for other_k, other in self._uncoordinated.get((rz.name, foe), {}).items():
@@ -1420,16 +1475,31 @@ class ControlLayer:
 
     # ------------------------------------------------------------------ boundaries
 
-    def _handle_boundaries(self, now: float, k: int, position: float, speed: float) -> None:
+    def _handle_boundaries(
+        self,
+        now: float,
+        k: int,
+        position: float,
+        speed: float,
+        entered: float | None = None,
+        left: float | None = None,
+    ) -> None:
+        """Process the zone boundaries a vehicle has passed; ``entered`` and ``left`` are the
+        positions to compare with entries and with exits (default: ``position``), for HDVs
+        whose reported state may be off (`Margins`)."""
         route = self.routes[k]
         points = self._boundaries[route]
-        while self._cursor[k] < len(points) and position >= points[self._cursor[k]][0]:
+        entered = position if entered is None else entered
+        left = position if left is None else left
+        while self._cursor[k] < len(points):
             at, zone_i, kind = points[self._cursor[k]]
+            if (left if kind == EXIT_MERGING else entered) < at:
+                break
             rz = self.route_zones[route][zone_i]
             if kind == ENTER_CONTROL:
-                self._enter(now, k, rz, position, speed)
+                self._enter(now, k, rz, max(position, at), speed)
             elif kind == ENTER_MERGING:
-                self._reach_merging(now, k, position, speed, at)
+                self._reach_merging(now, k, max(position, at), speed, at)
             else:
                 self._exit(now, k, self._decel_after[route][zone_i])
             self._cursor[k] += 1
@@ -1699,8 +1769,11 @@ def _inflexible_priority(
     return None
 
 
-def build_control_layer(scenario, corridor, demand, controller: Controller | None = None):
-    """A control layer for a scenario's corridor and a run's demand table."""
+def build_control_layer(
+    scenario, corridor, demand, controller: Controller | None = None, seed: int = 0
+):
+    """A control layer for a scenario's corridor and a run's demand table; ``seed`` draws
+    the faults of an imperfect communication (`cavcoord.control.communication`)."""
     v = scenario.vehicles
     coordination = scenario.coordination
     slow_down = coordination.policy == "full" and coordination.priority_slow_down
@@ -1742,7 +1815,16 @@ def build_control_layer(scenario, corridor, demand, controller: Controller | Non
                 through=PRIORITY[zone.kind],
             )
         )
+    channel = margins = None
+    if not scenario.communication.perfect:
+        is_hdv = demand["kind"].to_numpy() != "cav"
+        channel = Channel(scenario.communication, is_hdv, scenario.simulation.step_s, seed)
+        if scenario.communication.margins:
+            hdv = vehicle_types(scenario).hdv
+            margins = channel.margins(float(hdv["accel"]), float(hdv["emergencyDecel"]))
     return ControlLayer(
+        channel=channel,
+        margins=margins,
         zones=zones,
         route_zones=route_zones,
         vehicle_ids=demand["vehicle_id"].to_numpy(),
