@@ -11,6 +11,7 @@ from cavcoord.report import (
     absolute_table,
     coverage_table,
     critical_penetration,
+    on_plan_encroachments,
     safety_table,
     table_t1,
 )
@@ -171,3 +172,20 @@ def test_the_safety_table_pools_seeds_with_minima_and_time_shares():
     assert row["min PET merge [s]"] == "-0.20"
     cav = long[(long.kind == "cav") & (long.zone == "merge")].iloc[0]
     assert cav["pet_pairs"] == 10 and cav["pet_below_1_s"] == 1
+
+
+def test_on_plan_encroachments_count_only_cavs_that_crossed_on_their_plans():
+    events = pd.DataFrame(
+        {"vehicle_id": ["a", "b", "c", "d"], "zone": ["merge"] * 4,
+         "kind": ["cav", "cav", "hdv", "cav"], "coordinated": [True, True, False, False]}
+    )  # fmt: skip
+    pets = pd.DataFrame(
+        {"vehicle_id": ["a", "b", "d", "a"], "other_id": ["b", "c", "a", "c"],
+         "zone": ["merge", "merge", "merge", "roundabout"], "pet_s": [-0.001, -0.5, -2.0, -1.0]}
+    )  # fmt: skip
+    found = on_plan_encroachments(events, pets)
+    # a behind b and b behind the HDV c count; d followed no plan; a at the roundabout did
+    # not cross that zone on a plan
+    assert found["on_plan_encroachments"] == 2
+    assert found["on_plan_encroachments_behind_plan"] == 1
+    assert found["on_plan_pet_min_s"] == -0.5

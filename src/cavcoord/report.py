@@ -127,7 +127,9 @@ def gather(folder: Path) -> StudyResults:
             stops.append({"variant": row.variant, **key, **measures})
         if (run_dir / "safety.parquet").exists():
             table = pq.read_table(run_dir / "safety.parquet").to_pandas()
-            safety.append(table.assign(variant=row.variant, **key))
+            pets = pq.read_table(run_dir / "encroachments.parquet").to_pandas()
+            table = table.assign(variant=row.variant, **key, **on_plan_encroachments(events, pets))
+            safety.append(table)
         if not main:
             continue
         if (run_dir / "fuel_segments.parquet").exists():
@@ -164,6 +166,24 @@ def gather(folder: Path) -> StudyResults:
         safety=default(pd.concat(safety, ignore_index=True)) if safety else pd.DataFrame(),
         variant_safety=pd.concat(safety, ignore_index=True) if safety else pd.DataFrame(),
     )
+
+
+def on_plan_encroachments(events: pd.DataFrame, pets: pd.DataFrame) -> dict:
+    """How often a CAV that crossed on its plan entered a merging zone that a vehicle of
+    another approach was still in (a negative PET), the most negative such PET, and how many
+    of them were behind another CAV on its plan (the lateral constraint the schedule keeps)."""
+    done = events[(events["kind"] == "cav") & events["coordinated"]]
+    on_plan = set(zip(done["vehicle_id"], done["zone"], strict=True))
+    late = pets[pets["pet_s"] < 0]
+    mine = [(v, z) in on_plan for v, z in zip(late["vehicle_id"], late["zone"], strict=True)]
+    theirs = [(v, z) in on_plan for v, z in zip(late["other_id"], late["zone"], strict=True)]
+    both = np.array(mine, dtype=bool) & np.array(theirs, dtype=bool)
+    values = late["pet_s"].to_numpy()[np.array(mine, dtype=bool)]
+    return {
+        "on_plan_encroachments": int(sum(mine)),
+        "on_plan_encroachments_behind_plan": int(both.sum()),
+        "on_plan_pet_min_s": float(values.min()) if len(values) else np.nan,
+    }
 
 
 def _read_trajectories(run_dir: Path) -> pd.DataFrame:
@@ -639,6 +659,16 @@ def safety_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
     ].sum()
     lows = grouped[["min_gap_ratio", "min_ttc_s", "hardest_braking_mps2", "pet_min_s"]].min()
     long = long.join(lows).reset_index()
+    # (per run, repeated on its rows: counted once per run, on the 'all' zone rows)
+    extra = ["on_plan_encroachments", "on_plan_encroachments_behind_plan", "on_plan_pet_min_s"]
+    per_run = table[(table["kind"] == "all") & (table["zone"] == "all")]
+    if set(extra) <= set(table.columns):
+        runs = per_run.groupby(["volume", "penetration"], sort=False).agg(
+            on_plan_encroachments=("on_plan_encroachments", "sum"),
+            on_plan_encroachments_behind_plan=("on_plan_encroachments_behind_plan", "sum"),
+            on_plan_pet_min_s=("on_plan_pet_min_s", "min"),
+        )
+        long = long.merge(runs.reset_index(), on=["volume", "penetration"], how="left")
     long = long[long["vehicle_time_s"] > 0]
     shares = {
         "below_delta_s": "below_delta_pct",
@@ -673,10 +703,21 @@ def safety_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
             for zone in shared:
                 if ("all", zone) in cell.index:
                     row[f"min PET {zone} [s]"] = _fmt(cell.loc[("all", zone), "pet_min_s"])
+            if "on_plan_encroachments" in cell.columns and ("all", "all") in cell.index:
+                c = cell.loc[("all", "all")]
+                count = int(c["on_plan_encroachments"])
+                behind = int(c["on_plan_encroachments_behind_plan"])
+                row["on-plan CAV into an occupied merging zone"] = (
+                    f"{count} ({behind} behind a CAV on its plan; min PET "
+                    f"{1000 * c['on_plan_pet_min_s']:.1f} ms)"
+                    if count
+                    else "0"
+                )
             rows.append(row)
     shown = pd.DataFrame(rows)
     pets = [c for c in shown.columns if c.startswith("min PET")]
     kinds = [c for k in ("HDV", "CAV") for c in shown.columns if c.startswith(f"{k} ")]
+    pets += [c for c in shown.columns if c.startswith("on-plan")]
     return shown[["volume", "penetration", *kinds, *pets]].fillna(""), long
 
 
@@ -988,7 +1029,9 @@ def write_report(folder: Path) -> Path:
             "route, the smallest gap / delta and the time below 1, the smallest time-to-"
             "collision and the time below 3 s, the hardest braking and the time braking beyond "
             "u_min; the smallest post-encroachment time at each shared zone (negative: two "
-            "approaches inside at once); every kind and zone in safety.csv (docs/safety.md)",
+            "approaches inside at once), and how often a CAV on its plan entered a merging zone "
+            "that a vehicle of another approach was still in; every kind and zone in safety.csv "
+            "(docs/safety.md)",
             shown,
             long,
         )
