@@ -47,9 +47,9 @@ def _age(truth, heard, step: int, k: int) -> int | None:
 
 def test_a_fixed_delay_reports_the_state_of_that_many_steps_before():
     spec = Communication(delay_s=0.5)
-    _, truth, heard = _drive(spec)
+    channel, truth, heard = _drive(spec)
     ages = {_age(truth, heard, s, k) for s in range(100, 2000, 7) for k in range(3)}
-    assert ages == {5}
+    assert ages == {5} and channel.staleness_s == pytest.approx(0.5)  # no losses: no more
     assert all(heard[s][0][3] == truth[s][0][3] for s in range(2000))  # the CAV's own state
 
 

@@ -77,10 +77,11 @@ class Channel:
     @property
     def staleness_s(self) -> float:
         """The oldest a report can be [s]: the longest delay (in whole steps), plus one step
-        for each message that may be lost in a row."""
+        for each message that may be lost in a row (none without losses)."""
         spec = self.spec
         steps = math.ceil((spec.delay_s + spec.delay_jitter_s) / self.step_s - 1e-9)
-        return (steps + spec.max_losses_in_a_row) * self.step_s
+        lost = spec.max_losses_in_a_row if spec.loss > 0.0 else 0
+        return (steps + lost) * self.step_s
 
     def margins(self, accel_mps2: float, decel_mps2: float) -> Margins:
         spec = self.spec
