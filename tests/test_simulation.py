@@ -13,6 +13,7 @@ import pytest
 import sumolib
 from helpers import deterministic_drivers, lone_vehicle
 
+from cavcoord.api import RUN_TABLES
 from cavcoord.network import ROUTE_MAIN, build_network, load_corridor, sumo_binary
 from cavcoord.scenario import scenario_from_dict
 from cavcoord.simulation import (
@@ -289,18 +290,7 @@ def _documented_columns(name: str, first_only: bool = False) -> set[str]:
     return names
 
 
-@pytest.mark.parametrize(
-    "name",
-    [
-        "vehicles",
-        "trajectories",
-        "events",
-        "collisions",
-        "fuel_segments",
-        "safety",
-        "encroachments",
-    ],
-)
+@pytest.mark.parametrize("name", RUN_TABLES)  # every table a run writes (`cavcoord.api`)
 def test_every_column_of_every_table_is_in_the_output_contract(high_run, name):
     """docs/outputs.md names every column each table has (a new column must be documented),
     and for the tables listed in one group, exactly those."""
