@@ -160,3 +160,16 @@ def test_the_same_faults_on_the_same_seed_give_the_same_run(scenario, tmp_path):
     perfect = tmp_path / "perfect"
     run_to_directory(RunConfig(scenario, "high", 50.0, 4, 600.0), perfect)
     assert not pq.read_table(perfect / "trajectories.parquet").equals(tables[0])  # it acts
+
+
+@pytest.mark.sumo
+def test_without_human_drivers_the_faults_reach_nothing(scenario, tmp_path):
+    """Only the HDVs' states are reported through the channel: at 100 % CAVs a faulty run is
+    the perfect one over half an hour (the margins apply to HDVs, not to CAVs that follow no
+    plan: applied to those too, they changed this run)."""
+    tables = []
+    for name, chosen in (("perfect", scenario), ("faulty", with_settings(scenario, FAULTS))):
+        out = tmp_path / name
+        run_to_directory(RunConfig(chosen, "high", 100.0, 11, 1800.0, record_interval_s=1.0), out)
+        tables.append(pq.read_table(out / "trajectories.parquet"))
+    assert tables[0].equals(tables[1])

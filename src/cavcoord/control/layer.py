@@ -1415,8 +1415,8 @@ class ControlLayer:
                 window_start, window_end = window
                 v = max(speed, 0.5)
                 orz = other.route_zone
-                if margins is not None:
-                    # the foe's occupancy for every true state the bounds allow: as early as
+                if margins is not None and not self._is_cav[other_k]:
+                    # an HDV's occupancy for every true state the bounds allow: as early as
                     # it can be there (furthest along, fastest), as late as it can leave
                     # (furthest back, slowest, predicted at 0.5 m/s at the least)
                     ahead = position + margins.ahead_m(speed)
@@ -1444,7 +1444,8 @@ class ControlLayer:
         when that gap acceptance, which sees the CAV's approach, lets it; before, a stopped
         ramp CAV within 2 m of its line counted as one that cannot stop, and every main-road
         CAV yielded to it in turn."""
-        margins = self.margins
+        reported = self.channel is not None and not self._is_cav[k]  # an HDV, as heard
+        margins = self.margins if reported else None
         if margins is not None:  # the furthest along and fastest it may truly be
             position, speed = position + margins.ahead_m(speed), margins.fastest_mps(speed)
         if speed < WAITING_SPEED_MPS and position < rz.merge_start:
@@ -1453,7 +1454,7 @@ class ControlLayer:
         if room < 0.0 or speed * speed > -2.0 * self.u_min * room:
             return False
         # (braking is told from the speeds of two steps: not from reports that may be stale)
-        braking = self.channel is None and self._acceleration(k, speed) < -BRAKING_LEADER_MPS2
+        braking = not reported and self._acceleration(k, speed) < -BRAKING_LEADER_MPS2
         return braking or speed * speed <= -self.u_min * room
 
     def _skipped(self, rz: _RouteZone) -> frozenset[str]:
