@@ -915,3 +915,40 @@ def test_the_report_renders_in_a_real_browser(tiny_study, tmp_path):
     # the summary and the headline figures come before the contents and the tables
     order = [text.index(m) for m in ("id='summary'", "id='f-F2'", "id='contents'", "id='t-T1'")]
     assert order == sorted(order)
+
+
+@pytest.mark.sumo
+def test_the_figures_draw_the_studys_numbers(sixty_study, tmp_path, monkeypatch):
+    """F2, F3 and F4 drawn from the study: their lines hold the change table's means and the
+    runs' mean speed profiles (the figures are caught before they are saved)."""
+    from cavcoord import report
+
+    caught = {}
+
+    def catch(fig, folder, name):
+        caught[name] = fig
+        return []
+
+    monkeypatch.setattr(report, "_save", catch)
+    results = report.gather(sixty_study)
+    for draw in (report.figure_f2, report.figure_f3, report.figure_f4):
+        draw(results, tmp_path)
+    changes = {
+        column: pd.read_csv(sixty_study / "tables" / f"{column.removesuffix('_pct')}.csv")
+        for column in ("fuel_economy_change_pct", "travel_time_change_pct")
+    }
+    (line,) = caught["F2"].axes[0].lines[:1]
+    at = dict(zip(line.get_xdata(), line.get_ydata(), strict=True))
+    expected = changes["fuel_economy_change_pct"].set_index("penetration").loc[60.0, "mean"]
+    assert at[60.0] == pytest.approx(expected, rel=1e-9) and expected != 0
+    travel = caught["F3"].axes[1].lines[0]
+    at = dict(zip(travel.get_xdata(), travel.get_ydata(), strict=True))
+    expected = changes["travel_time_change_pct"].set_index("penetration").loc[60.0, "mean"]
+    assert at[60.0] == pytest.approx(expected, rel=1e-9)
+    lines = {ln.get_label(): ln for ln in caught["F4"].axes[0].lines}
+    assert {"0 %", "60 %"} <= set(lines)
+    profile = results.profiles
+    profile = profile[(profile["penetration"] == 60.0) & (profile["kind"] == "all")]
+    mean = profile.groupby("position_m")["speed_mps"].mean()
+    drawn = pd.Series(lines["60 %"].get_ydata(), index=lines["60 %"].get_xdata())
+    pd.testing.assert_series_equal(drawn, mean, check_names=False, check_index_type=False)
