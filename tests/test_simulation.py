@@ -534,3 +534,24 @@ def test_ctrl_c_during_a_run_writes_nothing_and_exits_130(tmp_path):
     assert process.returncode == 130
     assert err.strip().splitlines() == ["interrupted: nothing was written."]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_sumo_output_cut_short_on_a_full_disk_says_so(tmp_path, monkeypatch):
+    """SUMO does not report a full disk: its tripinfo is cut short. On a nearly full disk that
+    is the system's 'No space left on device'; otherwise one sentence about the file."""
+    import errno
+    import shutil
+    from collections import namedtuple
+
+    from cavcoord.simulation import RunError, sumo_fuel_ml
+
+    cut = tmp_path / "tripinfo.xml"
+    cut.write_text('<tripinfos>\n  <tripinfo id="main.0" duration="4')
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(1 << 20, 1 << 20, 512))
+    with pytest.raises(OSError) as full:
+        sumo_fuel_ml(cut)
+    assert full.value.errno == errno.ENOSPC and "No space left on device" in str(full.value)
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(1 << 40, 0, 1 << 40))
+    with pytest.raises(RunError, match="is not well-formed XML"):
+        sumo_fuel_ml(cut)

@@ -13,6 +13,7 @@ simulation per process; parallel runs need processes. The loop talks to SUMO onl
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -58,6 +59,7 @@ from cavcoord.scenario import Scenario
 OUTPUT_FORMAT_VERSION = "5"
 MAX_SEED = 2**31 - 1  # SUMO takes its seed as a 32-bit signed integer
 DEFAULT_SPEED_MODE = 31  # SUMO's default: all safety checks on
+LOW_DISK_BYTES = 1 << 20  # below this much free space, a cut-short SUMO output is a full disk
 
 COLLISION_COLUMNS = {
     "time_s": pa.float64(),
@@ -576,10 +578,21 @@ def sumo_fuel_ml(tripinfo: Path) -> dict[str, float]:
     """SUMO's own fuel estimate per arrived vehicle [mL]: the ``fuel_abs`` of its emissions
     device in the tripinfo output (volumetric, `sumo_arguments`)."""
     found = {}
-    for trip in sumolib.xml.parse(str(tripinfo), "tripinfo"):
-        emissions = trip.getChild("emissions") if trip.hasChild("emissions") else None
-        if emissions:
-            found[trip.id] = float(emissions[0].fuel_abs)
+    try:
+        for trip in sumolib.xml.parse(str(tripinfo), "tripinfo"):
+            emissions = trip.getChild("emissions") if trip.hasChild("emissions") else None
+            if emissions:
+                found[trip.id] = float(emissions[0].fuel_abs)
+    except ET.ParseError as exc:
+        # SUMO writes its outputs without telling us when the disk is full: a file cut short
+        # on a nearly full disk is that, and is said so
+        if shutil.disk_usage(tripinfo.parent).free < LOW_DISK_BYTES:
+            raise OSError(
+                errno.ENOSPC,
+                f"{os.strerror(errno.ENOSPC)} (SUMO's {tripinfo.name} is cut short: {exc})",
+                str(tripinfo),
+            ) from None
+        raise RunError(f"SUMO's output {tripinfo} is not well-formed XML ({exc}).") from None
     return found
 
 
