@@ -153,13 +153,18 @@ def test_the_safety_table_pools_seeds_with_minima_and_time_shares():
                      "pet_pairs": 5, "pet_min_s": pet, "pet_p5_s": pet, "pet_median_s": 3.0,
                      "pet_below_1_s": int(pet < 1)}
                 )  # fmt: skip
-    for kind in ("all",):
+    for seed in (1, 2):
         for zone in ("merge", "all"):
             rows.append(
-                {**rows[0], "kind": kind, "zone": zone, "pet_min_s": -0.2, "vehicle_time_s": 200.0}
-            )
+                {**rows[0], "seed": seed, "kind": "all", "zone": zone, "pet_min_s": -0.2,
+                 "vehicle_time_s": 200.0}
+            )  # fmt: skip
     results = _results({("high", 50.0): [1.0, 2.0]})
-    results.safety = pd.DataFrame(rows)
+    results.safety = pd.DataFrame(rows).assign(
+        on_plan_encroachments=lambda t: t["seed"] * 2,  # 2 and 4 per run
+        on_plan_encroachments_behind_plan=lambda t: t["seed"],
+        on_plan_pet_min_s=lambda t: -0.001 * t["seed"],
+    )
     shown, long = safety_table(results)
     row = shown.iloc[0]
     assert row["HDV min gap/delta"] == "0.60"  # the smaller seed's
@@ -170,6 +175,9 @@ def test_the_safety_table_pools_seeds_with_minima_and_time_shares():
     assert row["HDV hardest braking [m/s^2]"] == "-6.0"
     assert row["HDV braking beyond u_min [%]"] == "1.500"  # 3 s of 200 s
     assert row["min PET merge [s]"] == "-0.20"
+    assert row["on-plan CAV into an occupied merging zone"] == "6"  # counted once per run
+    assert row["of them behind a CAV on its plan"] == "3"
+    assert row["their min PET [ms]"] == "-2.0"
     cav = long[(long.kind == "cav") & (long.zone == "merge")].iloc[0]
     assert cav["pet_pairs"] == 10 and cav["pet_below_1_s"] == 1
 

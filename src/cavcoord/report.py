@@ -706,18 +706,16 @@ def safety_table(results: StudyResults) -> tuple[pd.DataFrame, pd.DataFrame]:
             if "on_plan_encroachments" in cell.columns and ("all", "all") in cell.index:
                 c = cell.loc[("all", "all")]
                 count = int(c["on_plan_encroachments"])
-                behind = int(c["on_plan_encroachments_behind_plan"])
-                row["on-plan CAV into an occupied merging zone"] = (
-                    f"{count} ({behind} behind a CAV on its plan; min PET "
-                    f"{1000 * c['on_plan_pet_min_s']:.1f} ms)"
-                    if count
-                    else "0"
+                row["on-plan CAV into an occupied merging zone"] = str(count)
+                row["of them behind a CAV on its plan"] = (
+                    str(int(c["on_plan_encroachments_behind_plan"])) if count else ""
                 )
+                row["their min PET [ms]"] = f"{1000 * c['on_plan_pet_min_s']:.1f}" if count else ""
             rows.append(row)
     shown = pd.DataFrame(rows)
     pets = [c for c in shown.columns if c.startswith("min PET")]
     kinds = [c for k in ("HDV", "CAV") for c in shown.columns if c.startswith(f"{k} ")]
-    pets += [c for c in shown.columns if c.startswith("on-plan")]
+    pets += [c for c in shown.columns if c.startswith(("on-plan", "of them", "their min"))]
     return shown[["volume", "penetration", *kinds, *pets]].fillna(""), long
 
 
