@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 
-from cavcoord.report import gather, markdown_table
+from cavcoord.report import gather, markdown_table, on_plan_encroachments
 from cavcoord.study import StudyStore
 
 ZONES = ("merge", "speed_reduction", "roundabout")
@@ -32,11 +32,8 @@ ZONES = ("merge", "speed_reduction", "roundabout")
 def _coordinated_encroachments(run_dir: Path) -> int:
     """Negative PETs in which the later vehicle was a CAV that crossed on its plan."""
     events = pq.read_table(run_dir / "events.parquet").to_pandas()
-    done = events[events.coordinated]
-    on_plan = set(zip(done.vehicle_id, done.zone, strict=True))
     pets = pq.read_table(run_dir / "encroachments.parquet").to_pandas()
-    pets = pets[pets.pet_s < 0]
-    return sum((v, z) in on_plan for v, z in zip(pets.vehicle_id, pets.zone, strict=True))
+    return on_plan_encroachments(events, pets)["on_plan_encroachments"]
 
 
 def main() -> None:

@@ -11,6 +11,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
+from cavcoord.control.layer import approach_of
 from cavcoord.demand import generate_demand
 from cavcoord.network import ROUTE_MAIN
 from cavcoord.safety import LOOKAHEAD_M, LaneLeaders, SafetyMeter
@@ -167,11 +168,10 @@ def mixed_run(scenario, tmp_path_factory):
 
 def _crossings(trajectories: pd.DataFrame, corridor, zone: str) -> pd.DataFrame:
     """Entry and exit of every vehicle at a zone's merging zone, interpolated between the
-    recorded steps, and its approach (the lane it arrives on)."""
+    recorded steps, and its approach."""
     rows = []
     for route, zones in corridor.route_zones.items():
         for z in (z for z in zones if z.name == zone):
-            lanes = [s for s in corridor.route_spans[route] if s.start_m < z.merge_start_m - 1e-6]
             mine = trajectories[trajectories.route == route].sort_values(["vehicle_id", "time_s"])
             for vid, t in mine.groupby("vehicle_id"):
                 p, s = t.position_m.to_numpy(), t.time_s.to_numpy()
@@ -185,7 +185,7 @@ def _crossings(trajectories: pd.DataFrame, corridor, zone: str) -> pd.DataFrame:
                         else s[k] + (s[k + 1] - s[k]) * (mark - p[k]) / (p[k + 1] - p[k])
                     )
                 if not np.isnan(times[0]):
-                    rows.append((vid, lanes[-1].lane_id, times[0], times[1]))
+                    rows.append((vid, approach_of(z.kind, route), times[0], times[1]))
     return pd.DataFrame(rows, columns=["vehicle_id", "approach", "entry_s", "exit_s"])
 
 

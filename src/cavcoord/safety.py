@@ -38,9 +38,9 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
+from cavcoord.control.layer import LOOKAHEAD_M, approach_of
 from cavcoord.network import Corridor
 
-LOOKAHEAD_M = 300.0  # leader search distance [m], as the control layer's
 TTC_THRESHOLDS_S = (1.5, 3.0)
 CLOSING_MPS = 0.01  # a TTC counts while the follower closes in faster than this [m/s]
 OUTSIDE = "between zones"
@@ -250,15 +250,12 @@ class SafetyMeter:
 
     @staticmethod
     def _shared_zones(corridor: Corridor) -> dict[str, dict[str, str]]:
-        """The zones that routes reach on different lanes: zone -> route -> its approach (the
-        lane it arrives on at the merging zone)."""
+        """The zones that routes reach from different approaches: zone -> route -> its
+        approach (`cavcoord.control.layer.approach_of`, as in events.parquet)."""
         approach: dict[str, dict[str, str]] = {}
         for route, zones in corridor.route_zones.items():
-            spans = corridor.route_spans[route]
             for zone in zones:
-                before = [s for s in spans if s.start_m < zone.merge_start_m - 1e-6]
-                lane = before[-1].lane_id if before else spans[0].lane_id
-                approach.setdefault(zone.name, {})[route] = lane
+                approach.setdefault(zone.name, {})[route] = approach_of(zone.kind, route)
         return {z: a for z, a in approach.items() if len(set(a.values())) > 1}
 
     def step(

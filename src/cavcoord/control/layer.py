@@ -568,22 +568,18 @@ class ControlLayer:
             heard_p, heard_v = self.channel.view(now, index, positions, speeds)
         self._heard = (index, heard_p, heard_v)
         self._heard_of = None
-        if self.margins is None:
-            crossed = np.flatnonzero(heard_p >= self.next_boundary[index])
-            for j in crossed:
-                self._handle_boundaries(now, int(index[j]), float(heard_p[j]), float(heard_v[j]))
-        else:
-            # an HDV is taken into a zone as soon as it may truly be in it, and out of it
-            # only once it surely has left (`Margins`); CAVs know their own positions
-            m = self.margins
-            hdv = ~self._is_cav[index]
-            ahead = np.where(hdv, heard_p + m.ahead_m(heard_v), heard_p)
-            back = np.where(hdv, heard_p - m.position_m, heard_p)
-            for j in np.flatnonzero(ahead >= self.next_boundary[index]):
-                self._handle_boundaries(
-                    now, int(index[j]), float(heard_p[j]), float(heard_v[j]),
-                    float(ahead[j]), float(back[j]),
-                )  # fmt: skip
+        # an HDV is taken into a zone as soon as it may truly be in it, and out of it only
+        # once it surely has left (`Margins`); CAVs know their own positions
+        entered = left = heard_p
+        if self.margins is not None:
+            m, hdv = self.margins, ~self._is_cav[index]
+            entered = np.where(hdv, heard_p + m.ahead_m(heard_v), heard_p)
+            left = np.where(hdv, heard_p - m.position_m, heard_p)
+        for j in np.flatnonzero(entered >= self.next_boundary[index]):
+            self._handle_boundaries(
+                now, int(index[j]), float(heard_p[j]), float(heard_v[j]),
+                float(entered[j]), float(left[j]),
+            )  # fmt: skip
         commands = self._pending
         self._pending = []
         commands += self._creep_guard(index, speeds, leader, previous_speeds)
@@ -1482,16 +1478,14 @@ class ControlLayer:
         k: int,
         position: float,
         speed: float,
-        entered: float | None = None,
-        left: float | None = None,
+        entered: float,
+        left: float,
     ) -> None:
         """Process the zone boundaries a vehicle has passed; ``entered`` and ``left`` are the
-        positions to compare with entries and with exits (default: ``position``), for HDVs
-        whose reported state may be off (`Margins`)."""
+        positions to compare with entries and with exits (``position`` but for HDVs whose
+        reported state may be off: `Margins`)."""
         route = self.routes[k]
         points = self._boundaries[route]
-        entered = position if entered is None else entered
-        left = position if left is None else left
         while self._cursor[k] < len(points):
             at, zone_i, kind = points[self._cursor[k]]
             if (left if kind == EXIT_MERGING else entered) < at:
