@@ -516,6 +516,19 @@ class Coordination(_Frozen):
         "CAVs keep their limit, and the other approach leaves room for them and lets them go "
         "first where they can, the order used from 2026-12-13 to 2026-12-18)",
     )
+    minor_gives_way: bool = Field(
+        False,
+        description="a CAV of a zone's minor approach (ramp, roundabout entry) that follows no "
+        "plan is held short of the merging zone while a planned CAV of the priority approach "
+        "may cross near its passage, and those CAVs do not yield to it ('full' policy)",
+    )
+    speed_up_to_cross: bool = Field(
+        False,
+        description="a CAV that enters a control zone slower than the crossing speed (behind a "
+        "queue) may speed up in the zone to cross the merging zone at that speed where its "
+        "limits allow, and is scheduled from the earliest arrival that allows; false: it "
+        "crosses at most at its entry speed ('full' policy)",
+    )
 
 
 class Communication(_Frozen):
@@ -699,6 +712,9 @@ class Scenario(_Frozen):
             # (left out at its defaults: the section came later, and every run before it
             # keeps its identity)
             data.pop("communication")
+        for name in ("speed_up_to_cross", "minor_gives_way"):  # (the same, for later fields)
+            if getattr(self.coordination, name) == Coordination.model_fields[name].default:
+                data["coordination"].pop(name)
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
 

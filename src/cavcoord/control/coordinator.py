@@ -35,6 +35,7 @@ from cavcoord.control.schedule import (
     headway,
     leaves_slot,
     merging_time,
+    quickest,
 )
 from cavcoord.control.trajectory import (
     DENSE_PROBES,
@@ -112,6 +113,9 @@ class ZoneEntry:
     # the speed to cross the merging zone with at least, where the limits allow (the 'full'
     # policy, `ZoneCoordinator.crossing_speed_mps`) [m/s]
     v_terminal_min: float | None = None
+    # whether a CAV that entered slower than v_terminal_min may speed up to cross at it, and
+    # is scheduled from the earliest arrival that allows (`ZoneCoordinator.speed_up`)
+    speed_up: bool = False
 
     @property
     def predecessor(self) -> Crossing | None:
@@ -178,7 +182,13 @@ def fifo_recursion(entry: ZoneEntry) -> float:
     conflicting = predecessor is not None and entry.zone.conflicting(
         predecessor.approach, entry.approach
     )
+    own = None
+    v_c = entry.v_terminal_min
+    if entry.speed_up and v_c is not None and entry.v0 < v_c:
+        own = entry.t0 + quickest(entry.pz - entry.p0, entry.v0, min(v_c, entry.limits.v_max),
+                                  entry.limits.u_max)  # fmt: skip
     tm = merging_time(
+        own=own,
         t0=entry.t0,
         v0=entry.v0,
         distance=entry.pz - entry.p0,
@@ -402,6 +412,7 @@ def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
                 t1, p1, v1, max(tm, earliest), entry.pz, entry.limits, entry.v_terminal_max,
                 accept=RearEndCheck(later), probes=DENSE_PROBES,
                 v_terminal_min=entry.v_terminal_min, resolution_s=DENSE_RESOLUTION_S,
+                speed_up=entry.speed_up,
             )  # fmt: skip
             return Trajectory(arcs + rest.arcs, f"recovery:{rest.case}", recovery_end=t1)
     return plan(
@@ -416,6 +427,7 @@ def energy_optimal(entry: ZoneEntry, tm: float) -> Trajectory:
         probes=DENSE_PROBES if entry.through_crossing else PROBES,
         v_terminal_min=entry.v_terminal_min,
         resolution_s=DENSE_RESOLUTION_S if entry.through_crossing else 1e-3,
+        speed_up=entry.speed_up,
     )
 
 
@@ -519,6 +531,8 @@ class ZoneCoordinator:
     # per approach, the speed its CAVs cross the merging zone with at least where the limits
     # allow (the 'full' policy; absent: free terminal speed) [m/s]
     crossing_speed_mps: dict[str, float] = field(default_factory=dict)
+    # CAVs that entered slower than the crossing speed may speed up to it (`ZoneEntry.speed_up`)
+    speed_up: bool = False
     # per CAV in the zone: how its trajectory continues past its merging time in what it
     # announces (the queue's crossings carry that); absent: it cruises at v_m
     _exits: dict[str, Announce] = field(default_factory=dict)
@@ -665,6 +679,7 @@ class ZoneCoordinator:
             through_crossing=self.through_crossing,
             reserved=self._reserved(approach, t0),
             v_terminal_min=self.crossing_speed_mps.get(approach),
+            speed_up=self.speed_up,
         )
 
     def _insert_earlier(self, entry: ZoneEntry):

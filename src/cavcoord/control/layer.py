@@ -81,7 +81,7 @@ from cavcoord.control.coordinator import (
     join_time,
     keeps_gap,
 )
-from cavcoord.control.schedule import Reservation, delta
+from cavcoord.control.schedule import Reservation, delta, quickest
 from cavcoord.control.trajectory import Arc, Limits, Trajectory, chain_arcs, with_exit
 from cavcoord.demand import vehicle_types
 from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT
@@ -183,6 +183,7 @@ def approach_of(zone_kind: str, route: str) -> str:
 YIELD_MARGIN_S = 0.3  # yield if an uncoordinated foe may be this close to our window [s]
 BRAKING_LEADER_MPS2 = 0.5  # a leader braking harder than this is assumed to go on (full) [m/s^2]
 WAITING_SPEED_MPS = 0.1  # ... and one slower than this before its merging zone waits there
+MINOR_MARGIN_S = 1.0  # `_hold_minor` holds a CAV this close to a priority CAV's window [s]
 GIVE_WAY_MARGIN_M = 2.0  # a minor-approach driver this far short of stopping still gives way
 
 CONFLICTS = {
@@ -296,6 +297,13 @@ class ControlLayer:
     # limit slow down before the zone when they may have to wait (`_slow_down`); the zone's
     # spec then names no priority approach (`build_control_layer`)
     priority_slow_down: bool = False
+    # coordination.speed_up_to_cross: a CAV that enters a zone slower than the crossing speed
+    # may speed up in the control zone to cross at it (`ZoneEntry.speed_up`; full policy)
+    speed_up: bool = False
+    # coordination.minor_gives_way: a CAV of a zone's minor approach that follows no plan is
+    # held short of its merging zone while a planned CAV of the priority approach may cross
+    # near its own passage, so those CAVs need not yield to it (`_hold_minor`; full policy)
+    minor_gives_way: bool = False
     # told (vehicle index, new mode) whenever a vehicle's mode changes, and (index, None) when
     # it leaves its zone: read-only, for a view such as the GUI's colours (None: nobody)
     mode_listener: Callable[[int, Mode | None], None] | None = None
@@ -466,6 +474,7 @@ class ControlLayer:
                         self._ceilings.append((code, rz.merge_end, nxt.control_start, arrival))
         self._capped: dict[int, tuple[float, float]] = {}
         self._next_ceiling = 0.0
+        self._held_minor: set[int] = set()  # held short of their merging zone (`_hold_minor`)
         # full policy: where no speed cap ends the zone, plans that would cross slower than
         # crossing_speed end at that speed if the limits allow (`trajectory.solve`)
         if self.full and self.crossing_speed:  # (None or 0: the free terminal speed)
@@ -474,6 +483,7 @@ class ControlLayer:
                     if rz.v_terminal_max is None:
                         floors = self.coordinators[rz.name].crossing_speed_mps
                         floors[rz.approach] = min(self.crossing_speed, rz.limits.v_max)
+                        self.coordinators[rz.name].speed_up = self.speed_up
         self._next_approach = 0.0
         self._network = (np.empty(0, dtype=np.int64), np.empty(0), np.empty(0))
         self._previous_of = _ByVehicle([], {})  # full policy: the speeds one step earlier
@@ -587,6 +597,8 @@ class ControlLayer:
             commands += self._braking_guard(index, speeds, leader, previous_speeds)
             if self._ceilings:
                 commands += self._ceiling(now)
+            if self.minor_gives_way:
+                commands += self._hold_minor(now)
         if self._waits:
             self._slow_down(index, positions, speeds)
         approach_due = bool(self._approaching) or (
@@ -652,6 +664,58 @@ class ControlLayer:
             ceiling = _ceiling_speed(arrival, decel, end - p - v * self.step_s)
             commands.append((self.vehicle_ids[k], ceiling, MODE_MAX_SPEED))
         return commands
+
+    def _hold_minor(self, now: float) -> list[tuple[str, float, int]]:
+        """A CAV of a minor approach (the ramp, the roundabout's entry) that follows no plan
+        and can still stop before its merging zone at |u_min| gets, as its maximum speed, the
+        profile that stops it there (`GIVE_WAY_MARGIN_M` short of it) while a planned CAV of
+        the priority approach may be in the merging zone near when it could be (W99 and
+        SUMO's right of way still act under it); given back once none is. The priority CAVs
+        then need not yield to it (`_gives_way`): without this, one CAV whose merging time
+        lay beyond what it could take made the circulating CAVs yield, and their followers
+        yield to them, the start of the roundabout's collapses."""
+        commands = []
+        index, positions, speeds = self._network
+        held = set()
+        for (zone, approach), group in self._uncoordinated.items():
+            priority = PRIORITY[self.coordinators[zone].spec.kind]
+            if priority is None or approach == priority or not group:
+                continue
+            windows = self._priority_windows(zone, priority)
+            for k, act in group.items():
+                j = self._slot.get(k)
+                if j is None or not self._is_cav[k]:
+                    continue
+                rz = act.route_zone
+                p, v = float(positions[j]), float(speeds[j])
+                room = rz.merge_start - p - v * self.step_s - GIVE_WAY_MARGIN_M
+                if room < 0.0 or v * v > -2.0 * self.u_min * room:
+                    continue  # it can no longer stop: the others' yield checks see it
+                length = rz.merge_end - rz.merge_start + self.vehicle_length
+                early = now + quickest(rz.merge_start - p, v, rz.limits.v_max, rz.limits.u_max)
+                late = now + quickest(rz.merge_start - p + length, v, rz.limits.v_max, 0.5)
+                if any(
+                    s - MINOR_MARGIN_S < late and e + MINOR_MARGIN_S > early for s, e in windows
+                ):
+                    held.add(k)
+                    cap = math.sqrt(max(-2.0 * self.u_min * room, 0.0))
+                    commands.append((self.vehicle_ids[k], cap, MODE_MAX_SPEED))
+        for k in self._held_minor - held:
+            if k in self._slot:
+                commands.append((self.vehicle_ids[k], self.cav_max_speed, MODE_MAX_SPEED))
+        self._held_minor = held
+        return commands
+
+    def _priority_windows(self, zone: str, priority: str) -> list[tuple[float, float]]:
+        """When the planned CAVs of a zone's priority approach occupy its merging zone [s]."""
+        windows = []
+        for act in self._controlled.values():
+            rz = act.route_zone
+            if rz.name != zone or rz.approach != priority or act.mode is Mode.HOLDING:
+                continue
+            length = rz.merge_end - rz.merge_start + self.vehicle_length
+            windows.append((act.plan.tm, act.plan.tm + length / max(act.plan.v_m, 0.5)))
+        return windows
 
     def _creep_guard(self, index, speeds, leader, previous_speeds) -> list[tuple[str, float, int]]:
         """Stop a vehicle that W99 lets creep into a stopped leader.
@@ -1440,6 +1504,8 @@ class ControlLayer:
         when that gap acceptance, which sees the CAV's approach, lets it; before, a stopped
         ramp CAV within 2 m of its line counted as one that cannot stop, and every main-road
         CAV yielded to it in turn."""
+        if k in self._held_minor:
+            return True  # held short of its merging zone (`_hold_minor`)
         reported = self.channel is not None and not self._is_cav[k]  # an HDV, as heard
         margins = self.margins if reported else None
         if margins is not None:  # the furthest along and fastest it may truly be
@@ -1842,4 +1908,6 @@ def build_control_layer(
         leader_tolerance_m=scenario.coordination.leader_tolerance_m,
         crossing_speed=scenario.coordination.crossing_speed_mps,
         priority_slow_down=slow_down,
+        speed_up=coordination.speed_up_to_cross,
+        minor_gives_way=coordination.minor_gives_way,
     )

@@ -23,6 +23,7 @@ Choices where the study is silent (documented in the README):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -178,9 +179,12 @@ def merging_time(
     phi: float,
     vehicle_length: float = 0.0,
     joins_lane: bool = False,
+    own: float | None = None,
 ) -> float:
-    """t_i^m of the recursion for a CAV entering at t0 with speed v0, ``distance`` from pz [s]."""
-    own = t0 + distance / max(v0, v_min)
+    """t_i^m of the recursion for a CAV entering at t0 with speed v0, ``distance`` from pz [s];
+    ``own`` replaces its own bound t0 + distance / v0 (a CAV that may speed up)."""
+    if own is None:
+        own = t0 + distance / max(v0, v_min)
     fastest = t0 + distance / v_max
     if predecessor is None:
         return max(own, fastest)
@@ -197,3 +201,14 @@ def merging_time(
     )
     cap = t0 + distance / v_min
     return max(min(predecessor.tm + h, cap), own, fastest)
+
+
+def quickest(distance: float, v0: float, v_top: float, accel: float) -> float:
+    """The least time to cover ``distance`` from v0, accelerating at ``accel`` up to v_top
+    and cruising there [s]."""
+    if v0 >= v_top:
+        return distance / max(v0, 1e-9)
+    run_up = (v_top * v_top - v0 * v0) / (2.0 * accel)
+    if run_up >= distance:
+        return (math.sqrt(v0 * v0 + 2.0 * accel * distance) - v0) / accel
+    return (v_top - v0) / accel + (distance - run_up) / v_top

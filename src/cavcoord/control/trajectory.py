@@ -528,15 +528,18 @@ def solve(
     limits: Limits,
     v_terminal_max: float | None = None,
     v_terminal_min: float | None = None,
+    speed_up: bool = False,
 ) -> Trajectory | None:
     """The optimal feasible trajectory reaching pz exactly at tm, or None if there is none.
 
     ``v_terminal_min``: a crossing speed to keep if the limits allow, up to the entry speed
-    v0 (a CAV is not asked to speed up for it). Where the optimum would cross slower, the
-    optimal trajectory with v(tm) fixed at that speed is returned instead if one is feasible;
-    if none is (a delayed CAV), the one fixed at the highest speed between the optimum's
-    terminal speed and the crossing speed that is (`_fastest_crossing`), and the optimum only
-    if none is: feasibility does not change, only the shape."""
+    v0 (a CAV is not asked to speed up for it; with ``speed_up`` it is, where its limits
+    allow: a CAV that entered slowly behind a queue crosses fast). Where the optimum would
+    cross slower, the optimal trajectory with v(tm) fixed at that speed is returned instead
+    if one is feasible; if none is (a delayed CAV), the one fixed at the highest speed
+    between the optimum's terminal speed and the crossing speed that is
+    (`_fastest_crossing`), and the optimum only if none is: feasibility does not change,
+    only the shape."""
     if tm - t0 <= 0:
         return None
     best: Trajectory | None = None
@@ -547,7 +550,11 @@ def solve(
             best = Trajectory(candidate.arcs, name)
         if name == "unconstrained":
             break  # the unconstrained optimum is the optimum when it is feasible
-    floor = None if v_terminal_min is None else min(v_terminal_min, v0, limits.v_max)
+    floor = None
+    if v_terminal_min is not None:  # (with ``speed_up`` also above the entry speed)
+        floor = (
+            min(v_terminal_min, limits.v_max) if speed_up else min(v_terminal_min, v0, limits.v_max)
+        )
     if best is not None and floor is not None and best.terminal_state()[1] < floor - TOL:
 
         def crossing_at(v_end: float) -> Trajectory | None:
@@ -649,6 +656,7 @@ def earliest_feasible(
     resolution_s: float = 1e-3,
     probes: tuple[float, ...] = PROBES,
     v_terminal_min: float | None = None,
+    speed_up: bool = False,
 ) -> Trajectory | None:
     """The feasible trajectory with the earliest merging time at or after ``tm_request``.
 
@@ -665,7 +673,7 @@ def earliest_feasible(
     within = []  # probes feasible within the limits alone (only for the dense search)
 
     def attempt(tm: float) -> Trajectory | None:
-        found = solve(t0, p0, v0, tm, pz, limits, v_terminal_max, v_terminal_min)
+        found = solve(t0, p0, v0, tm, pz, limits, v_terminal_max, v_terminal_min, speed_up)
         if found is None:
             return None
         if accept is None or accept(found):
@@ -740,6 +748,7 @@ def plan(
     probes: tuple[float, ...] = PROBES,
     v_terminal_min: float | None = None,
     resolution_s: float = 1e-3,
+    speed_up: bool = False,
 ) -> Trajectory:
     """The trajectory a CAV drives: optimal for tm_request if feasible, else the earliest later.
 
@@ -759,6 +768,7 @@ def plan(
         probes=probes,
         v_terminal_min=v_terminal_min,
         resolution_s=resolution_s,
+        speed_up=speed_up,
     )
     if found is None:
         raise InfeasibleError(
