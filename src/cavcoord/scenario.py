@@ -529,6 +529,20 @@ class Coordination(_Frozen):
         "limits allow, and is scheduled from the earliest arrival that allows; false: it "
         "crosses at most at its entry speed ('full' policy)",
     )
+    meter_next_zone: bool = Field(
+        False,
+        description="a CAV entering a zone whose next zone has conflicting approaches (the SRZ "
+        "before the roundabout) merges no earlier than lets it reach the next merging zone "
+        "when that zone's queue is clear, so that it takes its wait where it costs no "
+        "capacity ('full' policy)",
+    )
+    meter_slack_s: float = Field(
+        1.0,
+        ge=0,
+        le=30,
+        description="how much earlier than the next zone's queue clears a metered CAV may "
+        "arrive there (`meter_next_zone`) [s]",
+    )
 
 
 class Communication(_Frozen):
@@ -712,7 +726,7 @@ class Scenario(_Frozen):
             # (left out at its defaults: the section came later, and every run before it
             # keeps its identity)
             data.pop("communication")
-        for name in ("speed_up_to_cross", "minor_gives_way"):  # (the same, for later fields)
+        for name in ("speed_up_to_cross", "minor_gives_way", "meter_next_zone", "meter_slack_s"):
             if getattr(self.coordination, name) == Coordination.model_fields[name].default:
                 data["coordination"].pop(name)
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))

@@ -116,6 +116,10 @@ class ZoneEntry:
     # whether a CAV that entered slower than v_terminal_min may speed up to cross at it, and
     # is scheduled from the earliest arrival that allows (`ZoneCoordinator.speed_up`)
     speed_up: bool = False
+    # the earliest merging time the queue of the next zone on the route asks for (metering,
+    # `coordination.meter_next_zone`): where the scheduler's time is earlier, the plan merges
+    # at this time instead if one is feasible there (else at the scheduler's) [s]
+    not_before: float | None = None
 
     @property
     def predecessor(self) -> Crossing | None:
@@ -202,11 +206,13 @@ def fifo_recursion(entry: ZoneEntry) -> float:
         vehicle_length=entry.zone.vehicle_length_m,
         joins_lane=entry.zone.joins_lane,
     )
-    if not entry.reserved:
-        return tm
-    return clear_of_reservations(
-        tm, entry.t0, entry.v0, entry.pz - entry.p0, entry.reserved, _spacing(entry)
-    )
+    if entry.reserved:
+        tm = clear_of_reservations(
+            tm, entry.t0, entry.v0, entry.pz - entry.p0, entry.reserved, _spacing(entry)
+        )
+    if entry.not_before is not None and entry.not_before > tm:
+        return entry.not_before
+    return tm
 
 
 def _spacing(entry: ZoneEntry) -> Spacing:
@@ -556,6 +562,7 @@ class ZoneCoordinator:
         announce: Announce | None = None,
         skip: frozenset[str] = frozenset(),
         commit_end_m: float | None = None,
+        not_before: float | None = None,
     ) -> Admission:
         """Register a vehicle entering the control zone; a CAV gets its plan (once).
 
@@ -566,6 +573,8 @@ class ZoneCoordinator:
         it is committed to that up to ``commit_end_m`` (its checks hold that far);
         ``skip`` are queued vehicles the plan need not wait for (uncoordinated ones that give
         way to it by the rules). Every plan leaves room for the `reservations` of its time.
+        ``not_before`` is the earliest merging time the next zone's queue asks for
+        (`ZoneEntry.not_before`); where no plan is feasible at it, the plan ignores it.
 
         With the full policy (``through_crossing``) a CAV of the zone's priority approach
         first tries to go before the queued CAVs of the other approach that it can merge
@@ -594,9 +603,16 @@ class ZoneCoordinator:
             )
             if self.through_crossing:
                 entry = replace(entry, exit_rule=announce, commit_end_m=commit_end_m)
+            metered = entry
+            if not_before is not None:
+                metered = replace(entry, not_before=not_before)
             early = self.through_crossing and approach == self.spec.priority
             if early:
                 plan_, replans, resequenced = self._insert_earlier(entry)
+            if plan_ is None and metered is not entry:
+                plan_ = self.controller.plan(metered)
+                if plan_ is not None:
+                    entry = metered  # (re-plans start from it: they keep the bound)
             if plan_ is None:
                 plan_ = self.controller.plan(entry)
             if plan_ is not None and resequenced is None:

@@ -304,6 +304,12 @@ class ControlLayer:
     # held short of its merging zone while a planned CAV of the priority approach may cross
     # near its own passage, so those CAVs need not yield to it (`_hold_minor`; full policy)
     minor_gives_way: bool = False
+    # coordination.meter_next_zone: a CAV entering a zone whose next zone on its route has
+    # conflicting approaches (the SRZ before the roundabout) merges no earlier than lets it
+    # reach that zone's merging zone when its queue is clear, less `meter_slack_s`
+    # (`_not_before`; full policy)
+    meter_next_zone: bool = False
+    meter_slack_s: float = 1.0
     # told (vehicle index, new mode) whenever a vehicle's mode changes, and (index, None) when
     # it leaves its zone: read-only, for a view such as the GUI's colours (None: nobody)
     mode_listener: Callable[[int, Mode | None], None] | None = None
@@ -400,6 +406,28 @@ class ControlLayer:
                 for rz, nxt in zip(zones, [*zones[1:], None], strict=True):
                     self._announce[(route, rz.name)] = self._exit_rule(rz, nxt, v_after)
                     self._commit_end[(route, rz.name)] = None if nxt is None else nxt.control_start
+        # full policy with meter_next_zone: per (route, zone), the next zone it meters for
+        self._metered_by: dict[tuple[str, str], _RouteZone] = {}
+        # per metered zone: the vehicles between their zone before and it, with (predicted
+        # control-zone entry, predicted merging time) there; the routes that reach it first
+        # (their vehicles upstream of its control zone are predicted from their speeds)
+        self._expected: dict[str, dict[int, tuple[float, float]]] = {}
+        self._feeders: dict[str, list[tuple[int, _RouteZone]]] = {}
+        self._expecting: dict[int, str] = {}
+        if self.full and self.meter_next_zone:
+            for route, zones in self.route_zones.items():
+                for rz, nxt in zip(zones, zones[1:], strict=False):
+                    spec = self.coordinators[nxt.name].spec
+                    if any(nxt.approach in pair for pair in spec.conflicts):
+                        self._metered_by[(route, rz.name)] = nxt
+                        self._expected.setdefault(nxt.name, {})
+            codes = sorted(self.route_zones)
+            for name in self._expected:
+                self._feeders[name] = [
+                    (codes.index(route), zones[0])
+                    for route, zones in self.route_zones.items()
+                    if zones and zones[0].name == name
+                ]
         # full policy: per zone, the routes that reach it on its priority approach, whose
         # vehicles upstream of the control zone a CAV of the other approach leaves room for
         routes = sorted(self.route_zones)
@@ -1583,6 +1611,8 @@ class ControlLayer:
         kind = self.kinds[k]
         vid = self.vehicle_ids[k]
         commit_end = self._commit_end.get((route, rz.name))
+        if self._expecting.get(k) is not None:
+            self._expected[self._expecting.pop(k)].pop(k, None)
         crossing, plan, replans, requested = coordinator.enter(
             vid,
             kind,
@@ -1597,11 +1627,18 @@ class ControlLayer:
             announce=self._announce.get((route, rz.name)) if kind == "cav" else None,
             commit_end_m=commit_end,
             skip=self._skipped(rz) if kind == "cav" else frozenset(),
+            not_before=self._not_before(now, route, rz, position, speed) if kind == "cav" else None,
         )
         for other_id, new in replans.items():  # (planned CAVs not yet committed to their t^m)
             other = self.active.get(self._index_of[other_id])
             if other is not None and other.mode is Mode.PLANNED:
                 self._adopt(other, new, now, 1)
+        nxt = self._metered_by.get((route, rz.name))
+        if nxt is not None:  # where it will be in the next zone's order (`_predicted_slot`)
+            entry_s, own = self._arrival_model(now, rz, nxt, position, speed)(crossing.tm)
+            slot = self._predicted_slot(now, nxt, entry_s)
+            self._expected[nxt.name][k] = (entry_s, own if slot is None else max(own, slot))
+            self._expecting[k] = nxt.name
         case = "estimate"
         if kind == "cav":
             case = plan.case if plan is not None else "infeasible"
@@ -1640,6 +1677,101 @@ class ControlLayer:
             self._move(act, Mode.FREE, now)
             if self.full:
                 self._set_decel(k, -self.u_min)  # it drives W99 in the zone, like a switched CAV
+
+    def _not_before(self, now, route, rz: _RouteZone, position, speed) -> float | None:
+        """Metering (``meter_next_zone``): the earliest merging time at zone ``rz`` from
+        which the CAV, crossing it and flying its announced trajectory on, reaches the next
+        zone's merging zone no earlier than its predicted slot there, less ``meter_slack_s``;
+        None where that asks for no delay.
+
+        A CAV that must wait in the roundabout's 150 m control zone crosses slowly (it cannot
+        speed up there, and one that slows down cannot accelerate back within u_max), and the
+        CAVs behind it cannot cross faster: a burst of arrivals ends in a queue of crossings
+        at v_min, whose capacity is below the high volume's demand. Taken in the SRZ's
+        control zone instead, where 500 veh/h cross, the delay costs no capacity.
+
+        The predicted slot is a headway after the last of the next zone's FIFO order ahead
+        of it: the vehicles in its queue (at their merging times), those of this route
+        between the two zones (at their predicted arrivals, `_expected`), and those of the
+        other approaches upstream of its control zone that will enter it first (at their
+        present speeds), each a headway after the one before (`_predicted_slot`)."""
+        nxt = self._metered_by.get((route, rz.name))
+        if nxt is None:
+            return None
+        arrival = self._arrival_model(now, rz, nxt, position, speed)
+        lim = rz.limits
+        distance = rz.merge_start - position
+        v0 = max(speed, lim.v_min)
+        lo = now + distance / min(v0, lim.v_max)
+        entry0, _ = arrival(lo)
+        slot = self._predicted_slot(now, nxt, entry0)
+        if slot is None:
+            return None
+        target = slot - self.meter_slack_s
+        if arrival(lo)[1] >= target:
+            return None
+        hi = now + 3.0 * distance / (2.0 * lim.v_min + v0)  # the v_min bound (models.md 4.3)
+        if arrival(hi)[1] <= target:
+            return hi
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if arrival(mid)[1] < target else (lo, mid)
+        return hi
+
+    def _headway_at(self, nxt: _RouteZone) -> float:
+        """The headway of crossings at zone ``nxt`` at its crossing speed [s]."""
+        v_c = min(self.crossing_speed or nxt.limits.v_max, nxt.limits.v_max)
+        return (delta(v_c, self.gamma, self.phi) + self.vehicle_length) / v_c
+
+    def _arrival_model(self, now, rz: _RouteZone, nxt: _RouteZone, position, speed):
+        """For a merging time at ``rz``: when the CAV enters ``nxt``'s control zone and
+        reaches its merging zone, undelayed there. Through ``rz``'s merging zone at the
+        plan's terminal speed (the free-terminal-speed optimum's, (3 D / T - v0) / 2, within
+        [v_min, the zone's cap]), then at u_max towards the next zone's arrival speed, then
+        its control zone at the speed it entered with (plans do not accelerate there,
+        models.md 4.3)."""
+        lim = rz.limits
+        distance = rz.merge_start - position
+        v0 = max(speed, lim.v_min)
+        cap = rz.v_terminal_max or lim.v_max
+        v_next = self._arrival_speed(nxt)
+        accel = lim.u_max
+        crossing = rz.merge_end - rz.merge_start
+        stretch = nxt.control_start - rz.merge_end
+        control = nxt.merge_start - nxt.control_start
+
+        def arrival(tm: float) -> tuple[float, float]:
+            v_t = min(max(0.5 * (3.0 * distance / max(tm - now, 1e-6) - v0), lim.v_min), cap)
+            t = tm + crossing / v_t
+            if v_next <= v_t:
+                v_cz = v_t
+                t += stretch / v_t
+            else:
+                v_cz = min(v_next, math.sqrt(v_t * v_t + 2.0 * accel * stretch))
+                run_up = (v_cz * v_cz - v_t * v_t) / (2.0 * accel)
+                t += (v_cz - v_t) / accel + (stretch - run_up) / v_cz
+            return t, t + control / v_cz
+
+        return arrival
+
+    def _predicted_slot(self, now: float, nxt: _RouteZone, entry_s: float) -> float | None:
+        """The earliest merging time at zone ``nxt`` for a vehicle entering its control zone
+        at ``entry_s`` (`_not_before`); None if nothing is ahead of it."""
+        queue = self.coordinators[nxt.name].queue
+        h = self._headway_at(nxt)
+        last = max((c.tm for c in queue), default=-math.inf)
+        ahead = [v for v in self._expected[nxt.name].values() if v[0] < entry_s]
+        index, positions, speeds = self._network
+        codes = self._route_code[index]
+        for code, prz in self._feeders[nxt.name]:
+            for j in np.flatnonzero((codes == code) & (positions < prz.control_start)):
+                v = max(float(speeds[j]), prz.limits.v_min)
+                enter = now + (prz.control_start - float(positions[j])) / v
+                if enter < entry_s:
+                    ahead.append((enter, now + (prz.merge_start - float(positions[j])) / v))
+        for _enter, own in sorted(ahead):
+            last = max(own, last + h)
+        return None if last == -math.inf else last + h
 
     def _reach_merging(self, now, k, position, speed, merge_start) -> None:
         act = self.active.get(k)
@@ -1701,6 +1833,8 @@ class ControlLayer:
         self._approaching.pop(k, None)
         self._capped.pop(k, None)
         self._waiting_capped.discard(k)
+        if self._expecting.get(k) is not None:
+            self._expected[self._expecting.pop(k)].pop(k, None)
         act = self.active.get(k)
         if act is not None:
             self._leave_zone(act, math.nan, release=False)
@@ -1910,4 +2044,6 @@ def build_control_layer(
         priority_slow_down=slow_down,
         speed_up=coordination.speed_up_to_cross,
         minor_gives_way=coordination.minor_gives_way,
+        meter_next_zone=coordination.meter_next_zone,
+        meter_slack_s=coordination.meter_slack_s,
     )
