@@ -18,7 +18,7 @@ import tomllib
 from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
-from typing import Literal, TypeVar, get_args
+from typing import ClassVar, Literal, TypeVar, get_args
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -484,6 +484,15 @@ Policy = Literal["full", "legacy"]
 class Coordination(_Frozen):
     """How CAVs are coordinated in their control zones (README, "Coordination")."""
 
+    # fields added later, at the values that reproduce the behaviour before them: at these
+    # values they are left out of the scenario's hash, so runs made before them keep theirs
+    BEFORE: ClassVar[dict[str, object]] = {
+        "meter_next_zone": False,
+        "meter_slack_s": 1.0,
+        "minor_gives_way": False,
+        "speed_up_to_cross": False,
+    }
+
     policy: Policy = Field(
         "full",
         description="'full': a planned CAV behind a CAV on a compatible plan keeps its plan, "
@@ -517,20 +526,20 @@ class Coordination(_Frozen):
         "first where they can, the order used from 2026-12-13 to 2026-12-18)",
     )
     minor_gives_way: bool = Field(
-        False,
+        True,
         description="a CAV of a zone's minor approach (ramp, roundabout entry) that follows no "
         "plan is held short of the merging zone while a planned CAV of the priority approach "
         "may cross near its passage, and those CAVs do not yield to it ('full' policy)",
     )
     speed_up_to_cross: bool = Field(
-        False,
+        True,
         description="a CAV that enters a control zone slower than the crossing speed (behind a "
         "queue) may speed up in the zone to cross the merging zone at that speed where its "
         "limits allow, and is scheduled from the earliest arrival that allows; false: it "
         "crosses at most at its entry speed ('full' policy)",
     )
     meter_next_zone: bool = Field(
-        False,
+        True,
         description="a CAV entering a zone whose next zone has conflicting approaches (the SRZ "
         "before the roundabout) merges no earlier than lets it reach the next merging zone "
         "when that zone's queue is clear, so that it takes its wait where it costs no "
@@ -726,8 +735,8 @@ class Scenario(_Frozen):
             # (left out at its defaults: the section came later, and every run before it
             # keeps its identity)
             data.pop("communication")
-        for name in ("speed_up_to_cross", "minor_gives_way", "meter_next_zone", "meter_slack_s"):
-            if getattr(self.coordination, name) == Coordination.model_fields[name].default:
+        for name, before in Coordination.BEFORE.items():
+            if getattr(self.coordination, name) == before:
                 data["coordination"].pop(name)
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()

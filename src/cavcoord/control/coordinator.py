@@ -613,6 +613,8 @@ class ZoneCoordinator:
                 plan_ = self.controller.plan(metered)
                 if plan_ is not None:
                     entry = metered  # (re-plans start from it: they keep the bound)
+                    if plan_.tm_requested == not_before:  # the bound, not the FIFO time
+                        plan_ = replace(plan_, case=f"metered:{plan_.case}")
             if plan_ is None:
                 plan_ = self.controller.plan(entry)
             if plan_ is not None and resequenced is None:

@@ -60,6 +60,7 @@ may brake up to the emergency deceleration when its leader forces it to.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -183,6 +184,7 @@ def approach_of(zone_kind: str, route: str) -> str:
 YIELD_MARGIN_S = 0.3  # yield if an uncoordinated foe may be this close to our window [s]
 BRAKING_LEADER_MPS2 = 0.5  # a leader braking harder than this is assumed to go on (full) [m/s^2]
 WAITING_SPEED_MPS = 0.1  # ... and one slower than this before its merging zone waits there
+RATE_WINDOW_S = 300.0  # metering: the feeder flows are counted over this last stretch [s]
 MINOR_MARGIN_S = 1.0  # `_hold_minor` holds a CAV this close to a priority CAV's window [s]
 GIVE_WAY_MARGIN_M = 2.0  # a minor-approach driver this far short of stopping still gives way
 
@@ -414,6 +416,9 @@ class ControlLayer:
         self._expected: dict[str, dict[int, tuple[float, float]]] = {}
         self._feeders: dict[str, list[tuple[int, _RouteZone]]] = {}
         self._expecting: dict[int, str] = {}
+        # per feeder route: when its vehicles appeared in the network (the last RATE_WINDOW_S)
+        self._insertions: dict[int, deque[float]] = {}
+        self._first_seen = math.nan  # when the layer first saw the network [s]
         if self.full and self.meter_next_zone:
             for route, zones in self.route_zones.items():
                 for rz, nxt in zip(zones, zones[1:], strict=False):
@@ -428,6 +433,8 @@ class ControlLayer:
                     for route, zones in self.route_zones.items()
                     if zones and zones[0].name == name
                 ]
+                for code, _ in self._feeders[name]:
+                    self._insertions[code] = deque()
         # full policy: per zone, the routes that reach it on its priority approach, whose
         # vehicles upstream of the control zone a CAV of the other approach leaves room for
         routes = sorted(self.route_zones)
@@ -595,6 +602,8 @@ class ControlLayer:
         """
         self._network = (index, positions, speeds)
         if index is not self._index_seen:  # the loop builds a new array when the set changes
+            if self._insertions:
+                self._count_insertions(now, index)
             self._slot = dict(zip(index.tolist(), range(len(index)), strict=True))
             self._index_seen = index
         if self.full:
@@ -1718,6 +1727,25 @@ class ControlLayer:
             lo, hi = (mid, hi) if arrival(mid)[1] < target else (lo, mid)
         return hi
 
+    def _count_insertions(self, now: float, index: np.ndarray) -> None:
+        """Record the feeder routes' vehicles that appeared since the last step."""
+        if math.isnan(self._first_seen):
+            self._first_seen = now
+        new = np.setdiff1d(index, self._index_seen, assume_unique=True)
+        for code in self._route_code[new].tolist():
+            times = self._insertions.get(code)
+            if times is not None:
+                times.append(now)
+
+    def _feeder_rate(self, code: int, now: float) -> float:
+        """The flow of a feeder route over the last `RATE_WINDOW_S` (at least a vehicle a
+        minute, over at least the first minute) [veh/s]."""
+        times = self._insertions[code]
+        while times and times[0] < now - RATE_WINDOW_S:
+            times.popleft()
+        seen = min(RATE_WINDOW_S, max(now - self._first_seen, 60.0)) if times else 60.0
+        return max(len(times), 1) / seen
+
     def _headway_at(self, nxt: _RouteZone) -> float:
         """The headway of crossings at zone ``nxt`` at its crossing speed [s]."""
         v_c = min(self.crossing_speed or nxt.limits.v_max, nxt.limits.v_max)
@@ -1769,6 +1797,17 @@ class ControlLayer:
                 enter = now + (prz.control_start - float(positions[j])) / v
                 if enter < entry_s:
                     ahead.append((enter, now + (prz.merge_start - float(positions[j])) / v))
+        for code, prz in self._feeders[nxt.name]:
+            # and those not yet seen that will enter first, at the flow measured on their road
+            # (inserted at its start at its limit; the adjacent road's 200 m show a vehicle
+            # some 10 s before the roundabout, a CAV entering the SRZ's control zone is 20 s
+            # from it)
+            v = prz.limits.v_max
+            rate = self._feeder_rate(code, now)
+            unseen = round(rate * max(entry_s - prz.control_start / v - now, 0.0))
+            for i in range(unseen):
+                inserted = now + (i + 0.5) / rate
+                ahead.append((inserted + prz.control_start / v, inserted + prz.merge_start / v))
         for _enter, own in sorted(ahead):
             last = max(own, last + h)
         return None if last == -math.inf else last + h
