@@ -99,12 +99,18 @@ def test_the_margins_cover_every_heard_state():
 
 
 def test_perfect_communication_keeps_every_scenario_hash():
-    from cavcoord.scenario import load_scenario
+    from cavcoord.scenario import Coordination, load_scenario
 
     scenario = load_scenario("mcity")
     assert scenario.communication.perfect
     stored = "47267409e946a1b656b8ebc674ee4a55701a3e8450b7ebe20e8cb091c56cf779"
-    assert scenario.content_hash() == stored  # the hash before the section existed
+    # the hash before the section existed, with the coordination rules that came after it
+    # at the values that reproduce the behaviour before them (`Coordination.BEFORE`); at
+    # their defaults the runs differ, and so does the hash
+    before = [f"coordination.{k}={str(v).lower()}" for k, v in Coordination.BEFORE.items()]
+    assert with_settings(scenario, before).content_hash() == stored
+    assert scenario.content_hash() != stored
+    scenario = with_settings(scenario, before)
     faulty = with_settings(scenario, ["communication.delay_s=0.5"])
     assert not faulty.communication.perfect and faulty.content_hash() != stored
 
