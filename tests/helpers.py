@@ -1,7 +1,8 @@
-"""Small builders shared by the SUMO tests."""
+"""Small builders shared by the tests."""
 
 from __future__ import annotations
 
+import numpy as np
 import pandas as pd
 
 from cavcoord.network import ROUTE_MAIN
@@ -30,4 +31,31 @@ def lone_vehicle(kind: str = "hdv", route: str = ROUTE_MAIN) -> pd.DataFrame:
             "cav_draw": [0.5],
             "kind": [kind],
         }
+    )
+
+
+GAMMA, PHI, LENGTH, U_MIN = 1.5, 1.2, 5.0, -3.0  # the built-in scenario's vehicles
+
+
+def control_layer(kinds, routes, route_zones, zones, policy="full", controller=None, **options):
+    """A control layer without SUMO: vehicles named by kind and index, the built-in vehicles'
+    constants, 0.1 s steps."""
+    from cavcoord.control.coordinator import OptimalCoordination
+    from cavcoord.control.layer import ControlLayer
+
+    return ControlLayer(
+        zones=list(zones),
+        route_zones=route_zones,
+        vehicle_ids=np.array([f"{kind}{i}" for i, kind in enumerate(kinds)]),
+        routes=np.array(routes),
+        kinds=np.array(kinds),
+        step_s=0.1,
+        gamma=GAMMA,
+        phi=PHI,
+        vehicle_length=LENGTH,
+        u_min=U_MIN,
+        srz_approach_decel=2.4,
+        policy=policy,
+        controller=controller or OptimalCoordination(),
+        **options,
     )

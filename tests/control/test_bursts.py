@@ -9,19 +9,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import GAMMA, LENGTH, PHI, U_MIN, control_layer
 
 from cavcoord.control.coordinator import OptimalCoordination, ZoneCoordinator, ZoneSpec
 from cavcoord.control.layer import (
     GIVE_WAY_MARGIN_M,
     MODE_MAX_SPEED,
-    ControlLayer,
     Mode,
     _RouteZone,
 )
 from cavcoord.control.schedule import quickest
 from cavcoord.control.trajectory import Limits
 
-GAMMA, PHI, LENGTH, U_MIN = 1.5, 1.2, 5.0, -3.0
 FAST = Limits(U_MIN, 1.5, 5.0, 40.0)
 RING = Limits(U_MIN, 1.5, 5.0, 25.0)
 SRZ = ZoneSpec("speed_reduction", "speed_reduction", 120.0, vehicle_length_m=LENGTH)
@@ -49,23 +48,7 @@ CIRCULATING = [_RouteZone("roundabout", "circulating", 50.0, 200.0, 215.0, RING,
 
 
 def _layer(kinds, routes, route_zones, zones, **options):
-    return ControlLayer(
-        zones=list(zones),
-        route_zones=route_zones,
-        vehicle_ids=np.array([f"{kind}{i}" for i, kind in enumerate(kinds)]),
-        routes=np.array(routes),
-        kinds=np.array(kinds),
-        step_s=0.1,
-        gamma=GAMMA,
-        phi=PHI,
-        vehicle_length=LENGTH,
-        u_min=U_MIN,
-        srz_approach_decel=2.4,
-        policy="full",
-        controller=OptimalCoordination(),
-        crossing_speed=20.0,
-        **options,
-    )
+    return control_layer(kinds, routes, route_zones, zones, crossing_speed=20.0, **options)
 
 
 def _step(layer, now, present, positions, speeds):

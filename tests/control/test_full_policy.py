@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 import pytest
+from helpers import GAMMA, LENGTH, PHI, U_MIN, control_layer
 
 from cavcoord.control.coordinator import OptimalCoordination, ZoneCoordinator, ZoneSpec
 from cavcoord.control.layer import (
@@ -20,7 +21,6 @@ from cavcoord.control.layer import (
     MODE_PLAN,
     MODE_RELEASE,
     TRANSITIONS,
-    ControlLayer,
     Mode,
     _Active,
     _RouteZone,
@@ -29,7 +29,6 @@ from cavcoord.control.schedule import delta, headway
 from cavcoord.control.trajectory import Limits
 from cavcoord.metrics import coverage
 
-GAMMA, PHI, LENGTH, U_MIN = 1.5, 1.2, 5.0, -3.0
 LIMITS = Limits(U_MIN, 1.5, 5.0, 40.0)
 # as built for the corridor: the main road (40 m/s) is the merge's priority approach
 MERGE = ZoneSpec(
@@ -44,22 +43,8 @@ RAMP = [_RouteZone("merge", "ramp", 83.0, 233.0, 263.0, LIMITS, None)]
 
 
 def _layer(policy, kinds, routes, controller=None, zones=(MERGE, SRZ), **options):
-    return ControlLayer(
-        zones=list(zones),
-        route_zones={"main": MAIN, "ramp": RAMP},
-        vehicle_ids=np.array([f"{kind}{i}" for i, kind in enumerate(kinds)]),
-        routes=np.array(routes),
-        kinds=np.array(kinds),
-        step_s=0.1,
-        gamma=GAMMA,
-        phi=PHI,
-        vehicle_length=LENGTH,
-        u_min=U_MIN,
-        srz_approach_decel=2.4,
-        policy=policy,
-        controller=controller or OptimalCoordination(),
-        **options,
-    )
+    route_zones = {"main": MAIN, "ramp": RAMP}
+    return control_layer(kinds, routes, route_zones, zones, policy, controller, **options)
 
 
 def _step(layer, now, present, positions, speeds, leaders):
