@@ -484,8 +484,9 @@ Policy = Literal["full", "legacy"]
 class Coordination(_Frozen):
     """How CAVs are coordinated in their control zones (README, "Coordination")."""
 
-    # fields added later, at the values that reproduce the behaviour before them: at these
-    # values they are left out of the scenario's hash, so runs made before them keep theirs
+    # fields added later, at the values that reproduce the behaviour before them (their
+    # defaults): at these values they are left out of the scenario's hash, so runs made
+    # before them keep theirs
     BEFORE: ClassVar[dict[str, object]] = {
         "meter_next_zone": False,
         "meter_slack_s": 1.0,
@@ -526,20 +527,20 @@ class Coordination(_Frozen):
         "first where they can, the order used from 2026-12-13 to 2026-12-18)",
     )
     minor_gives_way: bool = Field(
-        True,
+        False,
         description="a CAV of a zone's minor approach (ramp, roundabout entry) that follows no "
         "plan is held short of the merging zone while a planned CAV of the priority approach "
         "may cross near its passage, and those CAVs do not yield to it ('full' policy)",
     )
     speed_up_to_cross: bool = Field(
-        True,
+        False,
         description="a CAV that enters a control zone slower than the crossing speed (behind a "
         "queue) may speed up in the zone to cross the merging zone at that speed where its "
         "limits allow, and is scheduled from the earliest arrival that allows; false: it "
         "crosses at most at its entry speed ('full' policy)",
     )
     meter_next_zone: bool = Field(
-        True,
+        False,
         description="a CAV entering a zone whose next zone has conflicting approaches (the SRZ "
         "before the roundabout) merges no earlier than lets it reach the next merging zone "
         "when that zone's queue is clear, so that it takes its wait where it costs no "
