@@ -32,6 +32,16 @@ from cavcoord.scenario import POLICIES, ScenarioError, load_scenario, with_polic
 TARGETS = {"low": 0.95, "medium": 0.95, "high": 0.90}
 
 
+ZONES = ("merge", "speed_reduction", "roundabout")
+
+
+def _zone_order(zone: str) -> tuple[int, str]:
+    """The built-in corridor's zones in their order, then any others by name, then 'all'."""
+    if zone == "all":
+        return (len(ZONES) + 1, zone)
+    return (ZONES.index(zone), zone) if zone in ZONES else (len(ZONES), zone)
+
+
 def _run(
     policy: str, volume: str, seed: int, duration: float, folder: str, settings: list[str]
 ) -> dict:
@@ -105,6 +115,8 @@ def main() -> None:
     for policy in policies:
         shares = totals.loc[policy, "share"].unstack("zone")
         shares = shares.reindex(index=[v for v in volumes if v in shares.index])
+        # zones in the corridor's order, whichever run finished first
+        shares = shares[sorted(shares.columns, key=_zone_order)]
         print(f"policy {policy}:")
         print(markdown_table((100 * shares).round(1).reset_index()))
         per_seed = table[(table.policy == policy) & (table.zone == "all")]

@@ -104,14 +104,18 @@ def test_perfect_communication_keeps_every_scenario_hash():
     scenario = load_scenario("mcity")
     assert scenario.communication.perfect
     stored = "47267409e946a1b656b8ebc674ee4a55701a3e8450b7ebe20e8cb091c56cf779"
-    # the hash before the section existed; so for the coordination rules that came after it,
-    # at the values that reproduce the behaviour before them (`Coordination.BEFORE`, their
-    # defaults), and not at others
-    assert scenario.content_hash() == stored
-    for name, before in Coordination.BEFORE.items():
-        assert getattr(scenario.coordination, name) == before
-        other = "true" if before is False else "2"
-        assert with_settings(scenario, [f"coordination.{name}={other}"]).content_hash() != stored
+    # the hash before the section existed, with the coordination rules that came after it
+    # at the values that reproduce the behaviour before them (`Coordination.BEFORE`); at
+    # their defaults the runs differ, and so does the hash
+    before = [f"coordination.{k}={str(v).lower()}" for k, v in Coordination.BEFORE.items()]
+    assert with_settings(scenario, before).content_hash() == stored
+    assert scenario.content_hash() != stored
+    for name, value in Coordination.BEFORE.items():  # each rule that changed counts
+        if getattr(scenario.coordination, name) == value:
+            continue  # (the slack: the same, and it acts only with the metering)
+        rest = [b for b in before if not b.startswith(f"coordination.{name}=")]
+        assert with_settings(scenario, rest).content_hash() != stored
+    scenario = with_settings(scenario, before)
     faulty = with_settings(scenario, ["communication.delay_s=0.5"])
     assert not faulty.communication.perfect and faulty.content_hash() != stored
 

@@ -484,14 +484,15 @@ Policy = Literal["full", "legacy"]
 class Coordination(_Frozen):
     """How CAVs are coordinated in their control zones (README, "Coordination")."""
 
-    # fields added later, at the values that reproduce the behaviour before them (their
-    # defaults): at these values they are left out of the scenario's hash, so runs made
-    # before them keep theirs
+    # fields added later, at the values that reproduce the behaviour before them: at these
+    # values they are left out of the scenario's hash, so runs made before them keep theirs
+    # (at their defaults the runs differ, and so does the hash)
     BEFORE: ClassVar[dict[str, object]] = {
         "meter_next_zone": False,
         "meter_slack_s": 1.0,
         "minor_gives_way": False,
         "speed_up_to_cross": False,
+        "accelerate_through": False,
     }
 
     policy: Policy = Field(
@@ -527,20 +528,27 @@ class Coordination(_Frozen):
         "first where they can, the order used from 2026-12-13 to 2026-12-18)",
     )
     minor_gives_way: bool = Field(
-        False,
+        True,
         description="a CAV of a zone's minor approach (ramp, roundabout entry) that follows no "
         "plan is held short of the merging zone while a planned CAV of the priority approach "
         "may cross near its passage, and those CAVs do not yield to it ('full' policy)",
     )
     speed_up_to_cross: bool = Field(
-        False,
+        True,
         description="a CAV that enters a control zone slower than the crossing speed (behind a "
         "queue) may speed up in the zone to cross the merging zone at that speed where its "
         "limits allow, and is scheduled from the earliest arrival that allows; false: it "
         "crosses at most at its entry speed ('full' policy)",
     )
+    accelerate_through: bool = Field(
+        True,
+        description="a CAV that crosses the merge's or the roundabout's merging zone slower than "
+        "the speed after it accelerates at u_max from its merging time on, and the headways "
+        "are the time its announced trajectory takes to clear the zone; false: it crosses at "
+        "its terminal speed, as study.md 4.4 says ('full' policy)",
+    )
     meter_next_zone: bool = Field(
-        False,
+        True,
         description="a CAV entering a zone whose next zone has conflicting approaches (the SRZ "
         "before the roundabout) merges no earlier than lets it reach the next merging zone "
         "when that zone's queue is clear, so that it takes its wait where it costs no "

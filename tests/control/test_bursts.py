@@ -2,8 +2,8 @@
 arrivals (docs/coordination.md, "The seventh session"), without SUMO: the SRZ meters CAVs for
 the roundabout's predicted order, a minor-approach CAV without a plan is held short of its
 merging zone instead of making the priority approach yield to it, and a CAV that entered
-slowly may speed up to cross fast. Each is also run with its field off, where the old
-behaviour must show."""
+slowly may speed up to cross fast, and a slow CAV accelerates through the merging zone.
+Each is also run with its field off, where the old behaviour must show."""
 
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ from cavcoord.control.layer import (
     Mode,
     _RouteZone,
 )
-from cavcoord.control.schedule import quickest
-from cavcoord.control.trajectory import Limits
+from cavcoord.control.schedule import Crossing, headway, quickest
+from cavcoord.control.trajectory import Limits, with_exit
 
 FAST = Limits(U_MIN, 1.5, 5.0, 40.0)
 RING = Limits(U_MIN, 1.5, 5.0, 25.0)
@@ -221,3 +221,75 @@ def test_a_held_cav_gets_its_speed_back_once_the_priority_crossing_is_past():
     commands = _step(layer, after, [0, 1], [440.0, 225.0], [30.0, 0.5])
     assert ("cav1", layer.cav_max_speed, MODE_MAX_SPEED) in commands
     assert 1 not in layer._held_minor
+
+
+# ------------------------------------------------------- accelerating through the zone
+
+
+def _slow_crossing(accelerate_through):
+    """A ramp CAV crossing the merge's merging zone (30 m) at 5 m/s, as it announces it: with
+    ``accelerate_through`` it accelerates at u_max from its merging time towards 28.2 m/s."""
+    plan = _slow_entry(False)  # crosses at its entry speed, 8 m/s
+    trajectory = with_exit(plan.trajectory, 264.0, None, 28.2, 2.4, 3.0, 1.5, accelerate_through)
+    return plan, trajectory
+
+
+def test_a_cav_that_accelerates_through_the_zone_announces_it_from_its_merging_time():
+    plan, through = _slow_crossing(True)
+    _, before = _slow_crossing(False)
+    tm, v_m = plan.tm, plan.v_m
+    assert through.speed_at(tm + 2.0) == pytest.approx(v_m + 3.0)
+    assert before.speed_at(tm + 2.0) == pytest.approx(v_m)  # study.md 4.4: at v_m through it
+    # both reach 28.2 m/s and keep it; the accelerating one clears the 30 m zone sooner
+    assert through.speed_at(tm + 30.0) == pytest.approx(28.2)
+    clear = (-v_m + (v_m**2 + 2 * 1.5 * 30.0) ** 0.5) / 1.5
+    assert through.time_at(264.0, tm, tm + 60.0) == pytest.approx(tm + clear, abs=1e-6)
+    assert before.time_at(264.0, tm, tm + 60.0) == pytest.approx(tm + 30.0 / v_m, abs=1e-6)
+
+
+def test_headways_after_an_accelerating_crossing_are_its_clearing_times():
+    plan, through = _slow_crossing(True)
+    crossing = Crossing("r", "cav", "ramp", plan.tm, plan.v_m, through, 234.0)
+    v_m = plan.v_m
+    constant = headway(crossing, True, 20.0, 30.0, GAMMA, PHI, 5.0, LENGTH, True)
+    exact = headway(crossing, True, 20.0, 30.0, GAMMA, PHI, 5.0, LENGTH, True, exact=True)
+    # max(S, delta + l) = 30 m: at 8 m/s 3.75 s; accelerating at 1.5 m/s^2 about 2.6 s
+    assert constant == pytest.approx(30.0 / v_m)
+    assert exact == pytest.approx((-v_m + (v_m**2 + 2 * 1.5 * 30.0) ** 0.5) / 1.5, abs=1e-6)
+    # an HDV (no announced trajectory) keeps the constant-speed estimate
+    hdv = Crossing("h", "hdv", "ramp", plan.tm, v_m)
+    assert headway(hdv, True, 20.0, 30.0, GAMMA, PHI, 5.0, LENGTH, True, exact=True) == constant
+
+
+def _main_behind_slow_ramp(accelerate_through):
+    """A slow ramp CAV (8 m/s, merging at 18.75 s) is planned first; a main-road CAV enters
+    10 s later at 20 m/s, early enough to wait for it."""
+    coordinator = ZoneCoordinator(MERGE, OptimalCoordination(), GAMMA, PHI, through_crossing=True)
+    coordinator.accelerate_through = accelerate_through
+
+    def announce(trajectory):
+        return with_exit(trajectory, 264.0, None, 28.2, 2.4, 3.0, 1.5, accelerate_through)
+
+    def announce_main(trajectory):
+        return with_exit(trajectory, 430.0, None, 28.2, 2.4, 3.0, 1.5, accelerate_through)
+
+    coordinator.enter("r", "cav", "ramp", 0.0, 84.0, 8.0, 234.0, FAST, join_m=30.0,
+                      announce=announce)  # fmt: skip
+    _, plan, _, _ = coordinator.enter(
+        "m", "cav", "main", 10.0, 251.0, 20.0, 400.0, FAST, announce=announce_main
+    )
+    return coordinator, plan
+
+
+def test_a_cav_behind_an_accelerating_crossing_merges_sooner_and_never_inside_it():
+    coordinator, plan = _main_behind_slow_ramp(True)
+    _, before = _main_behind_slow_ramp(False)
+    ramp = coordinator.queue[0]
+    assert plan is not None and before is not None
+    assert not plan.case.startswith("resequenced")
+    assert ramp.vehicle_id == "r" and ramp.tm == pytest.approx(18.75)
+    assert plan.tm < before.tm - 0.5
+    # the ramp CAV has left the merging zone (30 m past its entry) when the main-road CAV
+    # enters it, on the trajectory it announced and flies
+    assert ramp.trajectory.position_at(plan.tm) >= ramp.pz + 30.0 - 1e-6
+    assert not plan.trajectory.violations(FAST)

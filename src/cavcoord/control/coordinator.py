@@ -30,6 +30,7 @@ from cavcoord.control.schedule import (
     Reservation,
     Spacing,
     clear_of_reservations,
+    clearing_time,
     delta,
     hdv_estimate,
     headway,
@@ -120,6 +121,9 @@ class ZoneEntry:
     # `coordination.meter_next_zone`): where the scheduler's time is earlier, the plan merges
     # at this time instead if one is feasible there (else at the scheduler's) [s]
     not_before: float | None = None
+    # whether CAVs accelerate through the merging zone (`ZoneCoordinator.accelerate_through`):
+    # headways are then the announced trajectories' clearing times
+    accelerate_through: bool = False
 
     @property
     def predecessor(self) -> Crossing | None:
@@ -205,6 +209,7 @@ def fifo_recursion(entry: ZoneEntry) -> float:
         phi=entry.phi,
         vehicle_length=entry.zone.vehicle_length_m,
         joins_lane=entry.zone.joins_lane,
+        exact=entry.accelerate_through,
     )
     if entry.reserved:
         tm = clear_of_reservations(
@@ -225,6 +230,7 @@ def _spacing(entry: ZoneEntry) -> Spacing:
         entry.limits.v_min,
         zone.vehicle_length_m,
         zone.joins_lane,
+        entry.accelerate_through,
     )
 
 
@@ -341,6 +347,12 @@ def joined_lane_from(entry: ZoneEntry, candidate: Trajectory, crossed: Crossing)
     approach too would hold a ramp CAV behind a faster main-road one to up to 6.6 m more
     than the recursion's headway, while it is still on its own lane: measured at 100 %, the
     high volume, seed 1, the first 30 min, 39 of 632 accepted merge plans.)"""
+    if entry.accelerate_through:  # (crossings are not at constant speed then)
+        if entry.approach == entry.zone.through:
+            return crossed.tm + clearing_time(crossed, crossed.join_m)
+        own = candidate if entry.exit_rule is None else entry.exit_rule(candidate)
+        mine = Crossing("", "cav", entry.approach, candidate.tm, 0.0, own, entry.pz)
+        return candidate.tm + clearing_time(mine, entry.join_m)
     if entry.approach == entry.zone.through:
         return join_time(crossed.tm, crossed.join_m, crossed.v_m)
     return join_time(candidate.tm, entry.join_m, candidate.terminal_state()[1])
@@ -539,6 +551,8 @@ class ZoneCoordinator:
     crossing_speed_mps: dict[str, float] = field(default_factory=dict)
     # CAVs that entered slower than the crossing speed may speed up to it (`ZoneEntry.speed_up`)
     speed_up: bool = False
+    # CAVs accelerate through the merging zone (`ZoneEntry.accelerate_through`)
+    accelerate_through: bool = False
     # per CAV in the zone: how its trajectory continues past its merging time in what it
     # announces (the queue's crossings carry that); absent: it cruises at v_m
     _exits: dict[str, Announce] = field(default_factory=dict)
@@ -698,6 +712,7 @@ class ZoneCoordinator:
             reserved=self._reserved(approach, t0),
             v_terminal_min=self.crossing_speed_mps.get(approach),
             speed_up=self.speed_up,
+            accelerate_through=self.accelerate_through,
         )
 
     def _insert_earlier(self, entry: ZoneEntry):

@@ -306,6 +306,10 @@ class ControlLayer:
     # held short of its merging zone while a planned CAV of the priority approach may cross
     # near its own passage, so those CAVs need not yield to it (`_hold_minor`; full policy)
     minor_gives_way: bool = False
+    # coordination.accelerate_through: a CAV slower than the speed after its merging zone
+    # accelerates from its merging time on, through the merging zone (`with_exit`), and the
+    # headways are its announced clearing times (`schedule.headway`; full policy)
+    accelerate_through: bool = False
     # coordination.meter_next_zone: a CAV entering a zone whose next zone on its route has
     # conflicting approaches (the SRZ before the roundabout) merges no earlier than lets it
     # reach that zone's merging zone when its queue is clear, less `meter_slack_s`
@@ -519,6 +523,11 @@ class ControlLayer:
                         floors = self.coordinators[rz.name].crossing_speed_mps
                         floors[rz.approach] = min(self.crossing_speed, rz.limits.v_max)
                         self.coordinators[rz.name].speed_up = self.speed_up
+        if self.full and self.accelerate_through:
+            for zones in self.route_zones.values():
+                for rz in zones:
+                    if rz.v_terminal_max is None:
+                        self.coordinators[rz.name].accelerate_through = True
         self._next_approach = 0.0
         self._network = (np.empty(0, dtype=np.int64), np.empty(0), np.empty(0))
         self._previous_of = _ByVehicle([], {})  # full policy: the speeds one step earlier
@@ -560,8 +569,12 @@ class ControlLayer:
         else:
             v_next, start = self._arrival_speed(nxt), nxt.control_start
 
+        through = self.accelerate_through and rz.v_terminal_max is None
+
         def extend(trajectory: Trajectory) -> Trajectory:
-            return with_exit(trajectory, rz.merge_end, start, v_next, decel, -self.u_min, accel)
+            return with_exit(
+                trajectory, rz.merge_end, start, v_next, decel, -self.u_min, accel, through
+            )
 
         return extend
 
@@ -858,7 +871,7 @@ class ControlLayer:
             u = (v - act.last_speed) / self.step_s
             act.effort += 0.5 * u * u * self.step_s
             planned = self.controller.speed_command(act.plan, now + self.step_s)
-        elif mode is Mode.HOLDING:
+        elif mode is Mode.HOLDING or self.accelerate_through:
             planned = act.announced.speed_at(now + self.step_s)
         else:
             planned = act.plan.v_m
@@ -2083,6 +2096,7 @@ def build_control_layer(
         priority_slow_down=slow_down,
         speed_up=coordination.speed_up_to_cross,
         minor_gives_way=coordination.minor_gives_way,
+        accelerate_through=coordination.accelerate_through,
         meter_next_zone=coordination.meter_next_zone,
         meter_slack_s=coordination.meter_slack_s,
     )

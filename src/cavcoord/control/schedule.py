@@ -75,19 +75,37 @@ def headway(
     v_min: float,
     vehicle_length: float = 0.0,
     joins_lane: bool = False,
+    exact: bool = False,
 ) -> float:
     """h: (delta(v_i) + l) / v_{i-1} on the same lane, S / v_{i-1} on a conflicting one [s].
 
     With ``joins_lane`` a conflicting predecessor is also followed afterwards, so the larger
-    of S and delta + l applies.
+    of S and delta + l applies. With ``exact`` (CAVs that accelerate through the merging
+    zone) a planned predecessor's headway is the time its announced trajectory takes to
+    cover that distance past its merging-zone entry, not the distance over v_{i-1}.
     """
     speed = max(predecessor.v_m, v_min)
     # delta at the speed the follower will cross with: it cannot accelerate in the zone (so at
     # most v0) and a follower held back by a slower predecessor crosses at about its speed
     rear_end = delta(min(v0, speed), gamma, phi) + vehicle_length
     if conflicting:
-        return (max(merging_length, rear_end) if joins_lane else merging_length) / speed
-    return rear_end / speed
+        distance = max(merging_length, rear_end) if joins_lane else merging_length
+    else:
+        distance = rear_end
+    if exact and predecessor.trajectory is not None and not math.isnan(predecessor.pz):
+        return clearing_time(predecessor, distance)
+    return distance / speed
+
+
+def clearing_time(crossing: Crossing, distance: float) -> float:
+    """How long a planned crossing's announced trajectory takes from its merging-zone entry
+    to ``distance`` past it [s]."""
+    start = crossing.tm
+    reached = crossing.trajectory.time_at(crossing.pz + distance, start, start + CLEARING_HORIZON_S)
+    return max(reached - start, 0.0)
+
+
+CLEARING_HORIZON_S = 120.0  # `clearing_time` looks this far past the merging time [s]
 
 
 class Reservation(NamedTuple):
@@ -123,6 +141,7 @@ class Spacing(NamedTuple):
     v_min: float
     vehicle_length: float = 0.0
     joins_lane: bool = False
+    exact: bool = False
 
     def conflict_headway(self, predecessor: Crossing, v0: float) -> float:
         """`headway` after a predecessor of a conflicting approach [s]."""
@@ -180,6 +199,7 @@ def merging_time(
     vehicle_length: float = 0.0,
     joins_lane: bool = False,
     own: float | None = None,
+    exact: bool = False,
 ) -> float:
     """t_i^m of the recursion for a CAV entering at t0 with speed v0, ``distance`` from pz [s];
     ``own`` replaces its own bound t0 + distance / v0 (a CAV that may speed up)."""
@@ -198,6 +218,7 @@ def merging_time(
         v_min,
         vehicle_length,
         joins_lane,
+        exact,
     )
     cap = t0 + distance / v_min
     return max(min(predecessor.tm + h, cap), own, fastest)

@@ -489,9 +489,12 @@ def with_exit(
     decel: float,
     decel_max: float,
     accel: float,
+    accelerate_through: bool = False,
 ) -> Trajectory:
     """The trajectory continued past its merging time, as a CAV announces it to the CAVs
-    behind it: it crosses the merging zone (to ``exit_m``) at its terminal speed v_m; then,
+    behind it: it crosses the merging zone (to ``exit_m``) at its terminal speed v_m (with
+    ``accelerate_through``, if that is below v_next, it accelerates from its merging time
+    on); then,
     if v_m is below ``v_next``, it accelerates at ``accel`` to v_next and cruises; if above,
     it cruises and brakes at ``decel`` so that it reaches the next control zone
     (``next_start_m``) at no more than v_next (from the exit at up to ``decel_max`` if the
@@ -504,6 +507,8 @@ def with_exit(
     crossing = exit_m - pz
     if v_m < v_next - 1e-9:
         pieces = [(crossing / v_m, 0.0, 0.0), ((v_next - v_m) / accel, accel, 0.0)]
+        if accelerate_through:
+            pieces = pieces[1:]
         extra = chain_arcs(trajectory.tm, pz, v_m, pieces)
         return Trajectory(trajectory.arcs + extra, trajectory.case, trajectory.recovery_end)
     if next_start_m is None or v_m <= v_next + 1e-9 or next_start_m <= exit_m:
