@@ -126,7 +126,7 @@ class Mode(StrEnum):
     """What a vehicle does in the zone it is in (the event columns keep these values)."""
 
     PLANNED = "plan"  # a CAV on its plan, before the merging zone
-    MERGING = "merging"  # a CAV crossing the merging zone at its plan's terminal speed
+    MERGING = "merging"  # a CAV crossing the merging zone on its announced trajectory
     HOLDING = "hold"  # past the merging zone, keeping that speed for a CAV that relies on it
     FOLLOWING = "following"  # a CAV that left its plan to follow the vehicle ahead (W99)
     YIELDING = "yield"  # a CAV that left its plan to give way (W99, SUMO's right of way)
