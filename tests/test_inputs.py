@@ -150,6 +150,9 @@ GEOMETRY = [
         (("roundabout", "control_zone_length_m"), 0.25),
     ]
 )
+# and a 39.8 m control zone at the merge, with two collisions in two minutes at 50 % (a main-road
+# driver seen only 1 s before the merge could not stop for a committed ramp CAV); refused now
+@example(changes=[(("merge", "control_zone_length_m"), 0.265625)])
 def test_a_generated_corridor_is_refused_in_one_sentence_or_runs_without_collision(
     tmp_path_factory, changes
 ):

@@ -247,6 +247,14 @@ def test_a_bad_setting_is_one_sentence_and_exit_2(setting, fragment):
             ["vehicles.v_min_mps=8", "roundabout.control_zone_length_m=92"],
             "shorter than the 93.5 m",
         ),
+        (
+            ["merge.control_zone_length_m=88"],
+            "merge.control_zone_length_m = 88 is shorter than the 88.89 m in which a driver",
+        ),
+        (
+            ["vehicles.emergency_decel_mps2=7", "merge.control_zone_length_m=100"],
+            "shorter than the 114.3 m",
+        ),
     ],
 )
 def test_hdv_model_and_imperfection_values_are_checked(settings, fragment):

@@ -685,6 +685,20 @@ class Scenario(_Frozen):
                 f"limit ({r.speed_limit_mps:g} m/s) slows to vehicles.v_min_mps "
                 f"({v.v_min_mps:g} m/s) at vehicles.u_min_mps2 ({v.u_min_mps2:g} m/s^2)"
             )
+        # A human driver is seen once it is in the merge's control zone; a ramp CAV already
+        # committed to the merging zone then relies on it braking, so it must be able to stop
+        # within the zone from the main road's limit at its emergency deceleration (a
+        # generated corridor with a 39.8 m zone had two collisions in two minutes at 50 %,
+        # with 60 m one in ten minutes; from 75 m none on three seeds).
+        m = self.merge
+        needed = m.speed_limit_mps**2 / (2.0 * v.emergency_decel_mps2)
+        if m.control_zone_length_m < needed - 1e-9:
+            raise ValueError(
+                f"merge.control_zone_length_m = {m.control_zone_length_m:g} is shorter than "
+                f"the {needed:.4g} m in which a driver at the main road's speed limit "
+                f"({m.speed_limit_mps:g} m/s) stops at vehicles.emergency_decel_mps2 "
+                f"({v.emergency_decel_mps2:g} m/s^2)"
+            )
         return self
 
     # --- derived geometry (nominal; the built network is measured in network.py) ---
