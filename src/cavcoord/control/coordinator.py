@@ -270,6 +270,10 @@ class RearEndCheck:
         self.conflicting = ()
         if entry.through_crossing:
             self.conflicting = tuple(c for c in entry.conflict_lane if c.trajectory is not None)
+        # the earliest merging time each of them leaves us (the same for every candidate)
+        self.conflict_after = tuple(
+            c.tm + self.spacing.conflict_headway(c, entry.v0) for c in self.conflicting
+        )
 
     def end(self, candidate: Trajectory, own: Trajectory) -> float:
         """Until when the gaps must hold [s]: tm; with ``through_crossing`` the exit from the
@@ -305,8 +309,8 @@ class RearEndCheck:
             )  # fmt: skip
             if slack < -1e-6:
                 return False
-        for c in self.conflicting:
-            if candidate.tm < c.tm + self.spacing.conflict_headway(c, entry.v0) - 1e-6:
+        for after in self.conflict_after:
+            if candidate.tm < after - 1e-6:
                 return False
         if entry.reserved:
             tm, v_m = candidate.tm, candidate.terminal_state()[1]
