@@ -729,9 +729,9 @@ class ControlLayer:
         held = set()
         for (zone, approach), group in self._uncoordinated.items():
             priority = PRIORITY[self.coordinators[zone].spec.kind]
-            if priority is None or approach == priority or not group:
+            if priority is None or approach == priority:
                 continue
-            windows = self._priority_windows(zone, priority)
+            windows = None  # worked out once a CAV of the group may need them (HDVs do not)
             for k, act in group.items():
                 j = self._slot.get(k)
                 if j is None or not self._is_cav[k]:
@@ -744,6 +744,8 @@ class ControlLayer:
                 length = rz.merge_end - rz.merge_start + self.vehicle_length
                 early = now + quickest(rz.merge_start - p, v, rz.limits.v_max, rz.limits.u_max)
                 late = now + quickest(rz.merge_start - p + length, v, rz.limits.v_max, 0.5)
+                if windows is None:
+                    windows = self._priority_windows(zone, priority)
                 if any(
                     s - MINOR_MARGIN_S < late and e + MINOR_MARGIN_S > early for s, e in windows
                 ):
@@ -1704,7 +1706,9 @@ class ControlLayer:
         """Metering (``meter_next_zone``): the earliest merging time at zone ``rz`` from
         which the CAV, crossing it and flying its announced trajectory on, reaches the next
         zone's merging zone no earlier than its predicted slot there, less ``meter_slack_s``;
-        None where that asks for no delay.
+        None where that asks for no delay. A target later than the slowest plan the limits
+        allow (the v_min bound) is cut to that bound: the CAV then waits there as long as it
+        can, and the rest of the wait falls to the next zone.
 
         A CAV that must wait in the roundabout's 150 m control zone crosses slowly (it cannot
         speed up there, and one that slows down cannot accelerate back within u_max), and the
@@ -1725,12 +1729,12 @@ class ControlLayer:
         distance = rz.merge_start - position
         v0 = max(speed, lim.v_min)
         lo = now + distance / min(v0, lim.v_max)
-        entry0, _ = arrival(lo)
+        entry0, reach0 = arrival(lo)
         slot = self._predicted_slot(now, nxt, entry0)
         if slot is None:
             return None
         target = slot - self.meter_slack_s
-        if arrival(lo)[1] >= target:
+        if reach0 >= target:
             return None
         hi = now + 3.0 * distance / (2.0 * lim.v_min + v0)  # the v_min bound (models.md 4.3)
         if arrival(hi)[1] <= target:
