@@ -174,13 +174,34 @@ def test_the_same_faults_on_the_same_seed_give_the_same_run(scenario, tmp_path):
 
 
 @pytest.mark.sumo
-def test_without_human_drivers_the_faults_reach_nothing(scenario, tmp_path):
-    """Only the HDVs' states are reported through the channel: at 100 % CAVs a faulty run is
-    the perfect one over half an hour (the margins apply to HDVs, not to CAVs that follow no
-    plan: applied to those too, they changed this run)."""
-    tables = []
-    for name, chosen in (("perfect", scenario), ("faulty", with_settings(scenario, FAULTS))):
+def test_without_human_drivers_the_faults_reach_the_cavs_through_their_answers_only(
+    scenario, tmp_path
+):
+    """At 100 % CAVs over half an hour: with the coordinator's answers exact
+    (``coordinator_messages = false``) the faulty run is the perfect one (the HDVs' reports
+    reach nobody, and the margins apply to HDVs only); with them delayed (2-3 s and half of
+    the requests lost: CAVs plan for 4 s before they hear) the run differs and stays safe:
+    no collision, and no CAV on its plan entered a merging zone a vehicle of another approach
+    was still in (beyond the 2 ms of round-off the perfect runs show too)."""
+    tables, runs = [], {}
+    cases = (
+        ("perfect", []),
+        ("exact-answers", [*FAULTS, "communication.coordinator_messages=false"]),
+        ("late-answers", FAULTS),
+    )
+    for name, settings in cases:
         out = tmp_path / name
+        chosen = with_settings(scenario, settings)
         run_to_directory(RunConfig(chosen, "high", 100.0, 11, 1800.0, record_interval_s=1.0), out)
         tables.append(pq.read_table(out / "trajectories.parquet"))
+        runs[name] = out
     assert tables[0].equals(tables[1])
+    assert not tables[2].equals(tables[0])
+    events = pq.read_table(runs["late-answers"] / "events.parquet").to_pandas()
+    cav = events[(events.kind == "cav") & (events.lost_reason != "unfinished")]
+    assert len(cav) > 500 and cav.coordinated.mean() > 0.6  # it still coordinates (0.80)
+    late = pq.read_table(runs["late-answers"] / "encroachments.parquet").to_pandas()
+    on_plan = set(zip(cav[cav.coordinated].vehicle_id, cav[cav.coordinated].zone, strict=True))
+    overlap = late[[(v, z) in on_plan for v, z in zip(late.vehicle_id, late.zone, strict=True)]]
+    assert (overlap.pet_s > -0.002).all(), overlap.pet_s.min()
+    assert json.loads((runs["late-answers"] / "run.json").read_text())["collisions"] == 0

@@ -566,7 +566,8 @@ class Coordination(_Frozen):
 class Communication(_Frozen):
     """Imperfect communication between the coordinator and the CAVs (issue 14; off by
     default): what the CAVs learn of the human drivers' positions and speeds arrives late,
-    noisy, or not at all (`cavcoord.control.communication`). Every fault is bounded, and with
+    noisy, or not at all, and so (with ``coordinator_messages``) do the coordinator's answers
+    to the CAVs (`cavcoord.control.communication`). Every fault is bounded, and with
     ``margins`` the CAVs' yield checks widen with the declared bounds."""
 
     delay_s: float = Field(
@@ -598,6 +599,11 @@ class Communication(_Frozen):
         description="the yield checks allow for the declared bounds (false: they take the "
         "measurements as exact, for the mutation check)",
     )
+    coordinator_messages: bool = Field(
+        True,
+        description="the coordinator's answers to the CAVs (a plan on zone entry, coordination "
+        "regained) are delayed and lost like the reports of the HDVs (false: they are exact)",
+    )
 
     @property
     def perfect(self) -> bool:
@@ -607,6 +613,12 @@ class Communication(_Frozen):
             self.delay_s or self.delay_jitter_s or self.position_noise_m
             or self.speed_noise_mps or self.loss
         )  # fmt: skip
+
+    @property
+    def delays_answers(self) -> bool:
+        """Whether the coordinator's answers to the CAVs take time or may be lost (noise does
+        not reach them: a CAV plans from its own exact state)."""
+        return self.coordinator_messages and bool(self.delay_s or self.delay_jitter_s or self.loss)
 
 
 class Scenario(_Frozen):

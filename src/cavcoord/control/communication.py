@@ -1,9 +1,10 @@
-"""Imperfect communication of the human drivers' states to the CAVs (issue 14, item 2).
+"""Imperfect communication between the coordinator and the CAVs (issue 14, item 2).
 
 The study assumes that the coordinator measures every vehicle exactly and that the CAVs hear
 it at once (its Assumption 1, study.md 4.1), and says the assumption "can be relaxed as long as
 the noise in the measurements and/or delays is bounded". `Channel` relaxes it for what the
-CAVs learn of the HDVs (the scenario's ``communication`` section):
+CAVs learn of the HDVs, and for the coordinator's answers to them (the scenario's
+``communication`` section):
 
 - every step the coordinator measures the HDVs in the network; the measurement carries
   Gaussian noise on position and speed, cut off at ``noise_bound_sigmas`` deviations;
@@ -13,10 +14,24 @@ CAVs learn of the HDVs (the scenario's ``communication`` section):
 - the CAVs use the newest measurement that has arrived; an HDV of which none has arrived yet
   is reported at the start of its route, standing (it is far from every zone then).
 
+With ``coordinator_messages`` (the default) the coordinator's answers to the CAVs, their
+plans, go through the same channel: a CAV's request (on entering a control zone, to regain
+coordination) and its answer take up to the delay plus the jitter, and the CAV asks again
+every step while its requests are lost (at most ``max_losses_in_a_row`` in a row), so it
+hears its plan at most `Channel.staleness_s` after it asked. Every plan is made for that bound
+(`cavcoord.control.coordinator.ZoneCoordinator.answer_s`): it begins with what the CAV does
+until then, which the coordinator knows (it holds its speed, flies the trajectory it is
+committed to, or brakes at u_min where those would close in on the planned vehicle ahead),
+and is solved from where that leaves it. So a plan is never heard after it began, and the
+plans of the CAVs behind rely on what the CAV really does; within the bound the actual delay
+changes nothing the CAV does, so it is not drawn. A plan that must change at once (a conflict
+with the trajectory announced ahead) cannot be heard in time: that CAV switches to W99
+instead. Noise does not reach the answers (a CAV knows its own state).
+
 What stays exact: each CAV's own state, and the gap to and speed of the vehicle physically
-ahead (on-board sensing, SUMO's leader); the CAVs' plans, which are announced once, at zone
-entry, and do not change (their delay would only shift when a plan becomes known). The HDV
-rows of events.parquet are what the coordinator measured.
+ahead (on-board sensing, SUMO's leader); what a CAV upstream of a zone reads of its queue (the
+reservations, the metering of `meter_next_zone`). The HDV rows of events.parquet are what the
+coordinator measured.
 
 The bounds give the largest error of a reported HDV state: its age is at most
 ``staleness_s`` = delay + jitter + (max losses + 1) steps, its position error at most the noise

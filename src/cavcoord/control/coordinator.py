@@ -49,6 +49,7 @@ from cavcoord.control.trajectory import (
     chain_arcs,
     min_headway_slack,
     plan,
+    segment,
 )
 
 
@@ -535,6 +536,35 @@ class Admission(NamedTuple):
     requested_tm: float  # the merging time the scheduler asked for [s]; NaN for HDVs
 
 
+def _head_keeps(check: RearEndCheck, head: Trajectory, braking: bool) -> bool:
+    """Whether the stretch a CAV drives before it can hear its plan keeps its gap to the
+    planned vehicles ahead (`ZoneCoordinator._plan`): as any plan must (`keeps_gap`), or
+    braking, gamma at least (as a recovery, `recovery`)."""
+    entry = check.entry
+    leaders = [(c.trajectory, check._offset(c)) for c in (check.ahead,) if c is not None]
+    leaders += [(lead.trajectory, lead.offset_m) for lead in entry.leaders]
+    length, gamma, phi = entry.zone.vehicle_length_m, entry.gamma, entry.phi
+    start, end = head.t0, head.tm
+    for trajectory, offset in leaders:
+        if braking:
+            slack = gap_slack(head, trajectory, offset, length, gamma, 0.0, start, end)
+            if slack < -1e-6:
+                return False
+        elif not keeps_gap(head, trajectory, offset, length, gamma, phi, start, end):
+            return False
+    return True
+
+
+def _braking(entry: ZoneEntry, lead: float) -> tuple[Arc, ...]:
+    """``lead`` seconds of braking at u_min from an entry's state, down to v_min at most."""
+    limits = entry.limits
+    to_floor = max(entry.v0 - limits.v_min, 0.0) / -limits.u_min
+    braking = min(lead, to_floor)
+    return chain_arcs(
+        entry.t0, entry.p0, entry.v0, [(braking, limits.u_min, 0.0), (lead - braking, 0.0, 0.0)]
+    )
+
+
 @dataclass
 class ZoneCoordinator:
     """The roadside unit of one zone: its FIFO queue and the plans it hands out."""
@@ -557,6 +587,10 @@ class ZoneCoordinator:
     speed_up: bool = False
     # CAVs accelerate through the merging zone (`ZoneEntry.accelerate_through`)
     accelerate_through: bool = False
+    # the longest a CAV may wait for the coordinator's answer (imperfect communication: the
+    # channel's declared bound): every plan starts with this long of what the CAV does until
+    # then, and is solved from where that leaves it (`_plan`) [s]
+    answer_s: float = 0.0
     # per CAV in the zone: how its trajectory continues past its merging time in what it
     # announces (the queue's crossings carry that); absent: it cruises at v_m
     _exits: dict[str, Announce] = field(default_factory=dict)
@@ -581,6 +615,7 @@ class ZoneCoordinator:
         skip: frozenset[str] = frozenset(),
         commit_end_m: float | None = None,
         not_before: float | None = None,
+        before: Trajectory | None = None,
     ) -> Admission:
         """Register a vehicle entering the control zone; a CAV gets its plan (once).
 
@@ -593,6 +628,8 @@ class ZoneCoordinator:
         way to it by the rules). Every plan leaves room for the `reservations` of its time.
         ``not_before`` is the earliest merging time the next zone's queue asks for
         (`ZoneEntry.not_before`); where no plan is feasible at it, the plan ignores it.
+        ``before`` is what the CAV flies until it can have heard its plan, where it is not
+        holding its speed (`_plan`; with an answer time only).
 
         With the full policy (``through_crossing``) a CAV of the zone's priority approach
         first tries to go before the queued CAVs of the other approach that it can merge
@@ -626,21 +663,21 @@ class ZoneCoordinator:
                 metered = replace(entry, not_before=not_before)
             early = self.through_crossing and approach == self.spec.priority
             if early:
-                plan_, replans, resequenced = self._insert_earlier(entry)
+                plan_, replans, resequenced = self._insert_earlier(entry, before)
             if plan_ is None and metered is not entry:
-                plan_ = self.controller.plan(metered)
+                plan_ = self._plan(metered, before)
                 if plan_ is not None:
                     entry = metered  # (re-plans start from it: they keep the bound)
                     if plan_.tm_requested == not_before:  # the bound, not the FIFO time
                         plan_ = replace(plan_, case=f"metered:{plan_.case}")
             if plan_ is None:
-                plan_ = self.controller.plan(entry)
+                plan_ = self._plan(entry, before)
             if plan_ is not None and resequenced is None:
                 requested = plan_.tm_requested
             else:
                 requested = self._requested(entry)  # what was asked, for the record
                 if plan_ is None and not early:
-                    plan_, replans, resequenced = self._insert_earlier(entry)
+                    plan_, replans, resequenced = self._insert_earlier(entry, before)
                 if plan_ is not None:
                     plan_ = replace(plan_, case=f"resequenced:{plan_.case}")
         if kind == "cav":
@@ -663,6 +700,39 @@ class ZoneCoordinator:
                 self._records[vid] = (new, self._records[vid][1])
         self.last = self.queue[-1]
         return Admission(crossing, plan_, replans, requested)
+
+    def _plan(self, entry: ZoneEntry, before: Trajectory | None = None) -> Plan | None:
+        """The controller's plan for an entry. With an answer time (`answer_s`) the CAV hears
+        its plan only up to that long after it asked: until then it goes on as it did, on
+        ``before`` (the trajectory it is committed to), or without one holding its speed; where
+        that would close in on the planned vehicle ahead (the gap below min(delta, the entry
+        gap), `keeps_gap`: the CAV knows that vehicle's announced trajectory and its own), it
+        brakes at u_min (down to v_min) instead, and keeps gamma at least, as a recovery
+        does. The plan is solved from where that stretch leaves it (the planner checks the
+        rest) and begins with it. None also where it would reach its merging zone before its
+        answer can arrive."""
+        lead = self.answer_s
+        if lead <= 0.0:
+            return self.controller.plan(entry)
+        check = RearEndCheck(entry)  # (the vehicles ahead, looked up once)
+        head = segment(before, entry.t0, entry.p0, entry.v0, entry.t0 + lead)
+        braking = not _head_keeps(check, Trajectory(head, "head"), False)
+        if braking:
+            head = _braking(entry, lead)
+            if not _head_keeps(check, Trajectory(head, "head"), True):
+                return None
+        p, v, _ = head[-1].end_state()
+        if p >= entry.pz:
+            return None
+        later = self.controller.plan(replace(entry, t0=entry.t0 + lead, p0=p, v0=v))
+        if later is None:
+            return None
+        solved = later.trajectory
+        recovered = solved.recovery_end  # (a braking stretch is the start of a recovery)
+        if recovered is None and braking:
+            recovered = solved.t0
+        trajectory = Trajectory(head + solved.arcs, solved.case, recovered)
+        return replace(later, trajectory=trajectory)
 
     def _requested(self, entry: ZoneEntry) -> float:
         """The merging time the scheduler asks for in the FIFO order, for the record (NaN for
@@ -719,7 +789,7 @@ class ZoneCoordinator:
             accelerate_through=self.accelerate_through,
         )
 
-    def _insert_earlier(self, entry: ZoneEntry):
+    def _insert_earlier(self, entry: ZoneEntry, flown: Trajectory | None = None):
         """The plan of a CAV placed before the queued CAVs it cannot wait for, the re-plans of
         those, and where the queue changes (position, the re-planned crossings that now go
         before it, those that go after it).
@@ -745,7 +815,7 @@ class ZoneCoordinator:
             replans: dict[str, Plan] = {}
             if not self._replan_in_order(same, order, replans, entry.t0):
                 continue
-            own = self.controller.plan(replace(entry, queue=tuple(order)))
+            own = self._plan(replace(entry, queue=tuple(order)), flown)
             if own is None:
                 continue
             before = order[k:]
@@ -762,7 +832,7 @@ class ZoneCoordinator:
         for c in crossings:
             old, template = self._records[c.vehicle_id]
             p, v, _ = old.trajectory.state(t)
-            new = self.controller.plan(
+            new = self._plan(
                 replace(
                     template,
                     t0=t,
@@ -770,7 +840,8 @@ class ZoneCoordinator:
                     v0=float(v),
                     queue=tuple(order),
                     reserved=self._reserved(c.approach, t, c.vehicle_id),
-                )  # fmt: skip
+                ),  # fmt: skip
+                before=old.trajectory,  # (it flies that until it hears the new one)
             )
             if new is None:
                 return False
@@ -808,8 +879,10 @@ class ZoneCoordinator:
         v: float,
         leaders: tuple[Leader, ...] = (),
         accept: Callable[[Plan], bool] | None = None,
+        before: Trajectory | None = None,
     ) -> tuple[Plan | None, int]:
-        """Plan again for a queued CAV from its state now (t, p, v) [s, m, m/s].
+        """Plan again for a queued CAV from its state now (t, p, v) [s, m, m/s]; ``before`` is
+        the plan it flies until it can hear the new one (`_plan`; None: it holds its speed).
 
         The plan goes after the queue ahead of the CAV and must leave every planned CAV
         behind it its merging time (the recursion's headway after the new one); ``leaders``
@@ -837,7 +910,7 @@ class ZoneCoordinator:
             entry = replace(
                 template, t0=t, p0=p, v0=v, queue=tuple(ahead), leaders=leaders, reserved=reserved
             )
-            new = self.controller.plan(entry)
+            new = self._plan(entry, before)
             if new is None:
                 continue
             crossing = self._crossing(new, own.approach, own.pz, own.join_m)

@@ -323,6 +323,10 @@ class ControlLayer:
     # the error bounds the yield checks allow for (None: measurements taken as exact)
     channel: Channel | None = None
     margins: Margins | None = None
+    # the longest a CAV may wait for its coordinator's answer (communication with
+    # coordinator_messages: the channel's declared bound): each plan starts that long later
+    # from what the CAV does until it hears it (`ZoneCoordinator.answer_s`) [s]
+    answer_s: float = 0.0
     coordinators: dict[str, ZoneCoordinator] = field(init=False)
     next_boundary: np.ndarray = field(init=False)
     _cursor: np.ndarray = field(init=False)
@@ -349,7 +353,12 @@ class ControlLayer:
         self.full = self.policy == "full"
         self.coordinators = {
             z.name: ZoneCoordinator(
-                z, self.controller, self.gamma, self.phi, through_crossing=self.full
+                z,
+                self.controller,
+                self.gamma,
+                self.phi,
+                through_crossing=self.full,
+                answer_s=self.answer_s,
             )
             for z in self.zones
         }
@@ -482,7 +491,7 @@ class ControlLayer:
                 length = rz.merge_start - rz.control_start
                 if rz.approach != PRIORITY[spec.kind] or spec.priority == rz.approach:
                     continue
-                if _can_wait(rz.limits, length):
+                if _can_wait(rz.limits, length, self.answer_s):
                     continue
                 others = [
                     (routes.index(r), z.merge_start)
@@ -490,7 +499,7 @@ class ControlLayer:
                     for z in zs
                     if z.name == rz.name and z.approach != rz.approach
                 ]
-                cap = _wait_speed(rz.limits, -self.u_min, length)
+                cap = _wait_speed(rz.limits, -self.u_min, length, self.answer_s)
                 others.sort()
                 codes = np.array([c for c, _ in others], dtype=np.int64)
                 starts = np.array([m for _, m in others], dtype=float)
@@ -548,7 +557,7 @@ class ControlLayer:
                 if any(w[0] == routes.index(route) for w in self._waits):
                     continue  # they slow down when they may have to wait (`_slow_down`)
                 length = rz.merge_start - rz.control_start
-                cap = _wait_speed(rz.limits, decel, length)
+                cap = _wait_speed(rz.limits, decel, length, self.answer_s)
                 if cap < rz.limits.v_max:
                     self.entry_caps[route] = cap
         self._cursor = np.zeros(count, dtype=np.int64)
@@ -586,8 +595,9 @@ class ControlLayer:
         only a narrow window of merging times (they need close to u_min throughout)."""
         if nxt.v_terminal_max is None:
             return nxt.limits.v_max
-        room = -self.u_min * (nxt.merge_start - nxt.control_start)
-        return min(nxt.limits.v_max, math.sqrt(nxt.v_terminal_max**2 + room))
+        length = nxt.merge_start - nxt.control_start
+        v = _braking_entry(nxt.v_terminal_max, -self.u_min, length, self.answer_s)
+        return min(nxt.limits.v_max, v)
 
     # ----------------------------------------------------------------------- the step
 
@@ -998,8 +1008,9 @@ class ControlLayer:
         early = _fastest(now, position, v, prz.merge_start, limits).tm
         # the most it can do for a CAV merging ahead of it: brake at u_min through its
         # control zone (then go on as it would announce)
-        # (it is seen in its control zone up to a step after it enters it)
-        start = prz.control_start + v * self.step_s
+        # (it is seen in its control zone up to a step after it enters it, and hears its
+        # plan up to `answer_s` later)
+        start = prz.control_start + v * (self.step_s + self.answer_s)
         slowest = _slowest(now, position, v, start, prz.merge_start, limits)
         follower, end = self._committed(route, prz, slowest)
         return Reservation(
@@ -1138,7 +1149,7 @@ class ControlLayer:
         ahead = max(before, key=lambda c: c.tm) if before else None  # just ahead of it
         same = lane[-1] if lane else None  # the last of its lane to enter: physically ahead
         limits = prz.limits
-        start = prz.control_start + v * self.step_s
+        start = prz.control_start + v * (self.step_s + self.answer_s)  # (as in `_reservation`)
 
         def keeps(follower, leader, from_s, end) -> bool:
             offset = (prz.merge_start + prz.join_m) - (leader.pz + leader.join_m)
@@ -1260,6 +1271,8 @@ class ControlLayer:
     def _plan_behind(self, now, act, position, v, gap, leader_act) -> bool:
         """Plan again behind a vehicle whose announced trajectory conflicts with our plan
         (full policy); True if a plan was found and taken."""
+        if self.answer_s > 0.0:
+            return False  # it could not hear a new plan in time: it switches
         leaders = (self._leader(now, gap, position, leader_act.announced),)
         return self._take_new_plan(now, act, position, v, leaders)
 
@@ -1270,10 +1283,12 @@ class ControlLayer:
         return Leader(trajectory, offset)
 
     def _take_new_plan(self, now, act, position, v, leaders, accept=None) -> bool:
-        """Ask the coordinator for a new plan from the CAV's state now; adopt it if found."""
+        """Ask the coordinator for a new plan from the CAV's state now; adopt it if found. A
+        CAV on its plan flies that until it can hear the new one (`ZoneCoordinator.answer_s`)."""
         coordinator = self.coordinators[act.route_zone.name]
+        flown = act.plan.trajectory if act.mode is Mode.PLANNED else None
         new, moved = coordinator.replan(
-            self.vehicle_ids[act.k], now, position, v, leaders, accept=accept
+            self.vehicle_ids[act.k], now, position, v, leaders, accept=accept, before=flown
         )
         if new is None:
             return False
@@ -1622,7 +1637,10 @@ class ControlLayer:
 
     def _enter(self, now: float, k: int, rz: _RouteZone, position: float, speed: float) -> None:
         previous = self.active.get(k)
+        before = None  # what it flies until it can have heard its plan (`answer_s`)
         if previous is not None:  # still holding for a CAV behind in the zone before
+            if previous.mode is Mode.HOLDING and previous.commit_end is not None:
+                before = previous.announced  # committed to it up to this control zone
             self._leave_zone(previous, now)
         route = self.routes[k]
         if k in self._waiting_capped:  # its control zone: the maximum speed is lifted
@@ -1652,6 +1670,7 @@ class ControlLayer:
             commit_end_m=commit_end,
             skip=self._skipped(rz) if kind == "cav" else frozenset(),
             not_before=self._not_before(now, route, rz, position, speed) if kind == "cav" else None,
+            before=before,
         )
         for other_id, new in replans.items():  # (planned CAVs not yet committed to their t^m)
             other = self.active.get(self._index_of[other_id])
@@ -1985,22 +2004,33 @@ def _limits_between(spans, start_m: float, end_m: float) -> list[float]:
     ]
 
 
-def _wait_speed(limits: Limits, decel: float, length: float) -> float:
+def _wait_speed(limits: Limits, decel: float, length: float, lead: float = 0.0) -> float:
     """The highest control-zone entry speed from which braking at ``decel`` reaches v_min
     within the zone's ``length``: sqrt(v_min^2 + 2 decel L) [m/s] (30.4 m/s at |u_min| over
-    150 m, 27.3 m/s at 2.4 m/s^2)."""
-    return math.sqrt(limits.v_min**2 + 2.0 * decel * length)
+    150 m, 27.3 m/s at 2.4 m/s^2); after holding it for ``lead`` (`_braking_entry`)."""
+    return _braking_entry(limits.v_min, 2.0 * decel, length, lead)
 
 
-def _can_wait(limits: Limits, length: float) -> bool:
+def _braking_entry(v_end: float, c: float, length: float, lead: float) -> float:
+    """The highest speed v that, held for ``lead`` and then braked from at c / 2 over the
+    rest of ``length``, ends at ``v_end``: v^2 = v_end^2 + c (L - v lead) [m/s]. A CAV that
+    waits up to ``lead`` for its coordinator's answer drives that long on what it did
+    (`ZoneCoordinator.answer_s`), so its plan has the rest of the control zone."""
+    if lead <= 0.0:
+        return math.sqrt(v_end**2 + c * length)
+    b = c * lead
+    return 0.5 * (-b + math.sqrt(b * b + 4.0 * (v_end**2 + c * length)))
+
+
+def _can_wait(limits: Limits, length: float, lead: float = 0.0) -> bool:
     """Whether a vehicle entering a control zone of this ``length`` at the limit can slow to
     v_min within it at u_min (the merge's main road at 40 m/s over 150 m cannot:
-    1,575 > 900 m^2/s^2; from 30.4 m/s it can)."""
-    return limits.v_max <= _wait_speed(limits, -limits.u_min, length)
+    1,575 > 900 m^2/s^2; from 30.4 m/s it can), after ``lead`` at its speed."""
+    return limits.v_max <= _wait_speed(limits, -limits.u_min, length, lead)
 
 
 def _inflexible_priority(
-    zone, route_zones: dict[str, list[_RouteZone]], slow_down: bool = False
+    zone, route_zones: dict[str, list[_RouteZone]], slow_down: bool = False, lead: float = 0.0
 ) -> str | None:
     """The zone's priority approach if its vehicles cannot wait (`_can_wait`); the CAVs of
     the other approach then leave room for its vehicles still upstream, and its CAVs go first
@@ -2015,7 +2045,7 @@ def _inflexible_priority(
         for place, rz in enumerate(zones):
             if rz.name != zone.name or rz.approach != approach or (slow_down and place == 0):
                 continue
-            if not _can_wait(rz.limits, rz.merge_start - rz.control_start):
+            if not _can_wait(rz.limits, rz.merge_start - rz.control_start, lead):
                 return approach
     return None
 
@@ -2051,6 +2081,16 @@ def build_control_layer(
                 )
             )
         route_zones[route] = items
+    channel = margins = None
+    if not scenario.communication.perfect:
+        is_hdv = demand["kind"].to_numpy() != "cav"
+        channel = Channel(scenario.communication, is_hdv, scenario.simulation.step_s, seed)
+        if scenario.communication.margins:
+            hdv = vehicle_types(scenario).hdv
+            margins = channel.margins(float(hdv["accel"]), float(hdv["emergencyDecel"]))
+    answer_s = 0.0  # the longest a CAV may wait for its coordinator's answer
+    if channel is not None and scenario.communication.delays_answers:
+        answer_s = channel.staleness_s
     zones = []
     for zone in scenario.zones():
         zones.append(
@@ -2062,20 +2102,14 @@ def build_control_layer(
                 # after the merge and the roundabout entry both approaches share one lane
                 joins_lane=True,
                 vehicle_length_m=v.length_m,
-                priority=_inflexible_priority(zone, route_zones, slow_down),
+                priority=_inflexible_priority(zone, route_zones, slow_down, answer_s),
                 through=PRIORITY[zone.kind],
             )
         )
-    channel = margins = None
-    if not scenario.communication.perfect:
-        is_hdv = demand["kind"].to_numpy() != "cav"
-        channel = Channel(scenario.communication, is_hdv, scenario.simulation.step_s, seed)
-        if scenario.communication.margins:
-            hdv = vehicle_types(scenario).hdv
-            margins = channel.margins(float(hdv["accel"]), float(hdv["emergencyDecel"]))
     return ControlLayer(
         channel=channel,
         margins=margins,
+        answer_s=answer_s,
         zones=zones,
         route_zones=route_zones,
         vehicle_ids=demand["vehicle_id"].to_numpy(),

@@ -340,6 +340,27 @@ def chain_arcs(t0: float, p0: float, v0: float, pieces: list[tuple[float, float,
     return tuple(arcs)
 
 
+def segment(trajectory: Trajectory | None, t0: float, p0: float, v0: float, t1: float) -> tuple:
+    """The arcs of ``trajectory`` between t0 and t1 (past its tm it cruises at its terminal
+    speed), moved to start at p0 (a vehicle tracks it to within a small error); without a
+    trajectory, a cruise at v0 from p0 [s, m, m/s]."""
+    if trajectory is None:
+        return (Arc(t0, t1, p0, v0, 0.0, 0.0),)
+    shift = p0 - trajectory.position_at(t0)
+    arcs = []
+    for arc in trajectory.arcs:
+        start, end = max(arc.t_start, t0), min(arc.t_end, t1)
+        if end <= start:
+            continue
+        p, v, u = arc.at(start - arc.t_start)
+        arcs.append(Arc(start, end, p + shift, v, u, arc.jerk))
+    if t1 > trajectory.tm:
+        start = max(trajectory.tm, t0)
+        p, v, _ = trajectory.state(start)
+        arcs.append(Arc(start, t1, float(p) + shift, float(v), 0.0, 0.0))
+    return tuple(arcs)
+
+
 # ----------------------------------------------------------------- unconstrained solutions
 
 
