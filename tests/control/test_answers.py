@@ -11,15 +11,16 @@ import math
 
 import numpy as np
 import pytest
-from helpers import GAMMA, LENGTH, PHI, U_MIN
+from helpers import GAMMA, LENGTH, PHI, U_MIN, control_layer
 
 from cavcoord.control.coordinator import (
     OptimalCoordination,
+    Plan,
     ZoneCoordinator,
     ZoneSpec,
     keeps_gap,
 )
-from cavcoord.control.layer import _braking_entry, _wait_speed, build_control_layer
+from cavcoord.control.layer import _braking_entry, _RouteZone, _wait_speed, build_control_layer
 from cavcoord.control.trajectory import Arc, Limits, Trajectory, chain_arcs, segment
 from cavcoord.demand import generate_demand
 from cavcoord.scenario import with_settings
@@ -95,6 +96,51 @@ def test_where_holding_the_speed_would_close_in_the_cav_brakes_and_recovers_the_
     leader = coordinator.queue[0].trajectory
     held = Trajectory(segment(None, 0.0, 265.0, 25.0, 0.5), "held")
     assert not keeps_gap(held, leader, 0.0, LENGTH, GAMMA, PHI, 0.0, 0.5)
+
+
+def test_the_stretch_brakes_where_holding_leaves_no_plan_and_is_then_no_recovery():
+    """FIFO behind a slow ramp CAV (no same-lane vehicle to close in on): holding 30 m/s for
+    1 s leaves the main-road CAV no feasible plan, braking does; it merges when the plan heard
+    at once would. Behind a slower CAV on its lane, where holding would close in, the braking
+    stretch is the start of a recovery (`recovery_end`), also where the plan after it is none."""
+    plans = {}
+    for lead in (0.0, 1.0):  # (strict FIFO: no early insertion of the main road)
+        coordinator = ZoneCoordinator(MERGE, OptimalCoordination(), GAMMA, PHI, answer_s=lead)
+        coordinator.enter("r", "cav", "ramp", 0.0, 200.0, 8.0, 233.0, FAST)
+        plans[lead] = coordinator.enter("m", "cav", "main", 0.0, 250.0, 30.0, PZ, FAST).plan
+    held = ZoneCoordinator(MERGE, OptimalCoordination(), GAMMA, PHI)
+    held.enter("r", "cav", "ramp", 0.0, 200.0, 8.0, 233.0, FAST)
+    assert held.enter("m", "cav", "main", 1.0, 280.0, 30.0, PZ, FAST).plan is None
+    assert _arcs(plans[1.0])[0] == (0.0, 1.0, U_MIN, 0.0)
+    assert plans[1.0].tm == pytest.approx(plans[0.0].tm, abs=1e-6)
+    assert plans[1.0].trajectory.recovery_end is None  # (nothing to recover)
+    coordinator = _coordinator(1.0)
+    coordinator.enter("a", "cav", "main", 0.0, 300.0, 15.0, PZ, FAST)
+    closing = coordinator.enter("b", "cav", "main", 0.0, 257.0, 24.0, PZ, FAST).plan
+    assert not closing.case.startswith("recovery") and _arcs(closing)[0] == (0.0, 1.0, U_MIN, 0.0)
+    assert closing.trajectory.recovery_end == 1.0
+
+
+def test_no_plan_where_the_stretch_reaches_the_merging_zone_or_comes_closer_than_gamma():
+    assert _coordinator(0.0).enter("a", "cav", "main", 0.0, 380.0, 25.0, PZ, FAST).plan
+    assert _coordinator(1.0).enter("a", "cav", "main", 0.0, 380.0, 25.0, PZ, FAST).plan is None
+    coordinator = _coordinator(1.0)
+    coordinator.enter("a", "cav", "main", 0.0, 300.0, 15.0, PZ, FAST)
+    # 4 m behind it at 25 m/s: braking at u_min for the second still closes 8.5 m
+    assert coordinator.enter("b", "cav", "main", 0.0, 291.0, 25.0, PZ, FAST).plan is None
+
+
+def test_the_regain_check_reads_the_control_after_the_stretch():
+    """A re-gained plan that must brake hard at once is refused (`_regain`); with a delay its
+    first arc is the stretch before the answer, so the check reads the one after it."""
+    main = _RouteZone("merge", "main", 250.0, PZ, PZ + 30.0, FAST, None)
+    layer = control_layer(["cav"], ["main"], {"main": [main]}, [MERGE], answer_s=1.0)
+    head = Arc(0.0, 1.0, 250.0, 30.0, 0.0, 0.0)
+    braking = Arc(1.0, 3.0, 280.0, 30.0, -2.5, 0.0)
+    plan = Plan("a", "merge", 3.0, Trajectory((head, braking), "test"), "test")
+    assert layer._first_control(plan) == -2.5
+    layer.answer_s = 0.0
+    assert layer._first_control(plan) == 0.0
 
 
 def test_a_re_planned_cav_flies_its_old_plan_until_it_can_hear_the_new_one():

@@ -15,10 +15,12 @@ CAVs learn of the HDVs, and for the coordinator's answers to them (the scenario'
   is reported at the start of its route, standing (it is far from every zone then).
 
 With ``coordinator_messages`` (the default) the coordinator's answers to the CAVs, their
-plans, go through the same channel: a CAV's request (on entering a control zone, to regain
-coordination) and its answer take up to the delay plus the jitter, and the CAV asks again
-every step while its requests are lost (at most ``max_losses_in_a_row`` in a row), so it
-hears its plan at most `Channel.staleness_s` after it asked. Every plan is made for that bound
+plans, go through the same channel. The declared delay is that of one exchange: a CAV's
+request (on entering a control zone, to regain coordination) and its answer together take up
+to the delay plus the jitter (a model choice: a channel with a delay per direction declares
+their sum); an exchange is lost with probability ``loss`` and the CAV then asks again at the
+next step (at most ``max_losses_in_a_row`` in a row), so it hears its plan at most
+`Channel.staleness_s` after it asked. Every plan is made for that bound
 (`cavcoord.control.coordinator.ZoneCoordinator.answer_s`): it begins with what the CAV does
 until then, which the coordinator knows (it holds its speed, flies the trajectory it is
 committed to, or brakes at u_min where those would close in on the planned vehicle ahead),
@@ -34,9 +36,9 @@ reservations, the metering of `meter_next_zone`). The HDV rows of events.parquet
 coordinator measured.
 
 The bounds give the largest error of a reported HDV state: its age is at most
-``staleness_s`` = delay + jitter + (max losses + 1) steps, its position error at most the noise
-bound plus what it can drive, faster or slower, in that time. `Margins` widens the CAVs' yield
-checks by exactly that (`cavcoord.control.layer`).
+``staleness_s`` = delay + jitter (in whole steps) + max losses steps, its position error at
+most the noise bound plus what it can drive, faster or slower, in that time. `Margins` widens
+the CAVs' yield checks by exactly that (`cavcoord.control.layer`).
 """
 
 from __future__ import annotations

@@ -538,14 +538,20 @@ class Admission(NamedTuple):
 
 def _head_keeps(check: RearEndCheck, head: Trajectory, braking: bool) -> bool:
     """Whether the stretch a CAV drives before it can hear its plan keeps its gap to the
-    planned vehicles ahead (`ZoneCoordinator._plan`): as any plan must (`keeps_gap`), or
-    braking, gamma at least (as a recovery, `recovery`)."""
+    planned vehicles ahead (`ZoneCoordinator._plan`): the same-lane CAV ahead, the leaders
+    outside the queue, and the conflicting CAV that crossed last from its merging time (the
+    planner's check takes that one from where the lanes join, later: this is stricter); as any
+    plan must (`keeps_gap`), or braking, gamma at least (as a recovery, `recovery`)."""
     entry = check.entry
-    leaders = [(c.trajectory, check._offset(c)) for c in (check.ahead,) if c is not None]
-    leaders += [(lead.trajectory, lead.offset_m) for lead in entry.leaders]
+    leaders = [(c.trajectory, check._offset(c), head.t0) for c in (check.ahead,) if c]
+    leaders += [(lead.trajectory, lead.offset_m, head.t0) for lead in entry.leaders]
+    if check.crossed is not None and check.crossed.tm < head.tm:  # ahead on the joined lane
+        leaders.append(
+            (check.crossed.trajectory, check._offset(check.crossed), max(check.crossed.tm, head.t0))
+        )
     length, gamma, phi = entry.zone.vehicle_length_m, entry.gamma, entry.phi
-    start, end = head.t0, head.tm
-    for trajectory, offset in leaders:
+    end = head.tm
+    for trajectory, offset, start in leaders:
         if braking:
             slack = gap_slack(head, trajectory, offset, length, gamma, 0.0, start, end)
             if slack < -1e-6:
@@ -706,33 +712,42 @@ class ZoneCoordinator:
         its plan only up to that long after it asked: until then it goes on as it did, on
         ``before`` (the trajectory it is committed to), or without one holding its speed; where
         that would close in on the planned vehicle ahead (the gap below min(delta, the entry
-        gap), `keeps_gap`: the CAV knows that vehicle's announced trajectory and its own), it
-        brakes at u_min (down to v_min) instead, and keeps gamma at least, as a recovery
-        does. The plan is solved from where that stretch leaves it (the planner checks the
-        rest) and begins with it. None also where it would reach its merging zone before its
-        answer can arrive."""
+        gap), `keeps_gap`), or would leave it no feasible plan, it brakes at u_min (down to
+        v_min) instead, keeping gamma at least, as a recovery does. The plan is solved from
+        where that stretch leaves it (the planner checks the rest) and begins with it. None
+        also where it would reach its merging zone before its answer can arrive.
+
+        The CAV chooses between the two on board, from its own state and the announced plans
+        of the vehicles ahead, which it hears from the coordinator's broadcasts up to the same
+        bound late; the choice is made here on the plans as they are at its request (an
+        idealisation: they differ only where a vehicle ahead entered or was re-planned within
+        the last bound). Where it brakes it leaves what it may have announced, as a new plan
+        that brakes at once does without delays: the CAVs behind see that (`_verdict`)."""
         lead = self.answer_s
         if lead <= 0.0:
             return self.controller.plan(entry)
         check = RearEndCheck(entry)  # (the vehicles ahead, looked up once)
-        head = segment(before, entry.t0, entry.p0, entry.v0, entry.t0 + lead)
-        braking = not _head_keeps(check, Trajectory(head, "head"), False)
-        if braking:
-            head = _braking(entry, lead)
-            if not _head_keeps(check, Trajectory(head, "head"), True):
+        flown = segment(before, entry.t0, entry.p0, entry.v0, entry.t0 + lead)
+        closing = not _head_keeps(check, Trajectory(flown, "head"), False)
+        heads = [] if closing else [flown]
+        heads.append(_braking(entry, lead))
+        for head in heads:
+            braking = head is not flown
+            if braking and not _head_keeps(check, Trajectory(head, "head"), True):
                 return None
-        p, v, _ = head[-1].end_state()
-        if p >= entry.pz:
-            return None
-        later = self.controller.plan(replace(entry, t0=entry.t0 + lead, p0=p, v0=v))
-        if later is None:
-            return None
-        solved = later.trajectory
-        recovered = solved.recovery_end  # (a braking stretch is the start of a recovery)
-        if recovered is None and braking:
-            recovered = solved.t0
-        trajectory = Trajectory(head + solved.arcs, solved.case, recovered)
-        return replace(later, trajectory=trajectory)
+            p, v, _ = head[-1].end_state()
+            if p >= entry.pz:
+                return None  # it would reach its merging zone before it hears its plan
+            later = self.controller.plan(replace(entry, t0=entry.t0 + lead, p0=p, v0=v))
+            if later is None:
+                continue
+            solved = later.trajectory
+            recovered = solved.recovery_end
+            if recovered is None and closing:  # (its braking recovered the gap)
+                recovered = solved.t0
+            trajectory = Trajectory(head + solved.arcs, solved.case, recovered)
+            return replace(later, trajectory=trajectory)
+        return None
 
     def _requested(self, entry: ZoneEntry) -> float:
         """The merging time the scheduler asks for in the FIFO order, for the record (NaN for
@@ -882,7 +897,8 @@ class ZoneCoordinator:
         before: Trajectory | None = None,
     ) -> tuple[Plan | None, int]:
         """Plan again for a queued CAV from its state now (t, p, v) [s, m, m/s]; ``before`` is
-        the plan it flies until it can hear the new one (`_plan`; None: it holds its speed).
+        the plan it flies until it can hear the new one (`_plan`; None: it holds its speed):
+        from p, at that plan's speeds, which are its speed commands.
 
         The plan goes after the queue ahead of the CAV and must leave every planned CAV
         behind it its merging time (the recursion's headway after the new one); ``leaders``

@@ -569,7 +569,8 @@ class ControlLayer:
         the merging zone at its terminal speed, then accelerating at u_max towards the
         next zone's speed, or braking at the gentle SRZ-approach deceleration so that it
         reaches the next control zone at a speed from which that zone's speed cap is
-        reachable at |u_min| / 2 (28.2 m/s for the SRZ). After the last zone, towards
+        reachable at |u_min| / 2 (28.2 m/s for the SRZ without a delay of the answers,
+        `_arrival_speed`). After the last zone, towards
         ``v_after``, the limit of the road after it [m/s]."""
         decel = self.srz_approach_decel or -self.u_min
         accel = rz.limits.u_max
@@ -592,7 +593,9 @@ class ControlLayer:
         policy): its limit; before a speed cap (the SRZ) the speed from which the cap is
         reachable at half the braking limit, 28.2 m/s for the SRZ: the plans' control is
         linear in time, so braking to the cap at 2.4 m/s^2 over the whole zone leaves them
-        only a narrow window of merging times (they need close to u_min throughout)."""
+        only a narrow window of merging times (they need close to u_min throughout). With a
+        delay of the answers (`answer_s`) over the zone less what the CAV drives at that speed
+        before it hears its plan (27.5 m/s for 0.5 s)."""
         if nxt.v_terminal_max is None:
             return nxt.limits.v_max
         length = nxt.merge_start - nxt.control_start
@@ -1347,7 +1350,7 @@ class ControlLayer:
                 # a plan that must brake hard at once, or wait much longer than the CAV's
                 # own arrival at its speed, does not mean the reason is gone: the CAV would
                 # crawl in front of the drivers behind it (on W99, they may not brake in time)
-                if plan.trajectory.arcs[0].u0 < REGAIN_DECEL_FRACTION * self.u_min:
+                if self._first_control(plan) < REGAIN_DECEL_FRACTION * self.u_min:
                     return False
                 if plan.tm > own_arrival + REGAIN_DELAY_S:
                     return False
@@ -1362,6 +1365,12 @@ class ControlLayer:
                     )
                 )
         return commands
+
+    def _first_control(self, plan: Plan) -> float:
+        """The control a plan starts with once it is heard (after the stretch before its
+        answer, `answer_s`) [m/s^2]."""
+        heard = plan.trajectory.t0 + self.answer_s - 1e-9
+        return next((a.u0 for a in plan.trajectory.arcs if a.t_start >= heard), 0.0)
 
     def _hold(self, now, act, speed, leader, speed_of):
         """Past its merging zone, a CAV follows the trajectory it announced (full policy):

@@ -342,8 +342,9 @@ def chain_arcs(t0: float, p0: float, v0: float, pieces: list[tuple[float, float,
 
 def segment(trajectory: Trajectory | None, t0: float, p0: float, v0: float, t1: float) -> tuple:
     """The arcs of ``trajectory`` between t0 and t1 (past its tm it cruises at its terminal
-    speed), moved to start at p0 (a vehicle tracks it to within a small error); without a
-    trajectory, a cruise at v0 from p0 [s, m, m/s]."""
+    speed), moved to start at p0, at its own speeds (a vehicle tracks it to within a small
+    error: they are its speed commands); without a trajectory, a cruise at v0 from p0
+    [s, m, m/s]."""
     if trajectory is None:
         return (Arc(t0, t1, p0, v0, 0.0, 0.0),)
     shift = p0 - trajectory.position_at(t0)
