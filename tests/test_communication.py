@@ -205,3 +205,28 @@ def test_without_human_drivers_the_faults_reach_the_cavs_through_their_answers_o
     overlap = late[[(v, z) in on_plan for v, z in zip(late.vehicle_id, late.zone, strict=True)]]
     assert (overlap.pet_s > -0.002).all(), overlap.pet_s.min()
     assert json.loads((runs["late-answers"] / "run.json").read_text())["collisions"] == 0
+    # until a CAV can have heard its first plan (4 s), it holds its speed or brakes at u_min
+    # (no trajectory to fly before its first zone); heard at once, plans act at once
+    assert _waiting_share(runs["late-answers"], 4.0) > 0.95
+    assert _waiting_share(runs["perfect"], 4.0) < 0.8
+
+
+def _waiting_share(out, lead: float) -> float:
+    """The share of CAVs coordinated in their first zone whose recorded accelerations over
+    the lead after their entry are all 0 or u_min (-3 m/s^2)."""
+    events = pq.read_table(out / "events.parquet").to_pandas()
+    trajectories = pq.read_table(out / "trajectories.parquet").to_pandas()
+    first = events[events.kind == "cav"].sort_values("t0_s").groupby("vehicle_id").head(1)
+    first = first[first.coordinated]
+    by_vehicle = dict(tuple(trajectories.groupby("vehicle_id")))
+    waiting = counted = 0
+    for row in first.itertuples():
+        t = by_vehicle[row.vehicle_id]
+        window = t[(t.time_s > row.t0_s + 0.15) & (t.time_s < row.t0_s + lead - 0.15)]
+        if len(window) < 2:
+            continue
+        a = window.accel_mps2.to_numpy()
+        counted += 1
+        waiting += bool(np.all((np.abs(a) < 0.02) | (np.abs(a + 3.0) < 0.02)))
+    assert counted > 300
+    return waiting / counted
