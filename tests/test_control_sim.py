@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from helpers import deterministic_drivers, lone_vehicle, with_vehicles
 
-from cavcoord.control.layer import LOST_REASONS, approach_of
+from cavcoord.control.layer import LOST_REASONS
 from cavcoord.network import build_network, load_corridor
 from cavcoord.scenario import POLICIES, with_policy, with_settings
 from cavcoord.simulation import RunConfig, run_to_directory, simulate
@@ -151,7 +151,7 @@ def _merging_zone_occupancy(trajectories, corridor, zone):
                 & (trajectories.position_m >= z.merge_start_m + TRACKING_M)
                 & (trajectories.position_m < z.merge_end_m - TRACKING_M)
             ]
-            approach = approach_of(zone, route)
+            approach = corridor.approaches[(route, zone)]
             rows.append(inside.assign(approach=approach)[["time_s", "vehicle_id", "approach"]])
     return pd.concat(rows)
 

@@ -163,3 +163,26 @@ def test_ramp_traffic_that_leaves_before_the_roundabout_ends_with_the_srz(scenar
     srz = other.route_zones[ROUTE_RAMP][1]
     assert ramp_end == pytest.approx(srz.merge_end_m, abs=0.5)  # it ends with the SRZ
     assert other.route_zones["main"] == corridor.route_zones["main"]
+
+
+@pytest.mark.sumo
+def test_the_corridor_says_who_meets_whom_in_each_zone(corridor):
+    """The approaches, the right of way and the conflicting pairs come from the corridor, per
+    (route, zone): the names the events carry, as the layer had them by kind of zone."""
+    assert corridor.approaches == {
+        ("main", "merge"): "main",
+        ("ramp", "merge"): "ramp",
+        ("main", "speed_reduction"): "main",
+        ("ramp", "speed_reduction"): "main",
+        ("main", "roundabout"): "entry",
+        ("ramp", "roundabout"): "entry",
+        ("roundabout", "roundabout"): "circulating",
+    }
+    assert corridor.right_of_way == {
+        "merge": "main",
+        "speed_reduction": None,
+        "roundabout": "circulating",
+    }
+    assert corridor.conflicts("merge") == {frozenset({"main", "ramp"})}
+    assert corridor.conflicts("speed_reduction") == frozenset()
+    assert corridor.conflicts("roundabout") == {frozenset({"entry", "circulating"})}

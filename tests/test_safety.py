@@ -11,7 +11,6 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from cavcoord.control.layer import approach_of
 from cavcoord.demand import generate_demand
 from cavcoord.network import ROUTE_MAIN
 from cavcoord.safety import LOOKAHEAD_M, LaneLeaders, SafetyMeter
@@ -185,7 +184,7 @@ def _crossings(trajectories: pd.DataFrame, corridor, zone: str) -> pd.DataFrame:
                         else s[k] + (s[k + 1] - s[k]) * (mark - p[k]) / (p[k + 1] - p[k])
                     )
                 if not np.isnan(times[0]):
-                    rows.append((vid, approach_of(z.kind, route), times[0], times[1]))
+                    rows.append((vid, corridor.approaches[(route, z.name)], times[0], times[1]))
     return pd.DataFrame(rows, columns=["vehicle_id", "approach", "entry_s", "exit_s"])
 
 

@@ -425,12 +425,18 @@ class LaneSpan:
 
 @dataclass
 class Corridor:
-    """The test route's geometry in the built network."""
+    """The test route's geometry in the built network, and who meets whom in each zone."""
 
     spans: list[LaneSpan]
     zones: list[Zone]
     route_spans: dict[str, list[LaneSpan]]
     route_zones: dict[str, list[Zone]]
+    # per (route, zone name): the approach (lane) the route arrives on at the zone, the name
+    # the events' and encroachments' ``approach`` columns carry
+    approaches: dict[tuple[str, str], str] = field(default_factory=dict)
+    # per zone name: the approach with the right of way (SUMO's junction gives it too: the
+    # main road at a merge, the ring at a roundabout), None where only one approach arrives
+    right_of_way: dict[str, str | None] = field(default_factory=dict)
     _by_lane: dict[str, LaneSpan] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
@@ -501,6 +507,13 @@ class Corridor:
             for route in routes:
                 offsets[(route, name)] = after[route][common]
         return offsets
+
+    def conflicts(self, zone: str) -> frozenset[frozenset[str]]:
+        """The pairs of approaches that meet in a zone's merging zone (none for an SRZ)."""
+        arriving = sorted({a for (_, name), a in self.approaches.items() if name == zone})
+        return frozenset(
+            frozenset((a, b)) for i, a in enumerate(arriving) for b in arriving[i + 1 :]
+        )
 
     def zone_of(self, position_m: float, route: str = ROUTE_MAIN) -> tuple[Zone, str] | None:
         """(zone, 'control'|'merging') holding a position along ``route`` (the test route: a
@@ -654,9 +667,31 @@ def load_corridor(scenario: Scenario, files: NetworkFiles) -> Corridor:
     """Measure every route in the built network and attach the scenario's zones."""
     net = sumolib.net.readNet(str(files.net_file), withInternal=True)
     route_spans = {name: _route_spans(net, edges) for name, edges in files.routes.items()}
+    route_zones = _route_zones(scenario, route_spans)
+    approaches = {
+        (route, zone.name): _approach(zone.kind, route)
+        for route, zones in route_zones.items()
+        for zone in zones
+    }
     return Corridor(
         spans=route_spans[ROUTE_MAIN],
         zones=scenario.zones(),
         route_spans=route_spans,
-        route_zones=_route_zones(scenario, route_spans),
+        route_zones=route_zones,
+        approaches=approaches,
+        right_of_way={zone.name: _RIGHT_OF_WAY[zone.kind] for zone in scenario.zones()},
     )
+
+
+# The mcity layout's approach names and right of way, by kind of zone (one zone of each kind).
+_RIGHT_OF_WAY = {"merge": ROUTE_MAIN, "roundabout": "circulating", "speed_reduction": None}
+
+
+def _approach(zone_kind: str, route: str) -> str:
+    """The approach (lane) a route arrives on at a zone of the mcity layout: at the merge the
+    main road or the ramp, at the roundabout the entry or the ring (the adjacent road)."""
+    if zone_kind == "merge":
+        return route
+    if zone_kind == "roundabout":
+        return "circulating" if route == ROUTE_ROUNDABOUT else "entry"
+    return ROUTE_MAIN

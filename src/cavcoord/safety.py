@@ -38,7 +38,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from cavcoord.control.layer import LOOKAHEAD_M, approach_of
+from cavcoord.control.layer import LOOKAHEAD_M
 from cavcoord.network import Corridor
 
 TTC_THRESHOLDS_S = (1.5, 3.0)
@@ -251,11 +251,11 @@ class SafetyMeter:
     @staticmethod
     def _shared_zones(corridor: Corridor) -> dict[str, dict[str, str]]:
         """The zones that routes reach from different approaches: zone -> route -> its
-        approach (`cavcoord.control.layer.approach_of`, as in events.parquet)."""
+        approach (`Corridor.approaches`, as in events.parquet)."""
         approach: dict[str, dict[str, str]] = {}
         for route, zones in corridor.route_zones.items():
             for zone in zones:
-                approach.setdefault(zone.name, {})[route] = approach_of(zone.kind, route)
+                approach.setdefault(zone.name, {})[route] = corridor.approaches[(route, zone.name)]
         return {z: a for z, a in approach.items() if len(set(a.values())) > 1}
 
     def step(

@@ -27,7 +27,15 @@ from cavcoord.scenario import with_settings
 
 FAST = Limits(U_MIN, 1.5, 5.0, 40.0)
 MERGE = ZoneSpec(
-    "merge", "merge", 30.0, frozenset({frozenset(("main", "ramp"))}), True, LENGTH, None, "main"
+    "merge",
+    "merge",
+    30.0,
+    frozenset({frozenset(("main", "ramp"))}),
+    True,
+    LENGTH,
+    None,
+    "main",
+    right_of_way="main",
 )
 PZ = 400.0  # the main road's merging-zone entry [m]
 

@@ -33,9 +33,18 @@ ROUNDABOUT = ZoneSpec(
     LENGTH,
     None,
     "circulating",
+    right_of_way="circulating",
 )
 MERGE = ZoneSpec(
-    "merge", "merge", 30.0, frozenset({frozenset(("main", "ramp"))}), True, LENGTH, None, "main"
+    "merge",
+    "merge",
+    30.0,
+    frozenset({frozenset(("main", "ramp"))}),
+    True,
+    LENGTH,
+    None,
+    "main",
+    right_of_way="main",
 )
 # the corridor as the test route sees it (a route starts at a merge or a roundabout), and
 # the adjacent road

@@ -32,7 +32,14 @@ from cavcoord.metrics import coverage
 LIMITS = Limits(U_MIN, 1.5, 5.0, 40.0)
 # as built for the corridor: the main road (40 m/s) is the merge's priority approach
 MERGE = ZoneSpec(
-    "merge", "merge", 30.0, frozenset({frozenset(("main", "ramp"))}), True, LENGTH, "main"
+    "merge",
+    "merge",
+    30.0,
+    frozenset({frozenset(("main", "ramp"))}),
+    True,
+    LENGTH,
+    "main",
+    right_of_way="main",
 )
 SRZ = ZoneSpec("speed_reduction", "speed_reduction", 120.0, vehicle_length_m=LENGTH)
 MAIN = [
@@ -306,7 +313,14 @@ def test_the_slow_down_before_the_merge_leaves_a_cav_under_emergency_braking_alo
 
 # as built for the corridor with coordination.priority_slow_down: no priority approach, FIFO
 MERGE_FIFO = ZoneSpec(
-    "merge", "merge", 30.0, frozenset({frozenset(("main", "ramp"))}), True, LENGTH, None
+    "merge",
+    "merge",
+    30.0,
+    frozenset({frozenset(("main", "ramp"))}),
+    True,
+    LENGTH,
+    None,
+    right_of_way="main",
 )
 CAN_WAIT = (LIMITS.v_min**2 - 2.0 * U_MIN * 150.0) ** 0.5  # 30.41 m/s
 

@@ -25,6 +25,7 @@ MERGE = ZoneSpec(
     frozenset({frozenset(("main", "ramp"))}),
     joins_lane=True,
     vehicle_length_m=5.0,
+    right_of_way="main",
 )
 SRZ = ZoneSpec("speed_reduction", "speed_reduction", 120.0, vehicle_length_m=5.0)
 # the corridor's main road: merge (control 250-400 m, merging 400-430 m), then the SRZ

@@ -68,6 +68,9 @@ class ZoneSpec:
     # other approach joins it): the rear-end gap of its CAVs to a conflicting CAV that crossed
     # ahead counts from where that one joins their lane
     through: str | None = None
+    # the approach with the right of way by the rules (SUMO's junction gives it too: the main
+    # road, the ring; None without conflicts); the layer's full-policy rules read it
+    right_of_way: str | None = None
 
     def conflicting(self, a: str, b: str) -> bool:
         """Whether vehicles from approaches a and b conflict laterally in the merging zone."""

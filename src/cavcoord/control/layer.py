@@ -85,7 +85,6 @@ from cavcoord.control.coordinator import (
 from cavcoord.control.schedule import Reservation, delta, quickest
 from cavcoord.control.trajectory import Arc, Limits, Trajectory, chain_arcs, with_exit
 from cavcoord.demand import vehicle_types
-from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT
 from cavcoord.scenario import POLICIES
 
 ENTER_CONTROL, ENTER_MERGING, EXIT_MERGING = 0, 1, 2
@@ -172,29 +171,12 @@ LOST_REASONS = {
 """Every value of the event column ``lost_reason``, with its meaning."""
 
 
-def approach_of(zone_kind: str, route: str) -> str:
-    """The approach (lane) a route arrives on at a zone."""
-    if zone_kind == "merge":
-        return route  # the main road or the ramp
-    if zone_kind == "roundabout":
-        return "circulating" if route == ROUTE_ROUNDABOUT else "entry"
-    return ROUTE_MAIN
-
-
 YIELD_MARGIN_S = 0.3  # yield if an uncoordinated foe may be this close to our window [s]
 BRAKING_LEADER_MPS2 = 0.5  # a leader braking harder than this is assumed to go on (full) [m/s^2]
 WAITING_SPEED_MPS = 0.1  # ... and one slower than this before its merging zone waits there
 RATE_WINDOW_S = 300.0  # metering: the feeder flows are counted over this last stretch [s]
 MINOR_MARGIN_S = 1.0  # `_hold_minor` holds a CAV this close to a priority CAV's window [s]
 GIVE_WAY_MARGIN_M = 2.0  # a minor-approach driver this far short of stopping still gives way
-
-CONFLICTS = {
-    "merge": frozenset({frozenset((ROUTE_MAIN, ROUTE_RAMP))}),
-    "roundabout": frozenset({frozenset(("entry", "circulating"))}),
-    "speed_reduction": frozenset(),
-}
-PRIORITY = {"merge": ROUTE_MAIN, "roundabout": "circulating", "speed_reduction": None}
-"""The approach with the right of way in each kind of zone (SUMO's junctions give it too)."""
 
 
 # Verdicts on the vehicle ahead (full policy).
@@ -489,7 +471,7 @@ class ControlLayer:
                 rz = zones[0]
                 spec = self.coordinators[rz.name].spec
                 length = rz.merge_start - rz.control_start
-                if rz.approach != PRIORITY[spec.kind] or spec.priority == rz.approach:
+                if rz.approach != spec.right_of_way or spec.priority == rz.approach:
                     continue
                 if _can_wait(rz.limits, length, self.answer_s):
                     continue
@@ -741,7 +723,7 @@ class ControlLayer:
         index, positions, speeds = self._network
         held = set()
         for (zone, approach), group in self._uncoordinated.items():
-            priority = PRIORITY[self.coordinators[zone].spec.kind]
+            priority = self.coordinators[zone].spec.right_of_way
             if priority is None or approach == priority:
                 continue
             windows = None  # worked out once a CAV of the group may need them (HDVs do not)
@@ -1534,7 +1516,7 @@ class ControlLayer:
         margins = self.margins
         rz = act.route_zone
         window = None  # our occupancy, worked out only when there is a foe to compare with
-        priority = self.full and rz.approach == PRIORITY[self.coordinators[rz.name].spec.kind]
+        priority = self.full and rz.approach == self.coordinators[rz.name].spec.right_of_way
         # Coordinated vehicles are kept apart by the schedule; only the others are checked.
         # A stopped one is predicted at 0.5 m/s: a long occupancy, on the safe side.
         for foe in self._foes[_key(rz)]:
@@ -1599,7 +1581,7 @@ class ControlLayer:
         """For a CAV entering on a zone's priority approach (full policy): the queued
         uncoordinated vehicles of the other approach that will give way to it by the rules,
         so its merging time does not wait for them."""
-        if not self.full or rz.approach != PRIORITY[self.coordinators[rz.name].spec.kind]:
+        if not self.full or rz.approach != self.coordinators[rz.name].spec.right_of_way:
             return frozenset()
         _, positions, speeds = self._heard
         skipped = []
@@ -2039,17 +2021,22 @@ def _can_wait(limits: Limits, length: float, lead: float = 0.0) -> bool:
 
 
 def _inflexible_priority(
-    zone, route_zones: dict[str, list[_RouteZone]], slow_down: bool = False, lead: float = 0.0
+    zone,
+    right_of_way: str | None,
+    route_zones: dict[str, list[_RouteZone]],
+    slow_down: bool = False,
+    lead: float = 0.0,
 ) -> str | None:
-    """The zone's priority approach if its vehicles cannot wait (`_can_wait`); the CAVs of
-    the other approach then leave room for its vehicles still upstream, and its CAVs go first
-    when they can (full policy). None otherwise: at the roundabout the ring's vehicles
-    (25 m/s) can wait, and giving them the first slots starves the entry.
+    """The zone's approach with the ``right_of_way`` if its vehicles cannot wait
+    (`_can_wait`); the CAVs of the other approach then leave room for its vehicles still
+    upstream, and its CAVs go first when they can (full policy). None otherwise: at the
+    roundabout the ring's vehicles (25 m/s) can wait, and giving them the first slots starves
+    the entry.
 
     With ``slow_down`` (scenario field ``coordination.priority_slow_down``) the CAVs of a route
     that reaches the zone first slow down before it when they may have to wait
     (`ControlLayer._slow_down`): such routes do not make the approach inflexible."""
-    approach = PRIORITY[zone.kind]
+    approach = right_of_way
     for zones in route_zones.values():
         for place, rz in enumerate(zones):
             if rz.name != zone.name or rz.approach != approach or (slow_down and place == 0):
@@ -2080,7 +2067,7 @@ def build_control_layer(
             items.append(
                 _RouteZone(
                     name=zone.name,
-                    approach=approach_of(zone.kind, route),
+                    approach=corridor.approaches[(route, zone.name)],
                     control_start=zone.control_start_m,
                     merge_start=zone.merge_start_m,
                     merge_end=zone.merge_end_m,
@@ -2102,17 +2089,19 @@ def build_control_layer(
         answer_s = channel.staleness_s
     zones = []
     for zone in scenario.zones():
+        right_of_way = corridor.right_of_way[zone.name]
         zones.append(
             ZoneSpec(
                 zone.name,
                 zone.kind,
                 zone.merging_length_m,
-                CONFLICTS[zone.kind],
+                corridor.conflicts(zone.name),
                 # after the merge and the roundabout entry both approaches share one lane
                 joins_lane=True,
                 vehicle_length_m=v.length_m,
-                priority=_inflexible_priority(zone, route_zones, slow_down, answer_s),
-                through=PRIORITY[zone.kind],
+                priority=_inflexible_priority(zone, right_of_way, route_zones, slow_down, answer_s),
+                through=right_of_way,
+                right_of_way=right_of_way,
             )
         )
     return ControlLayer(
