@@ -59,3 +59,40 @@ def control_layer(kinds, routes, route_zones, zones, policy="full", controller=N
         controller=controller or OptimalCoordination(),
         **options,
     )
+
+
+def merge_spec(priority=None, through=None, length_m=LENGTH):
+    """The corridor's merge as its coordinator sees it (30 m merging zone, the main road has
+    the right of way); ``priority``: the approach that cannot wait (None: FIFO), ``through``:
+    the approach whose lane continues."""
+    from cavcoord.control.coordinator import ZoneSpec
+
+    return ZoneSpec(
+        "merge",
+        "merge",
+        30.0,
+        frozenset({frozenset(("main", "ramp"))}),
+        True,
+        length_m,
+        priority,
+        through,
+        right_of_way="main",
+    )
+
+
+def roundabout_spec():
+    """The corridor's roundabout as its coordinator sees it (15 m merging zone, the ring has
+    the right of way and its lane continues)."""
+    from cavcoord.control.coordinator import ZoneSpec
+
+    return ZoneSpec(
+        "roundabout",
+        "roundabout",
+        15.0,
+        frozenset({frozenset(("entry", "circulating"))}),
+        True,
+        LENGTH,
+        None,
+        "circulating",
+        right_of_way="circulating",
+    )

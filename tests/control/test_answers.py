@@ -11,13 +11,12 @@ import math
 
 import numpy as np
 import pytest
-from helpers import GAMMA, LENGTH, PHI, U_MIN, control_layer
+from helpers import GAMMA, LENGTH, PHI, U_MIN, control_layer, merge_spec
 
 from cavcoord.control.coordinator import (
     OptimalCoordination,
     Plan,
     ZoneCoordinator,
-    ZoneSpec,
     keeps_gap,
 )
 from cavcoord.control.layer import _braking_entry, _RouteZone, _wait_speed, build_control_layer
@@ -26,17 +25,7 @@ from cavcoord.demand import generate_demand
 from cavcoord.scenario import with_settings
 
 FAST = Limits(U_MIN, 1.5, 5.0, 40.0)
-MERGE = ZoneSpec(
-    "merge",
-    "merge",
-    30.0,
-    frozenset({frozenset(("main", "ramp"))}),
-    True,
-    LENGTH,
-    None,
-    "main",
-    right_of_way="main",
-)
+MERGE = merge_spec(through="main")
 PZ = 400.0  # the main road's merging-zone entry [m]
 
 

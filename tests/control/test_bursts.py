@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import GAMMA, LENGTH, PHI, U_MIN, control_layer
+from helpers import GAMMA, LENGTH, PHI, U_MIN, control_layer, merge_spec, roundabout_spec
 
 from cavcoord.control.coordinator import OptimalCoordination, ZoneCoordinator, ZoneSpec
 from cavcoord.control.layer import (
@@ -24,28 +24,8 @@ from cavcoord.control.trajectory import Limits, with_exit
 FAST = Limits(U_MIN, 1.5, 5.0, 40.0)
 RING = Limits(U_MIN, 1.5, 5.0, 25.0)
 SRZ = ZoneSpec("speed_reduction", "speed_reduction", 120.0, vehicle_length_m=LENGTH)
-ROUNDABOUT = ZoneSpec(
-    "roundabout",
-    "roundabout",
-    15.0,
-    frozenset({frozenset(("entry", "circulating"))}),
-    True,
-    LENGTH,
-    None,
-    "circulating",
-    right_of_way="circulating",
-)
-MERGE = ZoneSpec(
-    "merge",
-    "merge",
-    30.0,
-    frozenset({frozenset(("main", "ramp"))}),
-    True,
-    LENGTH,
-    None,
-    "main",
-    right_of_way="main",
-)
+ROUNDABOUT = roundabout_spec()
+MERGE = merge_spec(through="main")
 # the corridor as the test route sees it (a route starts at a merge or a roundabout), and
 # the adjacent road
 MAIN = [

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 import pytest
-from helpers import GAMMA, LENGTH, PHI, U_MIN, control_layer
+from helpers import GAMMA, LENGTH, PHI, U_MIN, control_layer, merge_spec
 
 from cavcoord.control.coordinator import OptimalCoordination, ZoneCoordinator, ZoneSpec
 from cavcoord.control.layer import (
@@ -31,16 +31,7 @@ from cavcoord.metrics import coverage
 
 LIMITS = Limits(U_MIN, 1.5, 5.0, 40.0)
 # as built for the corridor: the main road (40 m/s) is the merge's priority approach
-MERGE = ZoneSpec(
-    "merge",
-    "merge",
-    30.0,
-    frozenset({frozenset(("main", "ramp"))}),
-    True,
-    LENGTH,
-    "main",
-    right_of_way="main",
-)
+MERGE = merge_spec(priority="main")
 SRZ = ZoneSpec("speed_reduction", "speed_reduction", 120.0, vehicle_length_m=LENGTH)
 MAIN = [
     _RouteZone("merge", "main", 250.0, 400.0, 430.0, LIMITS, None),
@@ -312,16 +303,7 @@ def test_the_slow_down_before_the_merge_leaves_a_cav_under_emergency_braking_alo
 # ------------------------------------------ arriving able to wait (priority_slow_down)
 
 # as built for the corridor with coordination.priority_slow_down: no priority approach, FIFO
-MERGE_FIFO = ZoneSpec(
-    "merge",
-    "merge",
-    30.0,
-    frozenset({frozenset(("main", "ramp"))}),
-    True,
-    LENGTH,
-    None,
-    right_of_way="main",
-)
+MERGE_FIFO = merge_spec()
 CAN_WAIT = (LIMITS.v_min**2 - 2.0 * U_MIN * 150.0) ** 0.5  # 30.41 m/s
 
 

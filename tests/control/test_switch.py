@@ -4,6 +4,7 @@ is handed to W99, and decelerations follow the stretch of road it is on."""
 from __future__ import annotations
 
 import numpy as np
+from helpers import merge_spec
 
 from cavcoord.control.coordinator import ZoneSpec
 from cavcoord.control.layer import (
@@ -18,15 +19,7 @@ from cavcoord.control.trajectory import Limits
 
 U_MIN, SRZ_APPROACH = -3.0, 2.4
 LIMITS = Limits(U_MIN, 1.5, 5.0, 40.0)
-MERGE = ZoneSpec(
-    "merge",
-    "merge",
-    30.0,
-    frozenset({frozenset(("main", "ramp"))}),
-    joins_lane=True,
-    vehicle_length_m=5.0,
-    right_of_way="main",
-)
+MERGE = merge_spec()
 SRZ = ZoneSpec("speed_reduction", "speed_reduction", 120.0, vehicle_length_m=5.0)
 # the corridor's main road: merge (control 250-400 m, merging 400-430 m), then the SRZ
 # (control 550-700 m, reduced limit 700-820 m)
