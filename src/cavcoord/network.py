@@ -433,10 +433,10 @@ class Corridor:
     route_zones: dict[str, list[Zone]]
     # per (route, zone name): the approach (lane) the route arrives on at the zone, the name
     # the events' and encroachments' ``approach`` columns carry
-    approaches: dict[tuple[str, str], str] = field(default_factory=dict)
+    approaches: dict[tuple[str, str], str]
     # per zone name: the approach with the right of way (SUMO's junction gives it too: the
     # main road at a merge, the ring at a roundabout), None where only one approach arrives
-    right_of_way: dict[str, str | None] = field(default_factory=dict)
+    right_of_way: dict[str, str | None]
     _by_lane: dict[str, LaneSpan] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:

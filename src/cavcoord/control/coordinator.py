@@ -69,7 +69,8 @@ class ZoneSpec:
     # ahead counts from where that one joins their lane
     through: str | None = None
     # the approach with the right of way by the rules (SUMO's junction gives it too: the main
-    # road, the ring; None without conflicts); the layer's full-policy rules read it
+    # road, the ring; None without conflicts); the layer's full-policy rules read it. In the
+    # built-in layout it is also the ``through`` approach; a signal-free crossing will part them
     right_of_way: str | None = None
 
     def conflicting(self, a: str, b: str) -> bool:
@@ -337,6 +338,33 @@ class RearEndCheck:
             for lead in entry.leaders
         )
 
+    def leaders(self) -> list[tuple[Trajectory, float]]:
+        """The planned vehicles physically ahead, each with the offset that puts it into the
+        entering CAV's coordinates: the same-lane CAV ahead and the entry's leaders."""
+        found = [(c.trajectory, self._offset(c)) for c in (self.ahead,) if c is not None]
+        return found + [(lead.trajectory, lead.offset_m) for lead in self.entry.leaders]
+
+    def head_keeps(self, head: Trajectory, braking: bool) -> bool:
+        """Whether the stretch a CAV drives before it can hear its plan keeps its gap to the
+        planned vehicles ahead (`ZoneCoordinator._plan`): to `leaders`, and to the
+        conflicting CAV that crossed last from its merging time (the planner's check takes
+        that one from where the lanes join, later: this is stricter); as any plan must
+        (`keeps_gap`), or braking, gamma at least (as a recovery, `recovery`)."""
+        entry = self.entry
+        ahead = [(trajectory, offset, head.t0) for trajectory, offset in self.leaders()]
+        if self.crossed is not None and self.crossed.tm < head.tm:  # ahead on the joined lane
+            crossed = self.crossed
+            ahead.append((crossed.trajectory, self._offset(crossed), max(crossed.tm, head.t0)))
+        length, gamma, phi = entry.zone.vehicle_length_m, entry.gamma, entry.phi
+        for trajectory, offset, start in ahead:
+            if braking:
+                slack = gap_slack(head, trajectory, offset, length, gamma, 0.0, start, head.tm)
+                if slack < -1e-6:
+                    return False
+            elif not keeps_gap(head, trajectory, offset, length, gamma, phi, start, head.tm):
+                return False
+        return True
+
     def _offset(self, other: Crossing) -> float:
         """What puts ``other``'s positions into the entering CAV's coordinates [m]: positions
         compare past the point where the two lanes join (the same for vehicles of one
@@ -471,8 +499,7 @@ def recovery(
     Raises `InfeasibleError` if the recovery would bring the gap below gamma, or would not end
     before the merging zone: such a CAV is left to car following.
     """
-    leaders = [(c.trajectory, check._offset(c)) for c in (check.ahead,) if c is not None]
-    leaders += [(lead.trajectory, lead.offset_m) for lead in entry.leaders]
+    leaders = check.leaders()
     t0, p0, v0 = entry.t0, entry.p0, entry.v0
     length, gamma, phi = entry.zone.vehicle_length_m, entry.gamma, entry.phi
     gaps = [float(t.position_at(t0)) + off - length - p0 for t, off in leaders]
@@ -537,31 +564,6 @@ class Admission(NamedTuple):
     plan: Plan | None
     replans: dict[str, Plan]
     requested_tm: float  # the merging time the scheduler asked for [s]; NaN for HDVs
-
-
-def _head_keeps(check: RearEndCheck, head: Trajectory, braking: bool) -> bool:
-    """Whether the stretch a CAV drives before it can hear its plan keeps its gap to the
-    planned vehicles ahead (`ZoneCoordinator._plan`): the same-lane CAV ahead, the leaders
-    outside the queue, and the conflicting CAV that crossed last from its merging time (the
-    planner's check takes that one from where the lanes join, later: this is stricter); as any
-    plan must (`keeps_gap`), or braking, gamma at least (as a recovery, `recovery`)."""
-    entry = check.entry
-    leaders = [(c.trajectory, check._offset(c), head.t0) for c in (check.ahead,) if c]
-    leaders += [(lead.trajectory, lead.offset_m, head.t0) for lead in entry.leaders]
-    if check.crossed is not None and check.crossed.tm < head.tm:  # ahead on the joined lane
-        leaders.append(
-            (check.crossed.trajectory, check._offset(check.crossed), max(check.crossed.tm, head.t0))
-        )
-    length, gamma, phi = entry.zone.vehicle_length_m, entry.gamma, entry.phi
-    end = head.tm
-    for trajectory, offset, start in leaders:
-        if braking:
-            slack = gap_slack(head, trajectory, offset, length, gamma, 0.0, start, end)
-            if slack < -1e-6:
-                return False
-        elif not keeps_gap(head, trajectory, offset, length, gamma, phi, start, end):
-            return False
-    return True
 
 
 def _braking(entry: ZoneEntry, lead: float) -> tuple[Arc, ...]:
@@ -718,7 +720,9 @@ class ZoneCoordinator:
         gap), `keeps_gap`), or would leave it no feasible plan, it brakes at u_min (down to
         v_min) instead, keeping gamma at least, as a recovery does. The plan is solved from
         where that stretch leaves it (the planner checks the rest) and begins with it. None
-        also where it would reach its merging zone before its answer can arrive.
+        also where what it does until then (holding or flying its committed trajectory, the
+        first choice, else braking) would bring it to its merging zone before its answer can
+        arrive.
 
         The CAV chooses between the two on board, from its own state and the announced plans
         of the vehicles ahead, which it hears from the coordinator's broadcasts up to the same
@@ -731,12 +735,12 @@ class ZoneCoordinator:
             return self.controller.plan(entry)
         check = RearEndCheck(entry)  # (the vehicles ahead, looked up once)
         flown = segment(before, entry.t0, entry.p0, entry.v0, entry.t0 + lead)
-        closing = not _head_keeps(check, Trajectory(flown, "head"), False)
+        closing = not check.head_keeps(Trajectory(flown, "head"), False)
         heads = [] if closing else [flown]
         heads.append(_braking(entry, lead))
         for head in heads:
             braking = head is not flown
-            if braking and not _head_keeps(check, Trajectory(head, "head"), True):
+            if braking and not check.head_keeps(Trajectory(head, "head"), True):
                 return None
             p, v, _ = head[-1].end_state()
             if p >= entry.pz:

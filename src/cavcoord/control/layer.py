@@ -993,15 +993,19 @@ class ControlLayer:
         early = _fastest(now, position, v, prz.merge_start, limits).tm
         # the most it can do for a CAV merging ahead of it: brake at u_min through its
         # control zone (then go on as it would announce)
-        # (it is seen in its control zone up to a step after it enters it, and hears its
-        # plan up to `answer_s` later)
-        start = prz.control_start + v * (self.step_s + self.answer_s)
+        start = self._braking_from(prz, v)
         slowest = _slowest(now, position, v, start, prz.merge_start, limits)
         follower, end = self._committed(route, prz, slowest)
         return Reservation(
             self.vehicle_ids[k], prz.approach, early, late, max(v, 0.1),
             follower, prz.merge_start, prz.join_m, end, slowest.tm,
         )  # fmt: skip
+
+    def _braking_from(self, prz: _RouteZone, v: float) -> float:
+        """Where a vehicle upstream of zone ``prz`` at speed v can start braking for a plan at
+        the latest: it is seen in its control zone up to a step after it enters it, and hears
+        its plan up to `answer_s` later [m]."""
+        return prz.control_start + v * (self.step_s + self.answer_s)
 
     def _committed(self, route: str, prz: _RouteZone, trajectory: Trajectory):
         """A trajectory to zone ``prz`` continued as the CAV would announce it, and when that
@@ -1134,7 +1138,7 @@ class ControlLayer:
         ahead = max(before, key=lambda c: c.tm) if before else None  # just ahead of it
         same = lane[-1] if lane else None  # the last of its lane to enter: physically ahead
         limits = prz.limits
-        start = prz.control_start + v * (self.step_s + self.answer_s)  # (as in `_reservation`)
+        start = self._braking_from(prz, v)
 
         def keeps(follower, leader, from_s, end) -> bool:
             offset = (prz.merge_start + prz.join_m) - (leader.pz + leader.join_m)
