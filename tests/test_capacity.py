@@ -38,14 +38,16 @@ def test_the_hcm_curves():
 def test_the_capacity_scenario_saturates_the_minor_approach():
     base = load_scenario("mcity")
     roundabout = capacity_scenario(base, "roundabout", 400)
-    level = roundabout.demand.volumes["capacity"]
-    assert (level.main_vph, level.adjacent_vph, roundabout.demand.ramp_share) == (
-        SATURATING_VPH, 400, 0.0,
-    )  # fmt: skip
+    assert roundabout.road_rates_vph("capacity") == {
+        "main": SATURATING_VPH, "ramp": 0.0, "roundabout": 400.0,
+    }  # fmt: skip
     merge = capacity_scenario(base, "merge", 0)
-    level = merge.demand.volumes["capacity"]
-    assert level.adjacent_vph == SATURATING_VPH and merge.demand.ramp_share == 1.0
-    assert 0 < level.main_vph < 0.01  # "no flow" (a volume must be positive)
+    rates = merge.road_rates_vph("capacity")
+    assert rates["ramp"] == SATURATING_VPH and rates["roundabout"] == 0.0
+    assert 0 < rates["main"] < 0.01  # "no flow" (a volume must be positive)
+    # the capacity runs of mcity keep the layout of the runs before the zone sequence
+    assert roundabout.sections().demand.ramp_share == 0.0
+    assert merge.sections().demand.ramp_share == 1.0
     with pytest.raises(ValueError):
         capacity_scenario(base, "srz", 0)
 
@@ -62,8 +64,8 @@ def test_volume_to_capacity_ratios_of_the_built_in_volumes():
     leaving = with_overrides_table(
         load_scenario(), {"demand.ramp_leaves_before_roundabout": True}, "test"
     )
-    entry = volume_capacity_table(leaving, ["high"])[0]
-    assert entry["place"] == "roundabout" and entry["demand_vph"] == 500
+    (entry,) = [r for r in volume_capacity_table(leaving, ["high"]) if r["place"] == "roundabout"]
+    assert entry["demand_vph"] == 500
 
 
 def test_sumo_roundabout_entry_capacity_against_the_hcm():

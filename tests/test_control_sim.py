@@ -200,9 +200,9 @@ def test_coordinated_cavs_keep_delta_in_control_zones(full_cav, scenario):
     v = scenario.vehicles
     t = _trajectories(result)
     ramp_merge = corridor.route_zones["ramp"][0].merge_start_m
-    shift = ramp_merge - scenario.merge.merge_position_m
+    shift = ramp_merge - scenario.zone("merge").merge_position_m
     joint = next(sp.start_m for sp in corridor.route_spans["ramp"] if sp.edge_id == "main_mid")
-    assert ramp_merge < joint < ramp_merge + scenario.merge.merging_zone_length_m
+    assert ramp_merge < joint < ramp_merge + scenario.zone("merge").merging_zone_length_m
     on_ramp = (t.route == "ramp") & (t.position_m < joint)
     t["lane"] = np.where(t.route == "roundabout", "adjacent", np.where(on_ramp, "ramp", "main"))
     t["lane_m"] = np.where((t.route == "ramp") & ~on_ramp, t.position_m - shift, t.position_m)
@@ -269,7 +269,7 @@ def test_lone_cav_drives_at_the_limits_and_is_never_delayed(scenario, tmp_path):
     assert "terminal_speed" in events.loc["speed_reduction"].plan
     t = _trajectories(cav)
     inside = t[(t.position_m > 700.2) & (t.position_m < 819.9)]
-    assert inside.speed_mps.max() <= scenario.speed_reduction.speed_limit_mps + 1e-6
+    assert inside.speed_mps.max() <= scenario.zone("speed_reduction").speed_limit_mps + 1e-6
     corridor = load_corridor(scenario, build_network(scenario))
     limits = np.array([corridor.span_at(p).speed_limit_mps for p in t.position_m])
     assert (t.speed_mps <= limits + 1e-6).all()
@@ -364,7 +364,7 @@ def _cav_speeds_inside_the_srz(result, scenario):
 
 def test_cavs_enter_the_speed_reduction_zone_at_most_at_its_limit(full_cav, scenario):
     _, result = full_cav
-    limit = scenario.speed_reduction.speed_limit_mps
+    limit = scenario.zone("speed_reduction").speed_limit_mps
     events = _events(result)
     srz = events[(events.zone == "speed_reduction") & (events.kind == "cav")]
     planned = srz[srz.plan != "infeasible"]
@@ -388,7 +388,7 @@ def test_no_vehicle_brakes_harder_than_its_emergency_deceleration(mixed, full_ca
 
 def test_switched_cavs_keep_the_speed_reduction_limit_too(mixed, scenario):
     """In mixed traffic many CAVs follow an HDV into the SRZ; they must not enter it fast."""
-    limit = scenario.speed_reduction.speed_limit_mps
+    limit = scenario.zone("speed_reduction").speed_limit_mps
     for _p, (_, result) in mixed.items():
         events = _events(result)
         switched = events[(events.zone == "speed_reduction") & events.switched]

@@ -22,20 +22,27 @@ from cavcoord.errors import UserError
 from cavcoord.scenario import ScenarioError, load_scenario, scenario_from_dict
 from cavcoord.study import load_study, resolve_study
 
-MCITY = load_scenario("mcity").model_dump(mode="json", exclude_none=True)
+MCITY_ZONES = load_scenario("mcity").model_dump(mode="json", exclude_none=True)
+# the same corridor in the three-section form (still read, and what its variants change)
+MCITY = load_scenario("mcity").sections().model_dump(mode="json", exclude_none=True)
 
 
-def _leaves(data: dict, prefix: tuple = ()) -> list[tuple]:
+def _leaves(data: dict | list, prefix: tuple = ()) -> list[tuple]:
     found = []
-    for key, value in data.items():
-        if isinstance(value, dict):
+    items = data.items() if isinstance(data, dict) else enumerate(data)
+    for key, value in items:
+        if isinstance(value, dict) or (
+            value and isinstance(value, list) and isinstance(value[0], dict)
+        ):
             found += _leaves(value, (*prefix, key))
         else:
             found.append((*prefix, key))
     return found
 
 
-LEAVES = _leaves(MCITY)
+LEAVES = [(MCITY, leaf) for leaf in _leaves(MCITY)] + [
+    (MCITY_ZONES, leaf) for leaf in _leaves(MCITY_ZONES)
+]
 
 
 def _with(data: dict, path: tuple, value) -> dict:
@@ -60,8 +67,9 @@ ODD_VALUES = st.one_of(
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.sampled_from(LEAVES), ODD_VALUES)
-def test_any_value_in_any_field_is_either_valid_or_one_sentence(path, value):
-    data = _with(MCITY, path, value)
+def test_any_value_in_any_field_is_either_valid_or_one_sentence(leaf, value):
+    base, path = leaf
+    data = _with(base, path, value)
     try:
         scenario = scenario_from_dict(data, "generated.toml")
     except ScenarioError as exc:

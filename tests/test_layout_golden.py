@@ -20,8 +20,17 @@ PLAIN_XML = "dc5cfd3bc012852326f43ff66dae52d8f7e1caeaa07dc664c6d42edeff4490cb"
 DEMAND = "9507f6d24344d040a8f02d5086b16eb250e5d0eb1bdd7b08c51181fd02afe35d"
 
 
+# the built-in studies on mcity (those added with new scenarios have their own tests)
+PINNED_STUDIES = ("faults", "paper", "sensitivity")
+
+
+def test_the_pinned_studies_are_every_built_in_study_on_mcity():
+    on_mcity = [n for n in builtin_names("studies") if load_study(n).scenario == "mcity"]
+    assert tuple(on_mcity) == PINNED_STUDIES
+
+
 def _variants():
-    for name in builtin_names("studies"):
+    for name in PINNED_STUDIES:
         resolved = resolve_study(load_study(name))
         for variant, scenario in sorted(resolved.variants.items()):
             yield name, variant, scenario

@@ -8,15 +8,13 @@ from dataclasses import replace
 import pytest
 import sumolib
 
-from cavcoord.network import (
-    MAIN_EDGES,
-    ROUTE_MAIN,
-    ROUTE_RAMP,
-    ROUTE_ROUNDABOUT,
-    build_network,
-    load_corridor,
-)
-from cavcoord.scenario import scenario_from_dict
+from cavcoord.network import ROUTE_MAIN, build_network, load_corridor
+from cavcoord.scenario import with_settings
+
+# mcity's roads and test-route edges (its ids as before the zone sequence)
+ROUTE_RAMP = "ramp"
+ROUTE_ROUNDABOUT = "roundabout"
+MAIN_EDGES = ("main_in", "main_mid", "srz", "approach", "rb_w_s", "rb_s_e", "exit")
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +53,7 @@ def test_ramp_is_minor_and_main_road_has_priority(net, scenario):
 
 def test_ramp_visibility_is_written(network, scenario):
     text = network.net_file.read_text()
-    assert f'visibility="{scenario.merge.ramp_visibility_m:.2f}"' in text
+    assert f'visibility="{scenario.zone("merge").ramp_visibility_m:.2f}"' in text
 
 
 def test_adjacent_flow_circulates_past_the_test_route_entry(network):
@@ -68,7 +66,7 @@ def test_adjacent_flow_circulates_past_the_test_route_entry(network):
 
 
 def test_zone_intervals_sit_where_the_scenario_puts_them(scenario, corridor):
-    merge, srz, roundabout = scenario.zones()
+    merge, srz, roundabout = scenario.intervals()
     # the merge junction begins at the merge position, the reduced limit at the SRZ start,
     # the roundabout junction at the entry position
     assert corridor.lane_offset(":merge_1") == pytest.approx(merge.merge_start_m, abs=0.01)
@@ -133,9 +131,7 @@ def test_network_is_cached_by_content(scenario, network):
 
 
 def test_curvature_cap_option_limits_circulating_speed(scenario):
-    data = scenario.model_dump(mode="json")
-    data["roundabout"]["curvature_caps_speed"] = True
-    capped = scenario_from_dict(data, "test")
+    capped = with_settings(scenario, ["roundabout.curvature_caps_speed=true"])
     files = build_network(capped)
     corridor = load_corridor(capped, files)
     ring = [s for s in corridor.spans if s.edge_id == "rb_w_s"][0]
@@ -147,7 +143,6 @@ def test_curvature_cap_option_limits_circulating_speed(scenario):
 
 
 def test_ramp_traffic_that_leaves_before_the_roundabout_ends_with_the_srz(scenario, corridor):
-    from cavcoord.network import ROUTE_RAMP, build_network, load_corridor
     from cavcoord.scenario import with_overrides_table
 
     leaving = with_overrides_table(scenario, {"demand.ramp_leaves_before_roundabout": True}, "t")

@@ -30,28 +30,34 @@ def cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
 
 def test_builtin_mcity_has_the_study_layout(scenario):
     assert "mcity" in builtin_scenarios()
-    zones = scenario.zones()
+    zones = scenario.intervals()
     assert [z.name for z in zones] == ["merge", "speed_reduction", "roundabout"]
     assert all(z.control_length_m == 150.0 for z in zones)
     assert zones[0].control_start_m >= 250 and zones[0].merge_start_m <= 450
     assert 950 <= zones[2].merge_start_m <= 1050
-    assert scenario.speed_reduction.speed_limit_mps == 18.6
-    assert scenario.merge.speed_limit_mps == 40.0
-    assert scenario.roundabout.speed_limit_mps == 25.0
+    assert scenario.zone("speed_reduction").speed_limit_mps == 18.6
+    assert scenario.zone("merge").speed_limit_mps == 40.0
+    assert scenario.zone("roundabout").speed_limit_mps == 25.0
     assert scenario.vehicles.phi_s == 1.2
     assert scenario.vehicles.w99.cc1_s == 0.9 and scenario.vehicles.w99.cc6 == 11.44
     assert scenario.simulation.step_s == 0.1
-    assert {k: (v.main_vph, v.adjacent_vph) for k, v in scenario.demand.volumes.items()} == {
-        "high": (500, 800),
-        "medium": (400, 600),
-        "low": (300, 400),
+    assert {k: tuple(scenario.road_rates_vph(k).values()) for k in scenario.demand.volumes} == {
+        "high": (500, 400, 400),
+        "medium": (400, 300, 300),
+        "low": (300, 200, 200),
     }
+    # in the three-section form: the adjacent volume and its split
+    sections = scenario.sections()
+    assert {k: v.adjacent_vph for k, v in sections.demand.volumes.items()} == {
+        "high": 800, "medium": 600, "low": 400,
+    }  # fmt: skip
+    assert sections.demand.ramp_share == 0.5
     assert 1150 <= scenario.test_route_length_m <= 1250
 
 
 def test_scenario_is_frozen(scenario):
     with pytest.raises(ValidationError, match="frozen"):
-        scenario.merge.merge_position_m = 1.0  # type: ignore[misc]
+        scenario.zones[0].merge_position_m = 1.0  # type: ignore[misc]
 
 
 def test_every_field_is_documented_with_a_unit_where_it_has_one():
@@ -100,7 +106,7 @@ def test_scenario_plot_draws_the_corridor_and_refuses_what_it_cannot_write(tmp_p
 
 def test_content_hash_changes_with_content(scenario):
     other = scenario_from_dict(
-        {**scenario.model_dump(mode="json"), "roundabout": {"radius_m": 21.0}}, "x"
+        {**scenario.sections().model_dump(mode="json"), "roundabout": {"radius_m": 21.0}}, "x"
     )
     assert other.content_hash() != scenario.content_hash()
     assert load_scenario("mcity").content_hash() == scenario.content_hash()
@@ -175,9 +181,15 @@ def test_missing_name_key_is_reported(tmp_path):
 
 
 def test_adjacent_road_must_pass_the_entry(scenario):
-    data = scenario.model_dump(mode="json")
+    data = scenario.sections().model_dump(mode="json")
     data["roundabout"]["adjacent_entry_arm"] = "south"
     with pytest.raises(ScenarioError, match="circulating past the west entry"):
+        scenario_from_dict(data, "test")
+    data = scenario.model_dump(mode="json")
+    data["zones"][2]["adjacent_entry_arm"] = "south"
+    with pytest.raises(
+        ScenarioError, match=r"'zones\[roundabout\]': an adjacent road entering at 'south'"
+    ):
         scenario_from_dict(data, "test")
 
 
@@ -197,7 +209,7 @@ def test_settings_change_fields_and_are_validated_like_the_file(scenario):
     assert changed.vehicles.w99.cc1_s == 1.2
     assert changed.demand.depart_speed == "desired"
     assert changed.fuel.sumo_emission_class == ""
-    assert changed.merge == scenario.merge  # the rest is untouched
+    assert changed.zones == scenario.zones  # the rest is untouched
     assert with_settings(scenario, []) is scenario
     # setting a field to its value changes nothing, not even the content hash
     same = with_settings(scenario, [f"vehicles.w99.cc1_s={scenario.vehicles.w99.cc1_s}"])
@@ -209,7 +221,7 @@ def test_settings_change_fields_and_are_validated_like_the_file(scenario):
     [
         ("coordination.crossing_speed_mps=-3", "'coordination.crossing_speed_mps' is -3"),
         ("coordination.nope=1", "unknown key 'coordination.nope'"),
-        ("nosection.x=1", "'nosection' is not a section of the scenario"),
+        ("nosection.x=1", "'nosection' is not a section or zone of the scenario"),
         ("justtext", "must be SECTION.KEY=VALUE"),
         ("vehicles.w99.cc1_s=fast", "'vehicles.w99.cc1_s' is 'fast'"),
         ("vehicles.w99={cc1_s=1.2}", "set one field at a time"),
@@ -274,11 +286,16 @@ def test_an_override_table_may_be_dotted_or_nested_and_names_its_source():
         base, {"vehicles": {"w99": {"cc1_s": 1.5}}, "demand.ramp_share": 0.3}, "v"
     )
     assert dotted == nested and dotted.vehicles.w99.cc1_s == 1.5
-    assert dotted.demand.ramp_share == 0.3 and dotted != base
+    assert dotted.sections().demand.ramp_share == 0.3 and dotted != base
+    assert dotted.road_rates_vph("high") == {
+        "main": 500,
+        "ramp": 800 * 0.3,
+        "roundabout": 800 * 0.7,
+    }
     assert with_overrides_table(base, {}, "v") == base
     with pytest.raises(ScenarioError, match="^variant 'x': unknown key 'vehicles.w99.cc99'"):
         with_overrides_table(base, {"vehicles.w99.cc99": 1}, "variant 'x'")
     with pytest.raises(ScenarioError, match="'vehicles' must be SECTION.KEY"):
         with_overrides_table(base, {"vehicles": 1}, "variant 'x'")
-    with pytest.raises(ScenarioError, match="'merge.x' is not a section"):
+    with pytest.raises(ScenarioError, match="'merge.x' is not a section or zone"):
         with_overrides_table(base, {"merge.x.y": 1}, "variant 'x'")

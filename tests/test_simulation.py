@@ -68,7 +68,7 @@ def test_lone_vehicle_takes_the_time_limits_imply(scenario, tmp_path):
     assert trajectory["accel_mps2"].min() >= v.u_min_mps2 - 1e-6
     # at the SRZ the reduced limit is reached exactly
     srz = trajectory[(trajectory.position_m > 701) & (trajectory.position_m < 819)]
-    assert srz["speed_mps"].max() == pytest.approx(scenario.speed_reduction.speed_limit_mps)
+    assert srz["speed_mps"].max() == pytest.approx(scenario.zone("speed_reduction").speed_limit_mps)
 
 
 def test_lone_vehicle_free_flow_on_the_exit_matches_length_over_speed(scenario, tmp_path):
@@ -178,7 +178,7 @@ def _approach(result, lo=850.0, hi=1000.0):
 def test_congestion_is_real_at_high_volume_and_much_less_at_low(high_run, low_run, scenario):
     high_speed, high_stopped = _approach(high_run[1])
     low_speed, low_stopped = _approach(low_run[1])
-    limit = scenario.roundabout.speed_limit_mps
+    limit = scenario.zone("roundabout").speed_limit_mps
     assert high_speed < 0.5 * limit
     assert high_stopped > 0.05
     assert low_speed > 1.6 * high_speed
@@ -190,7 +190,7 @@ def test_congestion_is_real_at_high_volume_and_much_less_at_low(high_run, low_ru
 
 
 def test_unserved_vehicles_are_counted_not_dropped(scenario, tmp_path):
-    data = scenario.model_dump(mode="json")
+    data = scenario.sections().model_dump(mode="json")  # (the volumes' three-section form)
     data["demand"]["volumes"]["jam"] = {"main_vph": 6000, "adjacent_vph": 0}
     jammed = scenario_from_dict(data, "test")
     result = simulate(RunConfig(jammed, "jam", 0, 1, 300), tmp_path)
@@ -474,7 +474,7 @@ def test_twice_the_high_volume_runs_to_the_end_and_reports_its_queues(
     vehicle collides, and the queues are reported per road; at 0 % (creep guard off: the very
     run the replay repeats) the vehicles still waiting for insertion at the end are the ones
     SUMO's own statistics count as waiting."""
-    data = scenario.model_dump(mode="json")
+    data = scenario.sections().model_dump(mode="json")  # (the volumes' three-section form)
     high = data["demand"]["volumes"]["high"]
     data["demand"]["volumes"]["double"] = {k: 2 * v for k, v in high.items()}
     data["vehicles"]["hdv_creep_guard"] = False

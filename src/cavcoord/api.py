@@ -20,7 +20,7 @@ from pathlib import Path
 import pandas as pd
 
 from cavcoord.errors import UserError
-from cavcoord.scenario import Scenario
+from cavcoord.scenario import Scenario, scenario_from_dict
 
 RUN_TABLES = (
     "vehicles",
@@ -68,7 +68,7 @@ class Run:
     @cached_property
     def scenario(self) -> Scenario:
         """The resolved scenario the run used."""
-        return Scenario.model_validate(self.meta["scenario"])
+        return scenario_from_dict(self.meta["scenario"], str(self.folder / "run.json"))
 
     @cached_property
     def vehicles(self) -> pd.DataFrame:

@@ -1,13 +1,12 @@
 """The capacity of the corridor's yield lines, measured in SUMO, against the Highway Capacity
 Manual (HCM, 6th edition).
 
-A capacity run saturates one minor approach and sends a given flow on the major one:
+A capacity run saturates one minor approach of a place (a merge or a roundabout of the
+corridor, by its zone name) and sends a given flow on the major one; every other road is empty:
 
-- ``roundabout``: the test route, at `SATURATING_VPH`, enters the roundabout against the
-  adjacent road's circulating flow (every adjacent vehicle on the roundabout road,
-  ``demand.ramp_share = 0``);
-- ``merge``: the on-ramp, saturated, joins the main road's flow (every adjacent vehicle on the
-  ramp, ``ramp_share = 1``).
+- a roundabout (mcity's ``roundabout``): the test route, at `SATURATING_VPH`, enters it against
+  its adjacent road's circulating flow;
+- a merge (mcity's ``merge``): its on-ramp, saturated, joins the main road's flow.
 
 The capacity is the minor approach's flow over its yield line (the vehicles that cross it in
 the window after the warm-up, per hour), valid where a queue stood before the line for most of
@@ -27,15 +26,15 @@ import math
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
-from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, build_network, load_corridor
-from cavcoord.scenario import Scenario, scenario_from_dict
+from cavcoord.network import ROUTE_MAIN, build_network, load_corridor
+from cavcoord.scenario import MergeZone, RoundaboutZone, Scenario, scenario_from_dict
 
-Place = Literal["roundabout", "merge"]
+Place = str  # the name of a merge or roundabout zone
 PLACES: tuple[Place, ...] = ("roundabout", "merge")
+"""The places of the built-in mcity corridor (`places` gives any corridor's)."""
 SATURATING_VPH = 2400.0
 NO_FLOW_VPH = 1e-3
 CAPACITY_VOLUME = "capacity"
@@ -49,7 +48,17 @@ HCM_ROUNDABOUT_B = 1.02e-3
 HCM_RIGHT_TURN_TC_S = 6.2
 HCM_RIGHT_TURN_TF_S = 3.3
 
-MINOR = {"roundabout": ROUTE_MAIN, "merge": ROUTE_RAMP}
+
+def places(scenario: Scenario) -> list[Place]:
+    """The corridor's yield lines: its merges and roundabouts, in corridor order."""
+    return [z.name for z in scenario.zones if isinstance(z, MergeZone | RoundaboutZone)]
+
+
+def minor_route(scenario: Scenario, place: Place) -> str:
+    """The route of a place's minor approach: a merge's ramp, a roundabout's entry (the test
+    route)."""
+    zone = scenario.zone(place)
+    return zone.road_name if isinstance(zone, MergeZone) else ROUTE_MAIN
 
 
 def hcm_roundabout_capacity_vph(circulating_vph: float) -> float:
@@ -71,38 +80,45 @@ def gap_acceptance_capacity_vph(
 def capacity_scenario(scenario: Scenario, place: Place, major_vph: float) -> Scenario:
     """The scenario with a volume 'capacity' that saturates the minor approach of ``place``
     against ``major_vph`` on the major one."""
-    if place not in PLACES:
-        raise ValueError(f"place must be one of {PLACES}, not {place!r}")
+    if place not in places(scenario):
+        raise ValueError(f"place must be one of {places(scenario)}, not {place!r}")
     data = scenario.model_dump(mode="json")
     major = max(float(major_vph), NO_FLOW_VPH)
-    if place == "roundabout":
-        level = {"main_vph": SATURATING_VPH, "adjacent_vph": major}
-        data["demand"]["ramp_share"] = 0.0
-    else:
-        level = {"main_vph": major, "adjacent_vph": SATURATING_VPH}
-        data["demand"]["ramp_share"] = 1.0
-    data["demand"]["volumes"] = {CAPACITY_VOLUME: level}
+    zone = scenario.zone(place)
+    saturated = zone.road_name if isinstance(zone, MergeZone) else ROUTE_MAIN
+    flowing = ROUTE_MAIN if isinstance(zone, MergeZone) else zone.road_name
+
+    def rate(road: str) -> float:
+        return SATURATING_VPH if road == saturated else major if road == flowing else 0.0
+
+    data["demand"]["volumes"] = {CAPACITY_VOLUME: {"main_vph": rate(ROUTE_MAIN)}}
+    for spec, entry in zip(scenario.zones, data["zones"], strict=True):
+        for road, _ in spec.roads():
+            key = "ramp_vph" if isinstance(spec, MergeZone) else "adjacent_vph"
+            entry[key] = {CAPACITY_VOLUME: rate(road)}
     return scenario_from_dict(data, f"capacity run at the {place}")
 
 
 def volume_capacity_table(scenario: Scenario, volumes: list[str]) -> list[dict]:
-    """Per volume level, the demand and the HCM capacity of both yield lines and their ratio.
+    """Per volume level, the demand and the HCM capacity of every yield line (in corridor
+    order) and their ratio.
 
-    The roundabout entry carries the test route and the ramp's vehicles (unless they leave
-    before it, ``demand.ramp_leaves_before_roundabout``) against the roundabout road's
-    circulating flow; the merge carries the ramp's against the test route's flow.
+    A roundabout's entry carries the roads on the test route there (the test route, and the
+    ramps' vehicles that have not left) against its road's circulating flow; a merge carries
+    its ramp's against the roads on the test route there.
     """
     rows = []
-    share = scenario.demand.ramp_share
     for name in volumes:
-        level = scenario.demand.volumes[name]
-        ramp = level.adjacent_vph * share
-        circulating = level.adjacent_vph * (1 - share)
-        entry = level.main_vph + (0.0 if scenario.demand.ramp_leaves_before_roundabout else ramp)
-        for place, demand, major, capacity in (
-            ("roundabout", entry, circulating, hcm_roundabout_capacity_vph(circulating)),
-            ("merge", ramp, level.main_vph, gap_acceptance_capacity_vph(level.main_vph)),
-        ):
+        rates = scenario.road_rates_vph(name)
+        for place in places(scenario):
+            zone = scenario.zone(place)
+            through = sum(rates[road] for road in scenario.roads_on_route_at(place))
+            if isinstance(zone, RoundaboutZone):
+                demand, major = through, rates[zone.road_name]
+                capacity = hcm_roundabout_capacity_vph(major)
+            else:
+                demand, major = rates[zone.road_name], through
+                capacity = gap_acceptance_capacity_vph(major)
             rows.append(
                 {
                     "volume": name,
@@ -132,7 +148,7 @@ class Capacity:
 def line_position_m(scenario: Scenario, place: Place) -> float:
     """Where the minor approach of ``place`` meets the major one, along the minor route [m]."""
     corridor = load_corridor(scenario, build_network(scenario))
-    zone = next(z for z in corridor.route_zones[MINOR[place]] if z.name == place)
+    zone = next(z for z in corridor.route_zones[minor_route(scenario, place)] if z.name == place)
     return zone.merge_start_m
 
 
@@ -153,7 +169,7 @@ def measure_capacity(
     with tempfile.TemporaryDirectory(prefix="cavcoord-capacity-") as folder:
         result = simulate(config, Path(folder))
     samples = result.trajectories.to_pandas()
-    minor = samples[samples["route"] == MINOR[place]]
+    minor = samples[samples["route"] == minor_route(chosen, place)]
     line = line_position_m(chosen, place)
     crossed = minor[minor["position_m"] >= line].groupby("vehicle_id")["time_s"].min()
     # a vehicle inserted past the line (none here) would count at its first sample
@@ -185,5 +201,7 @@ __all__ = [
     "hcm_roundabout_capacity_vph",
     "line_position_m",
     "measure_capacity",
+    "minor_route",
+    "places",
     "volume_capacity_table",
 ]

@@ -15,11 +15,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cavcoord.network import ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT, NetworkFiles
+from cavcoord.network import NetworkFiles
 from cavcoord.scenario import EIDM, Krauss, Scenario, Vehicles, Wiedemann99
-
-ROAD_ORDER = (ROUTE_MAIN, ROUTE_RAMP, ROUTE_ROUNDABOUT)
-"""Roads in a fixed order: each one's index selects its random streams."""
 
 KIND_HDV = "hdv"
 KIND_CAV = "cav"
@@ -28,14 +25,9 @@ _BLOCK = 256  # arrivals are drawn in fixed blocks so that a longer horizon exte
 
 
 def road_rates_vph(scenario: Scenario, volume: str) -> dict[str, float]:
-    """Arrival rate of each road at a volume level [veh/h]."""
-    level = scenario.demand.volumes[volume]
-    share = scenario.demand.ramp_share
-    return {
-        ROUTE_MAIN: level.main_vph,
-        ROUTE_RAMP: level.adjacent_vph * share,
-        ROUTE_ROUNDABOUT: level.adjacent_vph * (1.0 - share),
-    }
+    """Arrival rate of each road at a volume level, in a fixed order (the test route, then the
+    zones' roads along the corridor): each road's index selects its random streams [veh/h]."""
+    return scenario.road_rates_vph(volume)
 
 
 def poisson_arrivals(rate_vph: float, duration_s: float, rng: np.random.Generator) -> np.ndarray:

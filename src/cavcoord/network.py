@@ -30,17 +30,21 @@ import numpy as np
 import sumolib
 
 from cavcoord.errors import UserError
-from cavcoord.scenario import ARMS, Scenario, Zone
+from cavcoord.scenario import (
+    ARMS,
+    SIDE_ARMS,
+    IntersectionZone,
+    MergeZone,
+    RoundaboutZone,
+    Scenario,
+    SpeedReduction,
+    Zone,
+    zone_exit_m,
+)
 
 ROUTE_MAIN = "main"
-ROUTE_RAMP = "ramp"
-ROUTE_ROUNDABOUT = "roundabout"
-
-# Edge ids of the test route in driving order, and of the adjacent roads.
-MAIN_EDGES = ("main_in", "main_mid", "srz", "approach", "rb_w_s", "rb_s_e", "exit")
-RAMP_EDGE = "ramp"
-ADJ_IN_EDGE = "adj_in"
-ADJ_OUT_EDGE = "adj_out"
+"""The test route's name (its vehicles are main.<k>); each zone's road has its own
+(`MergeZone.road_name`, `RoundaboutZone.road_name`)."""
 
 NETWORK_FORMAT_VERSION = "1"
 
@@ -94,121 +98,335 @@ class _Layout:
     """Node coordinates and edge shapes derived from the scenario (nominal geometry)."""
 
     nodes: dict[str, tuple[float, float]]
-    edges: dict[str, dict]  # id -> {from, to, speed, priority, shape(optional)}
+    edges: dict[str, dict]  # id -> {frm, to, speed, priority, shape(optional)}
     routes: dict[str, tuple[str, ...]]
+    # per test-route edge: the corridor position at which it must end (its junction's start)
+    targets: dict[str, float]
+    # per road: (the zone where it joins the test route, its edge into that zone's junction)
+    joins: dict[str, tuple[str, str]]
+    connections: list[dict]
+    roundabouts: list[tuple[list[str], list[str]]]  # (ring nodes, ring edges) per roundabout
+    # per zone: whether its approaches continue on one lane after it (not at a crossing)
+    joins_lane: dict[str, bool]
+    node_types: dict[str, str]  # nodes that are not SUMO priority junctions
+    # per zone: the test-route edge that ends where the test route enters its junction
+    entries: dict[str, str]
+    # per node: the zone it belongs to (the start and the end belong to none)
+    owners: dict[str, str]
+
+    def zone_of_edge(self, edge_id: str) -> str:
+        """The zone an edge leads into (or, for the last edge, leaves), for messages."""
+        spec = self.edges[edge_id]
+        return self.owners.get(spec["to"]) or self.owners.get(spec["frm"], "?")
+
+
+def _ids(scenario: Scenario, sections: bool) -> list[dict[str, str]]:
+    """The node and edge ids of each zone, and of the test-route road before it ('link').
+
+    A corridor the three-section form expresses keeps the ids its network had before the zone
+    sequence (main_in, main_mid, srz, approach, rb_*, adj_in, ...), so that its network, its
+    cache key and every run on it stay as they were; other corridors take their ids from the
+    zone and road names."""
+    out = []
+    fixed_links = ("main_in", "main_mid", "approach")
+    for i, zone in enumerate(scenario.zones):
+        n = zone.name
+        ids = {"link": fixed_links[i] if sections else f"to_{n}"}
+        if isinstance(zone, MergeZone):
+            ids |= {"node": "merge" if sections else n, "ramp": zone.road_name}
+            ids["ramp_start"] = "ramp_start" if sections else f"{n}_ramp_start"
+        elif isinstance(zone, SpeedReduction):
+            ids |= {"edge": "srz" if sections else f"{n}_reduced"}
+            ids |= {"start": "srz_start" if sections else f"{n}_start"}
+            ids |= {"end": "srz_end" if sections else f"{n}_end"}
+        elif isinstance(zone, IntersectionZone):
+            ids |= {"node": n}
+            for arm in SIDE_ARMS:
+                road = zone.road_of(arm)
+                ids |= {f"{arm}_end": f"{n}_{arm}", f"{arm}_in": f"{road}_in"}
+                ids |= {f"{arm}_out": f"{road}_out"}
+        else:
+            road = zone.road_name
+            ids |= {"ring": "rb" if sections else n}
+            ids |= {"adj_in": "adj_in" if sections else f"{road}_in"}
+            ids |= {"adj_out": "adj_out" if sections else f"{road}_out"}
+            ids |= {"adj_start": "adj_start" if sections else f"{road}_start"}
+            ids |= {"adj_end": "adj_end" if sections else f"{road}_end"}
+        out.append(ids)
+    return out
+
+
+def _connection(frm: str, to: str, visibility: float | None = None) -> dict[str, str]:
+    attrs = {"from": frm, "to": to, "fromLane": "0", "toLane": "0"}
+    if visibility is not None:
+        attrs["visibility"] = f"{visibility:.2f}"
+    return attrs
+
+
+def _arm_point(
+    centre: tuple[float, float], radius: float, arm: str, distance: float = 0.0
+) -> tuple[float, float]:
+    dx, dy = _arm_direction(arm)
+    return centre[0] + dx * (radius + distance), centre[1] + dy * (radius + distance)
+
+
+def _arc(centre: tuple[float, float], radius: float, from_arm: str, to_arm: str) -> list:
+    a0 = _arm_angle(from_arm)
+    a1 = _arm_angle(to_arm)
+    while a1 <= a0:
+        a1 += 2 * math.pi
+    count = 12
+    return [
+        (
+            centre[0] + radius * math.cos(a0 + (a1 - a0) * k / count),
+            centre[1] + radius * math.sin(a0 + (a1 - a0) * k / count),
+        )
+        for k in range(count + 1)
+    ]
+
+
+class _Unique(dict):
+    """A table of node or edge ids that refuses a second entry of one id."""
+
+    def __setitem__(self, key: str, value) -> None:
+        if key in self:
+            raise NetworkError(
+                f"two nodes or two edges of the corridor would be named '{key}': rename a zone "
+                "or a road."
+            )
+        super().__setitem__(key, value)
+
+
+def _ring_edge(ring: str, a: str, b: str) -> str:
+    return f"{ring}_{a[0]}_{b[0]}"
 
 
 def _layout(scenario: Scenario) -> _Layout:
-    m, s, r = scenario.merge, scenario.speed_reduction, scenario.roundabout
-    radius = r.radius_m
-    centre = (r.entry_position_m + radius, 0.0)
+    """The corridor's nodes and edges: the test route runs along the x axis (after each
+    roundabout's half turn what follows is shifted back by (pi - 2) r), each ramp joins it from
+    below at its angle, each roundabout's adjacent road enters and leaves by its arms. The
+    nodes, edges and connections are written in the order the three-section layout wrote them
+    (the test route's, then each roundabout's ring and road)."""
+    zones = scenario.zones
+    n = len(zones)
+    ids = _ids(scenario, scenario.sections() is not None)
+    road_limits = scenario.road_limits_mps()
+    nodes: dict[str, tuple[float, float]] = _Unique({"start": (0.0, 0.0)})
+    edges: dict[str, dict] = _Unique()
+    targets: dict[str, float] = {}
+    main: list[str] = []
+    joins: dict[str, tuple[str, str]] = {}
+    connections: list[dict] = []
+    rings: list[tuple[int, RoundaboutZone, tuple[float, float]]] = []
+    after_entry: dict[int, int] = {}  # zone -> index in ``main`` of its first edge past its entry
+    state: dict = {"previous": "start", "into_next": []}
+    node_types: dict[str, str] = {}
+    side_routes: dict[str, tuple[str, ...]] = {}  # crossing side roads: their edges
+    turning: dict[int, str] = {}  # zone -> the side road that turns onto the test route
+    offset = 0.0  # corridor position - x, on the test route
 
-    def arm_point(arm: str, distance: float = 0.0) -> tuple[float, float]:
-        dx, dy = _arm_direction(arm)
-        return centre[0] + dx * (radius + distance), centre[1] + dy * (radius + distance)
+    def add_link(i: int, to: str, target: float) -> str:
+        """The test-route road into zone i (i = n: the exit after the last zone)."""
+        link = ids[i]["link"] if i < n else "exit"
+        by_roundabout = (i < n and isinstance(zones[i], RoundaboutZone)) or (
+            i > 0 and isinstance(zones[i - 1], RoundaboutZone)
+        )
+        edges[link] = dict(
+            frm=state["previous"], to=to, speed=road_limits[i], priority=2 if by_roundabout else 3
+        )
+        targets[link] = target
+        # the road after a merge (an intersection) takes the ramp (a turning side road) and
+        # the main road
+        for frm, visibility in state["into_next"]:
+            connections.append(_connection(frm, link, visibility))
+        state["into_next"] = []
+        main.append(link)
+        return link
 
-    angle = math.radians(m.ramp_angle_deg)
-    nodes = {
-        "start": (0.0, 0.0),
-        "merge": (m.merge_position_m, 0.0),
-        "ramp_start": (
-            m.merge_position_m - m.ramp_length_m * math.cos(angle),
-            -m.ramp_length_m * math.sin(angle),
-        ),
-        "srz_start": (s.start_position_m, 0.0),
-        "srz_end": (s.start_position_m + s.length_m, 0.0),
-        "end": arm_point("east", r.exit_length_m),
-        "adj_start": arm_point(r.adjacent_entry_arm, r.adjacent_approach_length_m),
-    }
-    for arm in ARMS:
-        nodes[f"rb_{arm[0]}"] = arm_point(arm)
+    owners: dict[str, str] = {}
+    known: set[str] = set(nodes)
 
-    circulating_speed = r.speed_limit_mps
-    if r.curvature_caps_speed:
-        circulating_speed = min(circulating_speed, math.sqrt(r.max_lateral_accel_mps2 * radius))
+    def own(name: str) -> None:
+        """The nodes added since the last call belong to zone ``name``."""
+        for node in nodes:
+            if node not in known:
+                owners[node] = name
+                known.add(node)
 
-    def arc(from_arm: str, to_arm: str) -> list[tuple[float, float]]:
-        a0 = _arm_angle(from_arm)
-        a1 = _arm_angle(to_arm)
-        while a1 <= a0:
-            a1 += 2 * math.pi
-        count = 12
-        return [
-            (
-                centre[0] + radius * math.cos(a0 + (a1 - a0) * k / count),
-                centre[1] + radius * math.sin(a0 + (a1 - a0) * k / count),
+    for i, zone in enumerate(zones):
+        own(zones[i - 1].name if i else "")
+        z = ids[i]
+        if isinstance(zone, MergeZone):
+            p = zone.merge_position_m
+            angle = math.radians(zone.ramp_angle_deg)
+            nodes[z["node"]] = (p - offset, 0.0)
+            nodes[z["ramp_start"]] = (
+                p - offset - zone.ramp_length_m * math.cos(angle),
+                -zone.ramp_length_m * math.sin(angle),
             )
-            for k in range(count + 1)
-        ]
-
-    edges: dict[str, dict] = {
-        "main_in": dict(frm="start", to="merge", speed=m.speed_limit_mps, priority=3),
-        RAMP_EDGE: dict(frm="ramp_start", to="merge", speed=m.ramp_speed_limit_mps, priority=1),
-        "main_mid": dict(frm="merge", to="srz_start", speed=m.speed_limit_mps, priority=3),
-        "srz": dict(frm="srz_start", to="srz_end", speed=s.speed_limit_mps, priority=3),
-        "approach": dict(frm="srz_end", to="rb_w", speed=r.speed_limit_mps, priority=2),
-        "exit": dict(frm="rb_e", to="end", speed=r.speed_limit_mps, priority=2),
-        ADJ_IN_EDGE: dict(
-            frm="adj_start",
-            to=f"rb_{r.adjacent_entry_arm[0]}",
-            speed=r.speed_limit_mps,
-            priority=2,
-        ),
-    }
-    ring = list(ARMS) + [ARMS[0]]
-    for a, b in zip(ring[:-1], ring[1:], strict=True):
-        edges[f"rb_{a[0]}_{b[0]}"] = dict(
-            frm=f"rb_{a[0]}",
-            to=f"rb_{b[0]}",
-            speed=circulating_speed,
-            priority=4,
-            shape=arc(a, b),
-        )
-    adjacent = [ADJ_IN_EDGE]
-    position = ARMS.index(r.adjacent_entry_arm)
-    target = ARMS.index(r.adjacent_exit_arm)
-    arms_cycle = list(ARMS) * 2
-    k = position
-    while True:
-        a, b = arms_cycle[k], arms_cycle[k + 1]
-        adjacent.append(f"rb_{a[0]}_{b[0]}")
-        k += 1
-        if ARMS.index(b) == target:
-            break
-    if r.adjacent_exit_arm == "east":
-        adjacent.append("exit")
+            link = add_link(i, z["node"], p)
+            edges[z["ramp"]] = dict(
+                frm=z["ramp_start"], to=z["node"], speed=zone.ramp_speed_limit_mps, priority=1
+            )
+            joins[zone.road_name] = (zone.name, z["ramp"])
+            state["into_next"] = [(z["ramp"], zone.ramp_visibility_m), (link, None)]
+            after_entry[i] = len(main)
+            state["previous"] = z["node"]
+        elif isinstance(zone, IntersectionZone):
+            p = zone.position_m
+            centre = (p - offset, 0.0)
+            nodes[z["node"]] = centre
+            if zone.right_of_way == "all_way":
+                node_types[z["node"]] = "allway_stop"
+            link = add_link(i, z["node"], p)
+            state["into_next"] = [(link, None)]
+            length, speed = zone.side_length_m, zone.speed_limit_mps
+            side = 1 if zone.right_of_way == "main" else 3
+            for arm in SIDE_ARMS:
+                if getattr(zone, arm) != "none" or any(
+                    getattr(zone, other) == "cross" for other in SIDE_ARMS if other != arm
+                ):
+                    dy = length if arm == "north" else -length
+                    nodes[z[f"{arm}_end"]] = (centre[0], dy)
+            for arm in zone.arms:
+                opposite = "south" if arm == "north" else "north"
+                road = zone.road_of(arm)
+                edges[z[f"{arm}_in"]] = dict(
+                    frm=z[f"{arm}_end"], to=z["node"], speed=speed, priority=side
+                )
+                joins[road] = (zone.name, z[f"{arm}_in"])
+                if getattr(zone, arm) == "cross":
+                    edges[z[f"{arm}_out"]] = dict(
+                        frm=z["node"], to=z[f"{opposite}_end"], speed=speed, priority=side
+                    )
+                    connections.append(
+                        _connection(z[f"{arm}_in"], z[f"{arm}_out"], zone.side_visibility_m)
+                    )
+                    side_routes[road] = (z[f"{arm}_in"], z[f"{arm}_out"])
+                else:
+                    state["into_next"].append((z[f"{arm}_in"], zone.side_visibility_m))
+                    turning[i] = road
+            after_entry[i] = len(main)
+            state["previous"] = z["node"]
+        elif isinstance(zone, SpeedReduction):
+            start, end = zone.start_position_m, zone.start_position_m + zone.length_m
+            nodes[z["start"]] = (start - offset, 0.0)
+            nodes[z["end"]] = (end - offset, 0.0)
+            add_link(i, z["start"], start)
+            edges[z["edge"]] = dict(
+                frm=z["start"], to=z["end"], speed=zone.speed_limit_mps, priority=3
+            )
+            targets[z["edge"]] = end
+            after_entry[i] = len(main)
+            main.append(z["edge"])
+            state["previous"] = z["end"]
+        else:
+            ring, r = z["ring"], zone.radius_m
+            centre = (zone.entry_position_m - offset + r, 0.0)
+            link = add_link(i, f"{ring}_w", zone.entry_position_m)
+            quarter = math.pi * r / 2
+            after_entry[i] = len(main)
+            for k, (a, b) in enumerate((("west", "south"), ("south", "east"))):
+                main.append(_ring_edge(ring, a, b))
+                targets[main[-1]] = zone.entry_position_m + (k + 1) * quarter
+            entry_arm = ARMS.index(zone.adjacent_entry_arm)
+            adjacent_ring = _ring_edge(ring, ARMS[entry_arm], ARMS[(entry_arm + 1) % len(ARMS)])
+            for frm, to in ((link, main[-2]), (z["adj_in"], adjacent_ring)):
+                connections.append(_connection(frm, to, zone.entry_visibility_m))
+            rings.append((i, zone, centre))
+            state["previous"] = f"{ring}_e"
+            offset = zone_exit_m(zone) - (centre[0] + r)
+    own(zones[-1].name)
+    last = zones[-1]
+    if isinstance(last, RoundaboutZone):
+        nodes["end"] = _arm_point(rings[-1][2], last.radius_m, "east", scenario.exit_length_m)
     else:
-        nodes["adj_end"] = arm_point(r.adjacent_exit_arm, r.adjacent_exit_length_m)
-        edges[ADJ_OUT_EDGE] = dict(
-            frm=f"rb_{r.adjacent_exit_arm[0]}",
-            to="adj_end",
-            speed=r.speed_limit_mps,
-            priority=2,
+        nodes["end"] = (zone_exit_m(last) - offset + scenario.exit_length_m, 0.0)
+    add_link(n, "end", scenario.test_route_length_m)
+
+    adjacent_routes: dict[int, tuple[str, ...]] = {}
+    roundabouts = []
+    for i, zone, centre in rings:
+        z, ring, r = ids[i], ids[i]["ring"], zone.radius_m
+        nodes[z["adj_start"]] = _arm_point(
+            centre, r, zone.adjacent_entry_arm, zone.adjacent_approach_length_m
         )
-        adjacent.append(ADJ_OUT_EDGE)
-    # the ramp's route ends with the SRZ when its traffic leaves before the roundabout
-    ramp_end = 3 if scenario.demand.ramp_leaves_before_roundabout else len(MAIN_EDGES)
-    routes = {
-        ROUTE_MAIN: MAIN_EDGES,
-        ROUTE_RAMP: (RAMP_EDGE,) + MAIN_EDGES[1:ramp_end],
-        ROUTE_ROUNDABOUT: tuple(adjacent),
-    }
-    return _Layout(nodes=nodes, edges=edges, routes=routes)
+        for arm in ARMS:
+            nodes[f"{ring}_{arm[0]}"] = _arm_point(centre, r, arm)
+        speed = zone.speed_limit_mps
+        circulating = speed
+        if zone.curvature_caps_speed:
+            circulating = min(speed, math.sqrt(zone.max_lateral_accel_mps2 * r))
+        edges[z["adj_in"]] = dict(
+            frm=z["adj_start"], to=f"{ring}_{zone.adjacent_entry_arm[0]}", speed=speed, priority=2
+        )
+        ring_edges = []
+        for a, b in zip(ARMS, ARMS[1:] + ARMS[:1], strict=True):
+            ring_edges.append(_ring_edge(ring, a, b))
+            edges[ring_edges[-1]] = dict(
+                frm=f"{ring}_{a[0]}",
+                to=f"{ring}_{b[0]}",
+                speed=circulating,
+                priority=4,
+                shape=_arc(centre, r, a, b),
+            )
+        roundabouts.append(([f"{ring}_{a[0]}" for a in ARMS], ring_edges))
+        own(zone.name)
+        route = [z["adj_in"]]
+        k = ARMS.index(zone.adjacent_entry_arm)
+        while True:
+            a, b = ARMS[k % len(ARMS)], ARMS[(k + 1) % len(ARMS)]
+            route.append(_ring_edge(ring, a, b))
+            k += 1
+            if b == zone.adjacent_exit_arm:
+                break
+        if zone.adjacent_exit_arm == "east":  # onto the test route, to its end
+            route += main[after_entry[i] + 2 :]
+        else:
+            nodes[z["adj_end"]] = _arm_point(
+                centre, r, zone.adjacent_exit_arm, zone.adjacent_exit_length_m
+            )
+            edges[z["adj_out"]] = dict(
+                frm=f"{ring}_{zone.adjacent_exit_arm[0]}", to=z["adj_end"], speed=speed, priority=2
+            )
+            route.append(z["adj_out"])
+        joins[zone.road_name] = (zone.name, route[route.index(main[after_entry[i]]) - 1])
+        adjacent_routes[i] = tuple(route)
 
-
-def _main_edge_targets(scenario: Scenario) -> dict[str, float]:
-    """Corridor position at which each test-route edge must end (junction start) [m]."""
-    s, r = scenario.speed_reduction, scenario.roundabout
-    quarter = math.pi * r.radius_m / 2
-    return {
-        "main_in": scenario.merge.merge_position_m,
-        "main_mid": s.start_position_m,
-        "srz": s.start_position_m + s.length_m,
-        "approach": r.entry_position_m,
-        "rb_w_s": r.entry_position_m + quarter,
-        "rb_s_e": r.entry_position_m + 2 * quarter,
-        "exit": scenario.test_route_length_m,
-    }
+    routes: dict[str, tuple[str, ...]] = {ROUTE_MAIN: tuple(main)}
+    for i, zone in enumerate(zones):
+        if isinstance(zone, MergeZone):
+            end = len(main)
+            if zone.ramp_leaves_after is not None:
+                j = [z.name for z in zones].index(zone.ramp_leaves_after)
+                end = after_entry[j] + (2 if isinstance(zones[j], RoundaboutZone) else 1)
+            routes[zone.road_name] = (ids[i]["ramp"], *main[after_entry[i] : end])
+        elif isinstance(zone, RoundaboutZone):
+            routes[zone.road_name] = adjacent_routes[i]
+        elif isinstance(zone, IntersectionZone):
+            for arm in zone.arms:
+                road = zone.road_of(arm)
+                if road in side_routes:
+                    routes[road] = side_routes[road]
+                else:  # (a T) onto the test route, to its end
+                    routes[road] = (ids[i][f"{arm}_in"], *main[after_entry[i] :])
+    joins_lane = {zone.name: not isinstance(zone, IntersectionZone) or zone.turns for zone in zones}
+    entries = {zone.name: ids[i]["link"] for i, zone in enumerate(zones)}
+    owners.pop("start", None)
+    owners.pop("end", None)
+    return _Layout(
+        nodes,
+        edges,
+        routes,
+        targets,
+        joins,
+        connections,
+        roundabouts,
+        joins_lane,
+        node_types,
+        entries,
+        owners,
+    )
 
 
 def _write_plain_xml(
@@ -216,7 +434,8 @@ def _write_plain_xml(
 ) -> dict[str, Path]:
     nodes = ET.Element("nodes")
     for node_id, (x, y) in layout.nodes.items():
-        ET.SubElement(nodes, "node", id=node_id, x=f"{x:.3f}", y=f"{y:.3f}", type="priority")
+        kind = layout.node_types.get(node_id, "priority")
+        ET.SubElement(nodes, "node", id=node_id, x=f"{x:.3f}", y=f"{y:.3f}", type=kind)
     edges = ET.Element("edges")
     for edge_id, spec in layout.edges.items():
         attrs = {
@@ -232,44 +451,11 @@ def _write_plain_xml(
         if lengths and edge_id in lengths:
             attrs["length"] = f"{lengths[edge_id]:.4f}"
         ET.SubElement(edges, "edge", attrs)
-    ring_nodes = " ".join(f"rb_{a[0]}" for a in ARMS)
-    ring_edges = " ".join(
-        f"rb_{a[0]}_{b[0]}" for a, b in zip(ARMS, ARMS[1:] + ARMS[:1], strict=True)
-    )
-    ET.SubElement(edges, "roundabout", nodes=ring_nodes, edges=ring_edges)
+    for ring_nodes, ring_edges in layout.roundabouts:
+        ET.SubElement(edges, "roundabout", nodes=" ".join(ring_nodes), edges=" ".join(ring_edges))
     connections = ET.Element("connections")
-    visibility = f"{scenario.merge.ramp_visibility_m:.2f}"
-    ET.SubElement(
-        connections,
-        "connection",
-        {
-            "from": RAMP_EDGE,
-            "to": "main_mid",
-            "fromLane": "0",
-            "toLane": "0",
-            "visibility": visibility,
-        },
-    )
-    ET.SubElement(
-        connections,
-        "connection",
-        {"from": "main_in", "to": "main_mid", "fromLane": "0", "toLane": "0"},
-    )
-    r = scenario.roundabout
-    entry_arm = ARMS.index(r.adjacent_entry_arm)
-    adjacent_ring = f"rb_{ARMS[entry_arm][0]}_{ARMS[(entry_arm + 1) % len(ARMS)][0]}"
-    for from_edge, to_edge in (("approach", "rb_w_s"), (ADJ_IN_EDGE, adjacent_ring)):
-        ET.SubElement(
-            connections,
-            "connection",
-            {
-                "from": from_edge,
-                "to": to_edge,
-                "fromLane": "0",
-                "toLane": "0",
-                "visibility": f"{r.entry_visibility_m:.2f}",
-            },
-        )
+    for attrs in layout.connections:
+        ET.SubElement(connections, "connection", attrs)
     paths = {}
     for name, root in (("nod", nodes), ("edg", edges), ("con", connections)):
         ET.indent(root)
@@ -280,8 +466,8 @@ def _write_plain_xml(
 
 
 def _netconvert_options(scenario: Scenario) -> list[str]:
-    r = scenario.roundabout
-    turn_limit = f"{r.max_lateral_accel_mps2:g}" if r.curvature_caps_speed else "-1"
+    capping = [r for r in scenario.roundabouts if r.curvature_caps_speed]
+    turn_limit = f"{capping[0].max_lateral_accel_mps2:g}" if capping else "-1"
     return [
         "--no-turnarounds",
         "true",
@@ -316,6 +502,19 @@ def _run_netconvert(paths: dict[str, Path], options: list[str], output: Path) ->
             "netconvert could not build the scenario's network: "
             + (detail[-1] if detail else f"exit code {result.returncode}")
         )
+
+
+def _check_connected(net_path: Path, layout: _Layout) -> None:
+    """Every route's consecutive edges are connected in the built network; else the zone
+    where they meet is named."""
+    net = sumolib.net.readNet(str(net_path))
+    for route, edges in layout.routes.items():
+        for edge_id, next_id in zip(edges[:-1], edges[1:], strict=True):
+            if not net.getEdge(edge_id).getConnections(net.getEdge(next_id)):
+                raise NetworkError(
+                    f"zone '{layout.zone_of_edge(edge_id)}': netconvert did not connect road "
+                    f"'{route}' from edge {edge_id} to {next_id}; change the zone's geometry."
+                )
 
 
 def _internal_lengths(net_path: Path, route: tuple[str, ...]) -> dict[str, float]:
@@ -374,17 +573,20 @@ def build_network(scenario: Scenario, cache: Path | None = None) -> NetworkFiles
             return NetworkFiles(folder, net_file, layout.routes, key)
         probe = tmp_path / "probe.net.xml"
         _run_netconvert(first, options, probe)
-        internal = _internal_lengths(probe, MAIN_EDGES)
-        targets = _main_edge_targets(scenario)
+        _check_connected(probe, layout)
+        main = layout.routes[ROUTE_MAIN]
+        internal = _internal_lengths(probe, main)
+        targets = layout.targets
         # The internal lanes push each later junction downstream; shorten the edge after them.
         lengths = {}
         position = 0.0
-        for edge_id in MAIN_EDGES:
+        for edge_id in main:
             lengths[edge_id] = targets[edge_id] - position
             position = targets[edge_id] + internal.get(edge_id, 0.0)
             if lengths[edge_id] <= 1.0:
                 raise NetworkError(
-                    f"the scenario leaves edge {edge_id} only {lengths[edge_id]:.1f} m long; "
+                    f"zone '{layout.zone_of_edge(edge_id)}': the scenario leaves the test "
+                    f"route's edge {edge_id} next to it only {lengths[edge_id]:.1f} m long; "
                     "spread the zones further apart."
                 )
         final = _write_plain_xml(layout, scenario, tmp_path, lengths=lengths)
@@ -437,6 +639,15 @@ class Corridor:
     # per zone name: the approach with the right of way (SUMO's junction gives it too: the
     # main road at a merge, the ring at a roundabout), None where only one approach arrives
     right_of_way: dict[str, str | None]
+    # per zone name: whether its approaches continue on one lane past it (all but a crossing)
+    joins_lane: dict[str, bool] = field(default_factory=dict)
+    # per zone name: the approach whose lane goes on through the zone (the main road, the
+    # ring), None for an SRZ
+    through: dict[str, str | None] = field(default_factory=dict)
+    # per zone name: pairs of approaches whose paths do not meet (the two side roads of a
+    # four-leg crossing pass each other); the coordination still schedules them as conflicting,
+    # the post-encroachment times leave them out
+    compatible: dict[str, frozenset[frozenset[str]]] = field(default_factory=dict)
     _by_lane: dict[str, LaneSpan] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
@@ -494,6 +705,9 @@ class Corridor:
                 routes_of.setdefault(zone.name, []).append(route)
         offsets: dict[tuple[str, str], float] = {}
         for name, routes in routes_of.items():
+            if not self.joins_lane.get(name, True):  # a crossing: the approaches never join
+                offsets.update({(route, name): 0.0 for route in routes})
+                continue
             after: dict[str, dict[str, float]] = {}
             for route in routes:
                 start = next(z for z in self.route_zones[route] if z.name == name).merge_start_m
@@ -607,58 +821,50 @@ def _edge_end(spans: list[LaneSpan], edge_id: str) -> float | None:
 
 
 def _route_zones(
-    scenario: Scenario, route_spans: dict[str, list[LaneSpan]]
+    scenario: Scenario, layout: _Layout, route_spans: dict[str, list[LaneSpan]]
 ) -> dict[str, list[Zone]]:
     """Each route's zones in its own coordinates (distance along the route) [m].
 
     A zone's merging zone starts where the route enters the zone's junction (for the SRZ:
     where the reduced limit starts); the control zone is the L_z before it on the same route.
+    A road's zones are the one where it joins the test route and those after it whose
+    test-route edge into the junction it drives on (a crossing side road has none, a ramp
+    that leaves the corridor none past where it leaves). A roundabout's road enters the ring
+    upstream: its zone is measured from where it enters the test route's entry junction, the
+    control zone cut at its start.
     """
-    main_zones = scenario.zones()
+    main_zones = scenario.intervals()
     out: dict[str, list[Zone]] = {ROUTE_MAIN: main_zones}
-    merge_at = scenario.merge.merge_position_m
+    names = [z.name for z in main_zones]
     for route, spans in route_spans.items():
         if route == ROUTE_MAIN:
             continue
+        zone_name, edge = layout.joins[route]
+        joined = names.index(zone_name)
+        entry = _edge_end(spans, edge)
+        edges = {span.edge_id for span in spans}
         zones = []
-        if spans[0].edge_id == RAMP_EDGE:
-            ramp_end = _edge_end(spans, RAMP_EDGE)
-            shift = ramp_end - merge_at  # ramp coordinates = corridor coordinates + shift
-            zones = [
-                z.model_copy(
-                    update={
-                        "control_start_m": z.control_start_m + shift,
-                        "merge_start_m": z.merge_start_m + shift,
-                        "merge_end_m": z.merge_end_m + shift,
-                    }
+        for z in main_zones[joined:]:
+            if z.name != zone_name:
+                if layout.entries[z.name] not in edges:
+                    continue
+                entry = _edge_end(spans, layout.entries[z.name])
+            if entry >= spans[-1].end_m:
+                continue  # (a route that ends where a zone's merging zone starts)
+            start = entry - z.control_length_m
+            if z.name == zone_name and z.kind == "roundabout":
+                start = max(0.0, start)
+            elif start < 0:
+                raise NetworkError(
+                    f"zone '{z.name}': its control zone ({z.control_length_m:g} m) is longer "
+                    f"than road '{route}' before it ({entry:.1f} m in the built network)"
                 )
-                for z in main_zones
-                # (a route that ends before a zone's merging zone does not pass the zone)
-                if z.merge_start_m + shift < spans[-1].end_m
-            ]
-        else:
-            # The adjacent roundabout road meets the test route's entry inside junction rb_w:
-            # its merging zone starts where it enters that junction.
-            ring_edge = next(
-                (
-                    sp.edge_id
-                    for sp in spans
-                    if sp.edge_id.startswith("rb_") and sp.edge_id.endswith("_w")
-                ),
-                None,
-            )
-            if ring_edge is not None:
-                entry = _edge_end(spans, ring_edge)
-                z3 = main_zones[2]
-                zones = [
-                    z3.model_copy(
-                        update={
-                            "control_start_m": max(0.0, entry - z3.control_length_m),
-                            "merge_start_m": entry,
-                            "merge_end_m": entry + z3.merging_length_m,
-                        }
-                    )
-                ]
+            update = {
+                "control_start_m": start,
+                "merge_start_m": entry,
+                "merge_end_m": entry + z.merging_length_m,
+            }
+            zones.append(z.model_copy(update=update))
         out[route] = zones
     return out
 
@@ -666,32 +872,57 @@ def _route_zones(
 def load_corridor(scenario: Scenario, files: NetworkFiles) -> Corridor:
     """Measure every route in the built network and attach the scenario's zones."""
     net = sumolib.net.readNet(str(files.net_file), withInternal=True)
+    layout = _layout(scenario)
     route_spans = {name: _route_spans(net, edges) for name, edges in files.routes.items()}
-    route_zones = _route_zones(scenario, route_spans)
+    route_zones = _route_zones(scenario, layout, route_spans)
+    joins = {route: zone for route, (zone, _) in layout.joins.items()}
     approaches = {
-        (route, zone.name): _approach(zone.kind, route)
+        (route, zone.name): _approach(zone, route, joins.get(route) == zone.name)
         for route, zones in route_zones.items()
         for zone in zones
     }
+    compatible = {}
+    for zone in scenario.zones:
+        if isinstance(zone, IntersectionZone) and not zone.turns and len(zone.arms) == 2:
+            compatible[zone.name] = frozenset({frozenset(zone.road_of(a) for a in zone.arms)})
     return Corridor(
         spans=route_spans[ROUTE_MAIN],
-        zones=scenario.zones(),
+        zones=scenario.intervals(),
         route_spans=route_spans,
         route_zones=route_zones,
         approaches=approaches,
-        right_of_way={zone.name: _RIGHT_OF_WAY[zone.kind] for zone in scenario.zones()},
+        right_of_way={zone.name: _right_of_way(zone) for zone in scenario.zones},
+        joins_lane=dict(layout.joins_lane),
+        through={zone.name: _through(zone) for zone in scenario.zones},
+        compatible=compatible,
     )
 
 
-# The mcity layout's approach names and right of way, by kind of zone (one zone of each kind).
-_RIGHT_OF_WAY = {"merge": ROUTE_MAIN, "roundabout": "circulating", "speed_reduction": None}
+def _right_of_way(zone) -> str | None:
+    """The approach with the right of way at a zone (SUMO's junction gives it too): the main
+    road at a merge and at a priority intersection, the ring at a roundabout; None at an SRZ
+    and at an all-way stop."""
+    if isinstance(zone, RoundaboutZone):
+        return "circulating"
+    if isinstance(zone, IntersectionZone) and zone.right_of_way == "all_way":
+        return None
+    return None if isinstance(zone, SpeedReduction) else ROUTE_MAIN
 
 
-def _approach(zone_kind: str, route: str) -> str:
-    """The approach (lane) a route arrives on at a zone of the mcity layout: at the merge the
-    main road or the ramp, at the roundabout the entry or the ring (the adjacent road)."""
-    if zone_kind == "merge":
-        return route
-    if zone_kind == "roundabout":
-        return "circulating" if route == ROUTE_ROUNDABOUT else "entry"
+def _through(zone) -> str | None:
+    """The approach whose lane goes on through a zone (the others join it or cross it)."""
+    if isinstance(zone, RoundaboutZone):
+        return "circulating"
+    return None if isinstance(zone, SpeedReduction) else ROUTE_MAIN
+
+
+def _approach(zone: Zone, route: str, joins_here: bool) -> str:
+    """The approach (lane) a route arrives on at a zone: at a merge the main road ('main') or,
+    for the road that joins there, the ramp (named as the road); at an intersection the main
+    road or a side road (named as the road); at a roundabout the entry or, for its adjacent
+    road, the ring ('circulating'); at an SRZ the main road."""
+    if zone.kind in ("merge", "intersection"):
+        return route if joins_here else ROUTE_MAIN
+    if zone.kind == "roundabout":
+        return "circulating" if joins_here else "entry"
     return ROUTE_MAIN

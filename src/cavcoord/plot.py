@@ -9,6 +9,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import sumolib  # noqa: E402
+from sumolib import geomhelper  # noqa: E402
 
 from cavcoord.network import Corridor, NetworkFiles, zone_shapes  # noqa: E402
 from cavcoord.scenario import Scenario  # noqa: E402
@@ -19,7 +20,10 @@ _ZONE_COLOURS = {"control": "#f4a261", "merging": "#e63946"}
 def plot_corridor(scenario: Scenario, files: NetworkFiles, corridor: Corridor, out: Path) -> None:
     """Draw the network, the test route, and every route's control and merging zones."""
     net = sumolib.net.readNet(str(files.net_file), withInternal=True)
-    fig, ax = plt.subplots(figsize=(13, 4.8))
+    xmin, ymin, xmax, ymax = net.getBBoxXY()[0] + net.getBBoxXY()[1]
+    # as tall as the network at 13 in wide, with room for the labels and the legend
+    height = min(8.0, max(4.0, 13 * (ymax - ymin) / max(xmax - xmin, 1.0) + 2.5))
+    fig, ax = plt.subplots(figsize=(13, height))
     for edge in net.getEdges(withInternal=True):
         for lane in edge.getLanes():
             xs, ys = zip(*lane.getShape(), strict=True)
@@ -35,16 +39,17 @@ def plot_corridor(scenario: Scenario, files: NetworkFiles, corridor: Corridor, o
             zorder=2,
             solid_capstyle="butt",
         )
-    for zone in scenario.zones():
-        span = corridor.span_at(zone.merge_start_m)
+    for zone in scenario.intervals():
+        span = corridor.span_at(zone.merge_start_m + 0.1)
         shape = net.getLane(span.lane_id).getShape()
-        x, y = shape[0]
+        x, y = geomhelper.positionAtShapeOffset(shape, max(0.0, zone.merge_start_m - span.start_m))
         ax.annotate(
             f"z={zone.index} {zone.name.replace('_', ' ')}\n"
             f"{zone.control_start_m:.0f}-{zone.merge_start_m:.0f} m control, "
             f"S={zone.merging_length_m:.0f} m",
             (x, y),
-            xytext=(0, 28),
+            # every other label higher, so that neighbours on a long corridor do not overlap
+            xytext=(0, 28 if zone.index % 2 else 56),
             textcoords="offset points",
             ha="center",
             fontsize=8,

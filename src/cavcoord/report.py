@@ -338,7 +338,7 @@ def _mean_profiles(results: StudyResults, volume: str) -> pd.DataFrame:
 
 
 def _zone_shading(ax, results: StudyResults) -> None:
-    for zone in results.resolved.scenario.zones():
+    for zone in results.resolved.scenario.intervals():
         ax.axvspan(zone.control_start_m, zone.merge_start_m, color="#f4a261", alpha=0.12, lw=0)
         ax.axvspan(zone.merge_start_m, zone.merge_end_m, color="#e63946", alpha=0.12, lw=0)
 
@@ -1182,13 +1182,17 @@ def _html(
         + "; ".join(
             f"{esc(z.name)} (control {z.control_start_m:g}-{z.merge_start_m:g} m, merging "
             f"{z.merge_start_m:g}-{z.merge_end_m:g} m, limit {z.speed_limit_mps:g} m/s)"
-            for z in scenario.zones()
+            for z in scenario.intervals()
         )
         + ".</li>",
-        "<li>Volumes [veh/h, test route / adjacent]: "
+        "<li>Volumes [veh/h, "
+        + " / ".join(
+            "test route" if road == "main" else esc(road)
+            for road in scenario.road_rates_vph(study.volumes[0])
+        )
+        + "]: "
         + ", ".join(
-            f"{esc(v)} {scenario.demand.volumes[v].main_vph:g}/"
-            f"{scenario.demand.volumes[v].adjacent_vph:g}"
+            f"{esc(v)} " + "/".join(f"{r:g}" for r in scenario.road_rates_vph(v).values())
             for v in study.volumes
         )
         + ".</li>",

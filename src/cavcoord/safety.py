@@ -16,9 +16,10 @@ scenario zone, or between zones):
   spent braking harder than the CAVs' plans may (u_min);
 - at each zone that two approaches share, the post-encroachment time of every vehicle that
   enters the merging zone after one of the other approach: its entry minus the last exit of
-  a vehicle of another approach that entered before it (negative: both were inside at once).
-  Entries and exits are interpolated within the step. A pair counts for the kind of the
-  later vehicle, the one that took the gap.
+  a vehicle of another approach that entered before it (negative: both were inside at once);
+  the two side roads of a four-leg crossing pass each other and are not paired. Entries and
+  exits are interpolated within the step. A pair counts for the kind of the later vehicle, the
+  one that took the gap.
 
 Choices where the issue is silent: a vehicle without a leader within the look-ahead counts in
 the vehicle-time but has no gap or TTC; the gap is the net bumper gap; every step of the run
@@ -227,6 +228,7 @@ class SafetyMeter:
         self.beyond_u_min = np.zeros(shape)
         # merging-zone boundaries of the zones two approaches share, for the PET
         self._shared = self._shared_zones(corridor)
+        self._compatible = corridor.compatible
         self._boundaries: list[list[tuple[float, int, int]]] = []  # per route code
         for route in self.route_names:
             marks = []
@@ -357,7 +359,12 @@ class SafetyMeter:
             last_exit: dict[str, tuple[float, int]] = {}  # approach -> latest exit so far
             for entry, leave, k in visits:
                 mine = approach_of[self.route_names[self.route_code[k]]]
-                others = [e for a, e in last_exit.items() if a != mine]
+                passing = self._compatible.get(name, frozenset())
+                others = [
+                    e
+                    for a, e in last_exit.items()
+                    if a != mine and frozenset((a, mine)) not in passing
+                ]
                 if others:
                     other_exit, other = max(others)
                     rows.append(

@@ -18,7 +18,7 @@ import tomllib
 from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
-from typing import ClassVar, Literal, TypeVar, get_args
+from typing import Annotated, ClassVar, Literal, TypeVar, get_args
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -83,8 +83,8 @@ class SpeedReductionZone(_Frozen):
     )
 
 
-class Roundabout(_Frozen):
-    """Scenario z = 3: a single-lane roundabout; entries yield to circulating traffic.
+class _RoundaboutGeometry(_Frozen):
+    """A single-lane roundabout; entries yield to circulating traffic.
 
     The test route enters from the west arm and leaves by the east arm (half a turn,
     anticlockwise). The adjacent road enters upstream of the test route's entry, circulates
@@ -114,9 +114,6 @@ class Roundabout(_Frozen):
     max_lateral_accel_mps2: float = Field(
         5.5, gt=0, description="lateral acceleration used by the curvature cap [m/s^2]"
     )
-    exit_length_m: float = Field(
-        120.0, gt=0, description="length of the test route after the roundabout's east exit [m]"
-    )
     entry_visibility_m: float = Field(
         100.0,
         gt=0,
@@ -137,7 +134,7 @@ class Roundabout(_Frozen):
     )
 
     @model_validator(mode="after")
-    def _adjacent_passes_entry(self) -> Roundabout:
+    def _adjacent_passes_entry(self) -> _RoundaboutGeometry:
         # Arms in anticlockwise (driving) order from the test route's west entry. The adjacent
         # flow must pass the west entry, so it leaves after west and before its own entry arm.
         entry = ARMS.index(self.adjacent_entry_arm)
@@ -153,6 +150,279 @@ class Roundabout(_Frozen):
 
 ARMS = ("west", "south", "east", "north")
 """Roundabout arms in anticlockwise driving order, starting at the test route's entry."""
+
+
+class Roundabout(_RoundaboutGeometry):
+    """Section z = 3 of the three-section layout: the roundabout, last on the test route."""
+
+    exit_length_m: float = Field(
+        120.0, gt=0, description="length of the test route after the roundabout's east exit [m]"
+    )
+
+
+# ----------------------------------------------------------------------- zones of a corridor
+
+ZONE_NAME = r"^[A-Za-z][A-Za-z0-9_-]*$"
+"""Zone and road names: they become SUMO edge and vehicle ids (``<road>.<k>``)."""
+
+RoadVolumes = dict[str, float]
+"""A road's arrivals per volume level (the levels of ``demand.volumes``) [veh/h]."""
+
+
+def _road_volumes(description: str) -> RoadVolumes:
+    return Field(default_factory=dict, description=description)
+
+
+class MergeZone(OnRampMerge):
+    """An on-ramp merge in a corridor: the ramp's road joins the test route at its merge point
+    (and stays on it to the end of the route, or leaves after ``ramp_leaves_after``)."""
+
+    kind: Literal["merge"] = "merge"
+    name: str = Field("merge", pattern=ZONE_NAME, description="the zone's name (unique)")
+    road: str | None = Field(
+        None,
+        pattern=ZONE_NAME,
+        description="name of the ramp's road (its vehicles are <road>.<k>); empty: <name>_ramp",
+    )
+    ramp_vph: RoadVolumes = _road_volumes("arrivals on the ramp per volume level [veh/h]")
+    ramp_leaves_after: str | None = Field(
+        None,
+        description="name of a later zone after which the ramp's vehicles leave the corridor "
+        "(as if onto an off-ramp that is not modelled); empty: they drive to the route's end",
+    )
+
+    @property
+    def road_name(self) -> str:
+        return self.road or f"{self.name}_ramp"
+
+    def roads(self) -> list[tuple[str, RoadVolumes]]:
+        """The roads that join the test route here: (name, arrivals per level)."""
+        return [(self.road_name, self.ramp_vph)]
+
+
+class SpeedReduction(SpeedReductionZone):
+    """A speed reduction zone in a corridor (no crossing traffic, no road of its own)."""
+
+    kind: Literal["speed_reduction"] = "speed_reduction"
+    name: str = Field("speed_reduction", pattern=ZONE_NAME, description="the zone's name (unique)")
+
+    def roads(self) -> list[tuple[str, RoadVolumes]]:
+        return []
+
+
+class RoundaboutZone(_RoundaboutGeometry):
+    """A single-lane roundabout in a corridor, with its adjacent road (the test route goes
+    straight through it, west to east)."""
+
+    kind: Literal["roundabout"] = "roundabout"
+    name: str = Field("roundabout", pattern=ZONE_NAME, description="the zone's name (unique)")
+    road: str | None = Field(
+        None,
+        pattern=ZONE_NAME,
+        description="name of the adjacent road (its vehicles are <road>.<k>); empty: <name>_road",
+    )
+    adjacent_vph: RoadVolumes = _road_volumes(
+        "arrivals on the adjacent road per volume level [veh/h]"
+    )
+
+    @property
+    def road_name(self) -> str:
+        return self.road or f"{self.name}_road"
+
+    def roads(self) -> list[tuple[str, RoadVolumes]]:
+        return [(self.road_name, self.adjacent_vph)]
+
+
+SIDE_ARMS = ("north", "south")
+"""The arms of a signal-free intersection that side roads come from (the test route runs west
+to east through it)."""
+
+
+class IntersectionZone(_Frozen):
+    """A signal-free single-lane intersection in a corridor: the test route goes straight
+    through, west to east; side roads come from the north and the south arm and cross it to
+    the opposite arm, or (at a T, one side arm) turn onto it towards the east. Human drivers
+    follow SUMO's rules: with ``right_of_way = "main"`` the test route is the priority road and
+    the side roads yield; with ``"all_way"`` every approach stops and goes in turn (SUMO's
+    all-way stop). The merging zone is the junction's conflict area on each approach."""
+
+    kind: Literal["intersection"] = "intersection"
+    name: str = Field("intersection", pattern=ZONE_NAME, description="the zone's name (unique)")
+    position_m: float = Field(
+        gt=0, description="corridor position where the test route enters the junction [m]"
+    )
+    merging_zone_length_m: float = Field(
+        20.0,
+        gt=0,
+        description="length S of the merging (conflict) zone from each approach's junction "
+        "entry: the junction (14.4 m across two single-lane side roads) and a vehicle length "
+        "[m]",
+    )
+    control_zone_length_m: float = Field(
+        150.0, gt=0, description="length L of the control zone upstream of the junction [m]"
+    )
+    speed_limit_mps: float = Field(
+        25.0,
+        gt=0,
+        description="speed limit of the road to the junction and of the side roads [m/s]",
+    )
+    right_of_way: Literal["main", "all_way"] = Field(
+        "main",
+        description="'main': the test route is the priority road, the side roads yield "
+        "(SUMO priority junction); 'all_way': every approach stops (SUMO allway_stop)",
+    )
+    north: Literal["none", "cross", "turn"] = Field(
+        "cross",
+        description="the north arm's side road: 'cross' drives through to the south arm, "
+        "'turn' turns onto the test route (east; a T, no other arm), 'none': no north arm",
+    )
+    south: Literal["none", "cross", "turn"] = Field(
+        "none", description="the south arm's side road, as ``north``"
+    )
+    north_road: str | None = Field(
+        None, pattern=ZONE_NAME, description="name of the north road; empty: <name>_north"
+    )
+    south_road: str | None = Field(
+        None, pattern=ZONE_NAME, description="name of the south road; empty: <name>_south"
+    )
+    north_vph: RoadVolumes = _road_volumes("arrivals on the north road per volume level [veh/h]")
+    south_vph: RoadVolumes = _road_volumes("arrivals on the south road per volume level [veh/h]")
+    side_length_m: float = Field(
+        200.0, gt=0, description="length of each side road before and after the junction [m]"
+    )
+    side_visibility_m: float = Field(
+        50.0,
+        gt=0,
+        description="distance before the junction from which side-road drivers see the test "
+        "route's traffic (SUMO connection visibility) [m]",
+    )
+
+    @model_validator(mode="after")
+    def _arms(self) -> IntersectionZone:
+        arms = {arm: getattr(self, arm) for arm in SIDE_ARMS}
+        present = [arm for arm, movement in arms.items() if movement != "none"]
+        if not present:
+            raise ValueError("an intersection needs a side road (north or south)")
+        if "turn" in arms.values() and len(present) > 1:
+            raise ValueError(
+                "a side road that turns onto the test route makes a T: the other arm must be 'none'"
+            )
+        for arm in SIDE_ARMS:
+            if arms[arm] == "none" and getattr(self, f"{arm}_vph"):
+                raise ValueError(f"{arm}_vph is given but the {arm} arm is 'none'")
+        return self
+
+    @property
+    def arms(self) -> list[str]:
+        """The side arms that have a road."""
+        return [arm for arm in SIDE_ARMS if getattr(self, arm) != "none"]
+
+    def road_of(self, arm: str) -> str:
+        return getattr(self, f"{arm}_road") or f"{self.name}_{arm}"
+
+    @property
+    def turns(self) -> bool:
+        """Whether its side road turns onto the test route (a T; the approaches then share the
+        test route's lane after the junction)."""
+        return any(getattr(self, arm) == "turn" for arm in SIDE_ARMS)
+
+    def roads(self) -> list[tuple[str, RoadVolumes]]:
+        return [(self.road_of(arm), getattr(self, f"{arm}_vph")) for arm in self.arms]
+
+
+AnyZone = MergeZone | SpeedReduction | RoundaboutZone | IntersectionZone
+ZoneSpec = Annotated[AnyZone, Field(discriminator="kind")]
+"""One zone of a corridor, told apart by its ``kind``."""
+ZoneKind = Literal["merge", "speed_reduction", "roundabout", "intersection"]
+
+
+def zone_entry_m(zone: AnyZone) -> float:
+    """Corridor position where the test route enters a zone's junction (merge point, start of
+    the reduced limit, the roundabout's yield line) [m]."""
+    if isinstance(zone, MergeZone):
+        return zone.merge_position_m
+    if isinstance(zone, SpeedReduction):
+        return zone.start_position_m
+    if isinstance(zone, IntersectionZone):
+        return zone.position_m
+    return zone.entry_position_m
+
+
+def zone_merging_length_m(zone: AnyZone) -> float:
+    """Length of a zone's merging zone (the SRZ's reduced section) [m]."""
+    return zone.length_m if isinstance(zone, SpeedReduction) else zone.merging_zone_length_m
+
+
+def zone_exit_m(zone: AnyZone) -> float:
+    """Corridor position where the test route leaves a zone's junction (the merge point, the
+    end of the reduced limit, the roundabout's east exit after half a turn, the intersection's
+    entry: its junction is measured in the built network like the merge's) [m]."""
+    if isinstance(zone, MergeZone | IntersectionZone):
+        return zone_entry_m(zone)
+    if isinstance(zone, SpeedReduction):
+        return zone.start_position_m + zone.length_m
+    return zone.entry_position_m + math.pi * zone.radius_m
+
+
+def _check_merge_zone(m: OnRampMerge, v: Vehicles, label: str) -> None:
+    # A human driver is seen once it is in the merge's control zone; a ramp CAV already
+    # committed to the merging zone then relies on it braking, so it must be able to stop
+    # within the zone from the main road's limit at its emergency deceleration (a
+    # generated corridor with a 39.8 m zone had two collisions in two minutes at 50 %,
+    # with 60 m one in ten minutes; from 75 m none on three seeds).
+    needed = m.speed_limit_mps * m.speed_limit_mps / (2.0 * v.emergency_decel_mps2)
+    if m.control_zone_length_m < needed - 1e-9:
+        raise ValueError(
+            f"{label}.control_zone_length_m = {m.control_zone_length_m:g} is shorter than "
+            f"the {needed:.4g} m in which a driver at the main road's speed limit "
+            f"({m.speed_limit_mps:g} m/s) stops at vehicles.emergency_decel_mps2 "
+            f"({v.emergency_decel_mps2:g} m/s^2)"
+        )
+
+
+def _check_roundabout_zone(r: _RoundaboutGeometry, v: Vehicles, label: str) -> None:
+    if r.merging_zone_length_m >= math.pi * r.radius_m / 2:
+        raise ValueError(
+            f"{label}.merging_zone_length_m must be shorter than a quarter of the circle"
+        )
+    # A CAV entering the roundabout's control zone at its speed limit must be able to
+    # slow to v_min before the merging zone, as the plans' slowest trajectory does; in a
+    # shorter zone CAVs that enter fast get no plan and reach the junction too fast to
+    # give way (a generated corridor with 18.75 m had four collisions in two minutes).
+    # Nothing slows CAVs before this zone; at the merge the main road slows to a speed
+    # worked out from the zone's length and the ramp is capped likewise.
+    _check_waiting_room(r, v, label, "roundabout")
+
+
+def _check_side_roads(zone: AnyZone) -> None:
+    """A ramp or side road is at least as long as the zone's control zone (on it, vehicles are
+    controlled from where the control zone starts; a shorter road would start inside it)."""
+    if isinstance(zone, MergeZone):
+        lengths = [("ramp_length_m", zone.ramp_length_m)]
+    elif isinstance(zone, IntersectionZone):
+        lengths = [("side_length_m", zone.side_length_m)]
+    else:
+        return
+    for key, length in lengths:
+        if length < zone.control_zone_length_m:
+            raise ValueError(
+                f"zone '{zone.name}': its control zone ({zone.control_zone_length_m:g} m) is "
+                f"longer than the road before it ({key} = {length:g} m)"
+            )
+
+
+def _check_waiting_room(
+    r: _RoundaboutGeometry | IntersectionZone, v: Vehicles, label: str, what: str
+) -> None:
+    """A CAV entering the control zone at the zone's limit can slow to v_min before it."""
+    needed = (r.speed_limit_mps * r.speed_limit_mps - v.v_min_mps**2) / (-2.0 * v.u_min_mps2)
+    if r.control_zone_length_m < needed - 1e-9:
+        raise ValueError(
+            f"{label}.control_zone_length_m = {r.control_zone_length_m:g} is shorter "
+            f"than the {needed:.4g} m in which a CAV entering at the {what}'s speed "
+            f"limit ({r.speed_limit_mps:g} m/s) slows to vehicles.v_min_mps "
+            f"({v.v_min_mps:g} m/s) at vehicles.u_min_mps2 ({v.u_min_mps2:g} m/s^2)"
+        )
 
 
 class Wiedemann99(_Frozen):
@@ -384,8 +654,8 @@ class Vehicles(_Frozen):
         return self
 
 
-class VolumeLevel(_Frozen):
-    """Hourly demand of one volume level."""
+class SectionsVolumeLevel(_Frozen):
+    """Hourly demand of one volume level (the three-section layout)."""
 
     main_vph: float = Field(gt=0, description="arrivals on the test route [veh/h]")
     adjacent_vph: float = Field(
@@ -393,18 +663,34 @@ class VolumeLevel(_Frozen):
     )
 
 
-def _default_volumes() -> dict[str, VolumeLevel]:
+def _default_volumes() -> dict[str, SectionsVolumeLevel]:
     return {
-        "high": VolumeLevel(main_vph=500, adjacent_vph=800),
-        "medium": VolumeLevel(main_vph=400, adjacent_vph=600),
-        "low": VolumeLevel(main_vph=300, adjacent_vph=400),
+        "high": SectionsVolumeLevel(main_vph=500, adjacent_vph=800),
+        "medium": SectionsVolumeLevel(main_vph=400, adjacent_vph=600),
+        "low": SectionsVolumeLevel(main_vph=300, adjacent_vph=400),
     }
 
 
-class Demand(_Frozen):
-    """Poisson arrivals per road and how vehicles enter the network."""
+DepartSpeed = Literal["max", "desired", "avg", "last", "speedLimit"]
+DepartPos = Literal["base", "last", "free", "random_free"]
 
-    volumes: dict[str, VolumeLevel] = Field(
+
+class _Departures(_Frozen):
+    depart_speed: DepartSpeed = Field(
+        "max",
+        description="SUMO departSpeed: 'max' enters as fast as the gap ahead safely allows, "
+        "as a driver joining the road would",
+    )
+    depart_pos: DepartPos = Field(
+        "base", description="SUMO departPos on the first edge of each road"
+    )
+
+
+class SectionsDemand(_Departures):
+    """Poisson arrivals per road and how vehicles enter the network (the three-section layout:
+    the adjacent volume is split between the ramp and the roundabout's road)."""
+
+    volumes: dict[str, SectionsVolumeLevel] = Field(
         default_factory=_default_volumes, description="volume levels by name"
     )
     ramp_share: float = Field(
@@ -417,13 +703,23 @@ class Demand(_Frozen):
         "modelled), so that only the test route's vehicles enter the roundabout from the west; "
         "false: they continue through the roundabout to the test route's end, as in the study",
     )
-    depart_speed: Literal["max", "desired", "avg", "last", "speedLimit"] = Field(
-        "max",
-        description="SUMO departSpeed: 'max' enters as fast as the gap ahead safely allows, "
-        "as a driver joining the road would",
-    )
-    depart_pos: Literal["base", "last", "free", "random_free"] = Field(
-        "base", description="SUMO departPos on the first edge of each road"
+
+
+class VolumeLevel(_Frozen):
+    """Hourly demand of the test route at one volume level (each zone's road has its own,
+    e.g. ``ramp_vph``)."""
+
+    main_vph: float = Field(gt=0, description="arrivals on the test route [veh/h]")
+
+
+class Demand(_Departures):
+    """The test route's Poisson arrivals per volume level and how vehicles enter the network."""
+
+    volumes: dict[str, VolumeLevel] = Field(
+        default_factory=lambda: {
+            name: VolumeLevel(main_vph=level.main_vph) for name, level in _default_volumes().items()
+        },
+        description="volume levels by name: the test route's arrivals",
     )
 
 
@@ -621,18 +917,10 @@ class Communication(_Frozen):
         return self.coordinator_messages and bool(self.delay_s or self.delay_jitter_s or self.loss)
 
 
-class Scenario(_Frozen):
-    """One corridor with its vehicles and demand."""
-
+class _ScenarioBase(_Frozen):
     name: str = Field(min_length=1, description="short name of the scenario")
     description: str = Field("", description="what the scenario represents")
-    merge: OnRampMerge = Field(default_factory=OnRampMerge, description="z = 1, on-ramp merge")
-    speed_reduction: SpeedReductionZone = Field(
-        default_factory=SpeedReductionZone, description="z = 2, speed reduction zone"
-    )
-    roundabout: Roundabout = Field(default_factory=Roundabout, description="z = 3, roundabout")
     vehicles: Vehicles = Field(default_factory=Vehicles, description="vehicle limits and models")
-    demand: Demand = Field(default_factory=Demand, description="traffic demand")
     simulation: Simulation = Field(default_factory=Simulation, description="time stepping")
     fuel: Fuel = Field(default_factory=Fuel, description="fuel consumption model")
     coordination: Coordination = Field(
@@ -644,7 +932,7 @@ class Scenario(_Frozen):
     )
 
     @model_validator(mode="after")
-    def _whole_action_step(self) -> Scenario:
+    def _whole_action_step(self) -> _ScenarioBase:
         action = self.vehicles.imperfection.action_step_s
         step = self.simulation.step_s
         if action is not None and abs(action / step - round(action / step)) > 1e-9:
@@ -654,8 +942,28 @@ class Scenario(_Frozen):
             )
         return self
 
+
+SECTIONS = ("merge", "speed_reduction", "roundabout")
+"""The three sections of the layout before the zone sequence (and the names of its zones)."""
+SECTION_ROADS = {"merge": "ramp", "roundabout": "roundabout"}
+"""The road names of the three-section layout's zones (its routes and vehicle ids)."""
+
+
+class Sections(_ScenarioBase):
+    """The three-section layout (before issue 15): one merge, one SRZ and one roundabout, in
+    this order, the adjacent volume split between the ramp and the roundabout's road. Still
+    read (a file without ``zones``) and the form in which any corridor it can express is
+    hashed and stored, so that runs and studies keep their identity (`Scenario.sections`)."""
+
+    merge: OnRampMerge = Field(default_factory=OnRampMerge, description="z = 1, on-ramp merge")
+    speed_reduction: SpeedReductionZone = Field(
+        default_factory=SpeedReductionZone, description="z = 2, speed reduction zone"
+    )
+    roundabout: Roundabout = Field(default_factory=Roundabout, description="z = 3, roundabout")
+    demand: SectionsDemand = Field(default_factory=SectionsDemand, description="traffic demand")
+
     @model_validator(mode="after")
-    def _ordered_layout(self) -> Scenario:
+    def _ordered_layout(self) -> Sections:
         m, s, r = self.merge, self.speed_reduction, self.roundabout
         checks = [
             (
@@ -674,98 +982,330 @@ class Scenario(_Frozen):
                 "the speed reduction zone must end before the roundabout control zone starts "
                 "(roundabout.entry_position_m - roundabout.control_zone_length_m)",
             ),
-            (
-                r.merging_zone_length_m < math.pi * r.radius_m / 2,
-                "roundabout.merging_zone_length_m must be shorter than a quarter of the circle",
-            ),
         ]
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
-        # A CAV entering the roundabout's control zone at its speed limit must be able to
-        # slow to v_min before the merging zone, as the plans' slowest trajectory does; in a
-        # shorter zone CAVs that enter fast get no plan and reach the junction too fast to
-        # give way (a generated corridor with 18.75 m had four collisions in two minutes).
-        # Nothing slows CAVs before this zone; at the merge the main road slows to a speed
-        # worked out from the zone's length and the ramp is capped likewise.
-        v = self.vehicles
-        needed = (r.speed_limit_mps**2 - v.v_min_mps**2) / (-2.0 * v.u_min_mps2)
-        if r.control_zone_length_m < needed - 1e-9:
+        _check_roundabout_zone(r, self.vehicles, "roundabout")
+        _check_merge_zone(m, self.vehicles, "merge")
+        return self
+
+    def to_scenario(self) -> Scenario:
+        """The same corridor as a sequence of zones (the road volumes are the products the
+        split gives, computed as before: adjacent x share and adjacent x (1 - share))."""
+        d = self.demand
+        share = d.ramp_share
+        rb = self.roundabout.model_dump(exclude={"exit_length_m"})
+        zones = [
+            MergeZone(
+                **self.merge.model_dump(),
+                road=SECTION_ROADS["merge"],
+                ramp_vph={k: v.adjacent_vph * share for k, v in d.volumes.items()},
+                ramp_leaves_after="speed_reduction" if d.ramp_leaves_before_roundabout else None,
+            ),
+            SpeedReduction(**self.speed_reduction.model_dump()),
+            RoundaboutZone(
+                **rb,
+                road=SECTION_ROADS["roundabout"],
+                adjacent_vph={k: v.adjacent_vph * (1.0 - share) for k, v in d.volumes.items()},
+            ),
+        ]
+        demand = Demand(
+            volumes={k: VolumeLevel(main_vph=v.main_vph) for k, v in d.volumes.items()},
+            depart_speed=d.depart_speed,
+            depart_pos=d.depart_pos,
+        )
+        common = self.model_dump(exclude={"merge", "speed_reduction", "roundabout", "demand"})
+        return Scenario(
+            **common, zones=zones, exit_length_m=self.roundabout.exit_length_m, demand=demand
+        )
+
+
+def _default_zones() -> list:
+    return list(Sections(name="defaults").to_scenario().zones)
+
+
+class Scenario(_ScenarioBase):
+    """One corridor (a sequence of zones along the test route) with its vehicles and demand.
+
+    The zones are ordered by position; each has a control zone of length L_z upstream of its
+    merging zone (the SRZ: of its reduced section). The test route's speed limit: the road to
+    a merge or roundabout has that zone's limit (its control zone is on it), the road to an
+    SRZ keeps the limit of the road before it, and the road after the last zone has the last
+    merge's or roundabout's.
+    """
+
+    zones: list[ZoneSpec] = Field(
+        default_factory=_default_zones,
+        min_length=1,
+        description="the zones along the test route, in driving order",
+    )
+    exit_length_m: float = Field(
+        120.0,
+        gt=0,
+        description="length of the test route after its last zone's junction (a merge's merge "
+        "point, an SRZ's end, a roundabout's east exit) [m]",
+    )
+    demand: Demand = Field(default_factory=Demand, description="traffic demand")
+
+    @model_validator(mode="after")
+    def _valid_corridor(self) -> Scenario:
+        names = [z.name for z in self.zones]
+        for i, name in enumerate(names):
+            if name in names[:i]:
+                raise ValueError(f"two zones are named '{name}': give each zone its own name")
+        roads = [road for z in self.zones for road, _ in z.roads()]
+        for i, road in enumerate(roads):
+            if road == "main" or road in roads[:i]:
+                raise ValueError(
+                    f"two roads are named '{road}' ('main' is the test route's): give each "
+                    "zone's road its own name"
+                )
+        if isinstance(self.zones[0], SpeedReduction):
             raise ValueError(
-                f"roundabout.control_zone_length_m = {r.control_zone_length_m:g} is shorter "
-                f"than the {needed:.4g} m in which a CAV entering at the roundabout's speed "
-                f"limit ({r.speed_limit_mps:g} m/s) slows to vehicles.v_min_mps "
-                f"({v.v_min_mps:g} m/s) at vehicles.u_min_mps2 ({v.u_min_mps2:g} m/s^2)"
+                f"zone '{self.zones[0].name}': a corridor cannot begin with a speed reduction "
+                "zone (the road before it takes its limit from the zone before it)"
             )
-        # A human driver is seen once it is in the merge's control zone; a ramp CAV already
-        # committed to the merging zone then relies on it braking, so it must be able to stop
-        # within the zone from the main road's limit at its emergency deceleration (a
-        # generated corridor with a 39.8 m zone had two collisions in two minutes at 50 %,
-        # with 60 m one in ten minutes; from 75 m none on three seeds).
-        m = self.merge
-        needed = m.speed_limit_mps**2 / (2.0 * v.emergency_decel_mps2)
-        if m.control_zone_length_m < needed - 1e-9:
+        levels = set(self.demand.volumes)
+        previous_end, previous = 0.0, None
+        for zone in self.zones:
+            entry = zone_entry_m(zone)
+            control = entry - zone.control_zone_length_m
+            if control < previous_end - 1e-9:
+                where = (
+                    f"the end of zone '{previous.name}' at {previous_end:g} m"
+                    if previous is not None
+                    else "the start of the route"
+                )
+                raise ValueError(
+                    f"zone '{zone.name}': its control zone starts at {control:g} m, before "
+                    f"{where} (zones must not overlap and are listed in driving order)"
+                )
+            for road, volumes in zone.roads():
+                if set(volumes) != levels:
+                    raise ValueError(
+                        f"zone '{zone.name}': road '{road}' has volumes for "
+                        f"{sorted(volumes) or 'no level'} but demand.volumes has "
+                        f"{sorted(levels)}: give one per level"
+                    )
+                for level, vph in volumes.items():
+                    if not (vph >= 0 and math.isfinite(vph)):
+                        raise ValueError(
+                            f"zone '{zone.name}': road '{road}' has {vph!r} veh/h at "
+                            f"'{level}': volumes must be at least 0"
+                        )
+            _check_side_roads(zone)
+            if isinstance(zone, MergeZone):
+                _check_merge_zone(zone, self.vehicles, zone.name)
+                later = names[names.index(zone.name) + 1 :]
+                if zone.ramp_leaves_after is not None and zone.ramp_leaves_after not in later:
+                    raise ValueError(
+                        f"zone '{zone.name}': ramp_leaves_after = '{zone.ramp_leaves_after}' "
+                        f"must name a later zone ({', '.join(later) or 'there is none'})"
+                    )
+            if isinstance(zone, RoundaboutZone):
+                _check_roundabout_zone(zone, self.vehicles, zone.name)
+            if isinstance(zone, IntersectionZone):
+                _check_waiting_room(zone, self.vehicles, zone.name, "intersection")
+            if (
+                isinstance(previous, MergeZone | IntersectionZone)
+                and not isinstance(zone, SpeedReduction)
+                and zone.speed_limit_mps != previous.speed_limit_mps
+            ):
+                raise ValueError(
+                    f"zone '{zone.name}': its speed limit ({zone.speed_limit_mps:g} m/s) must "
+                    f"equal that of zone '{previous.name}' before it "
+                    f"({previous.speed_limit_mps:g} m/s): the road between them carries the "
+                    "merging zone of the one and the control zone of the other (or put an SRZ "
+                    "between)"
+                )
+            previous_end = max(entry + zone_merging_length_m(zone), zone_exit_m(zone))
+            previous = zone
+        if previous_end > self.test_route_length_m + 1e-9:
             raise ValueError(
-                f"merge.control_zone_length_m = {m.control_zone_length_m:g} is shorter than "
-                f"the {needed:.4g} m in which a driver at the main road's speed limit "
-                f"({m.speed_limit_mps:g} m/s) stops at vehicles.emergency_decel_mps2 "
-                f"({v.emergency_decel_mps2:g} m/s^2)"
+                f"zone '{previous.name}': its merging zone ends at {previous_end:g} m, past the "
+                f"end of the route at {self.test_route_length_m:g} m (lengthen exit_length_m)"
+            )
+        capping = {z.max_lateral_accel_mps2 for z in self.roundabouts if z.curvature_caps_speed}
+        if len(capping) > 1:
+            raise ValueError(
+                "roundabouts that cap their speed by curvature must share one "
+                "max_lateral_accel_mps2 (netconvert applies one turn-speed limit)"
             )
         return self
 
-    # --- derived geometry (nominal; the built network is measured in network.py) ---
+    # --- the corridor (nominal; the built network is measured in network.py) ---
+
+    @property
+    def roundabouts(self) -> list[RoundaboutZone]:
+        return [z for z in self.zones if isinstance(z, RoundaboutZone)]
+
+    def zone(self, name: str) -> AnyZone:
+        """The zone of that name."""
+        for zone in self.zones:
+            if zone.name == name:
+                return zone
+        raise KeyError(name)
 
     @property
     def test_route_length_m(self) -> float:
-        """Nominal length of the test route: entry position + half circle + exit [m]."""
-        r = self.roundabout
-        return r.entry_position_m + math.pi * r.radius_m + r.exit_length_m
+        """Nominal length of the test route: its last junction's end + the exit [m]."""
+        return zone_exit_m(self.zones[-1]) + self.exit_length_m
 
-    def zones(self) -> list[Zone]:
-        """The three scenario zones with their control and merging intervals (nominal)."""
-        m, s, r = self.merge, self.speed_reduction, self.roundabout
+    def intervals(self) -> list[Zone]:
+        """The zones as control and merging intervals of the test route (nominal), z = 1, 2, ..."""
         return [
             Zone(
-                index=1,
-                name="merge",
-                kind="merge",
-                control_start_m=m.merge_position_m - m.control_zone_length_m,
-                merge_start_m=m.merge_position_m,
-                merge_end_m=m.merge_position_m + m.merging_zone_length_m,
-                speed_limit_mps=m.speed_limit_mps,
-            ),
-            Zone(
-                index=2,
-                name="speed_reduction",
-                kind="speed_reduction",
-                control_start_m=s.start_position_m - s.control_zone_length_m,
-                merge_start_m=s.start_position_m,
-                merge_end_m=s.start_position_m + s.length_m,
-                speed_limit_mps=s.speed_limit_mps,
-            ),
-            Zone(
-                index=3,
-                name="roundabout",
-                kind="roundabout",
-                control_start_m=r.entry_position_m - r.control_zone_length_m,
-                merge_start_m=r.entry_position_m,
-                merge_end_m=r.entry_position_m + r.merging_zone_length_m,
-                speed_limit_mps=r.speed_limit_mps,
-            ),
+                index=i + 1,
+                name=z.name,
+                kind=z.kind,
+                control_start_m=zone_entry_m(z) - z.control_zone_length_m,
+                merge_start_m=zone_entry_m(z),
+                merge_end_m=zone_entry_m(z) + zone_merging_length_m(z),
+                speed_limit_mps=z.speed_limit_mps,
+            )
+            for i, z in enumerate(self.zones)
         ]
+
+    def road_limits_mps(self) -> list[float]:
+        """The speed limit of the test route's road before each zone, and after the last one
+        (the rule of the class docstring) [m/s]."""
+        limits: list[float] = []
+        for zone in self.zones:
+            srz = isinstance(zone, SpeedReduction)
+            limits.append(limits[-1] if srz else zone.speed_limit_mps)
+        limits.append(
+            next(
+                z.speed_limit_mps for z in reversed(self.zones) if not isinstance(z, SpeedReduction)
+            )
+        )
+        return limits
 
     def speed_limits(self) -> list[tuple[float, float, float]]:
-        """Nominal speed limits along the test route as (start_m, end_m, limit_mps)."""
-        m, s, r = self.merge, self.speed_reduction, self.roundabout
-        return [
-            (0.0, s.start_position_m, m.speed_limit_mps),
-            (s.start_position_m, s.start_position_m + s.length_m, s.speed_limit_mps),
-            (s.start_position_m + s.length_m, self.test_route_length_m, r.speed_limit_mps),
-        ]
+        """Nominal speed limits along the test route as (start_m, end_m, limit_mps); stretches
+        of equal limit are joined."""
+        pieces: list[tuple[float, float, float]] = []
+        position = 0.0
+        road = self.road_limits_mps()
+        for zone, limit in zip(self.zones, road, strict=False):
+            entry, exit_ = zone_entry_m(zone), zone_exit_m(zone)
+            pieces.append((position, entry, limit))
+            if exit_ > entry:  # the SRZ's reduced section, the roundabout's half turn
+                pieces.append((entry, exit_, zone.speed_limit_mps))
+            position = exit_
+        pieces.append((position, self.test_route_length_m, road[-1]))
+        joined: list[tuple[float, float, float]] = []
+        for start, end, limit in pieces:
+            if joined and joined[-1][2] == limit:
+                joined[-1] = (joined[-1][0], end, limit)
+            elif end > start:
+                joined.append((start, end, limit))
+        return joined
+
+    def road_rates_vph(self, volume: str) -> dict[str, float]:
+        """Arrival rate of each road at a volume level, the test route ('main') first, then the
+        zones' roads in corridor order (each road's index selects its random streams) [veh/h]."""
+        rates = {"main": self.demand.volumes[volume].main_vph}
+        for zone in self.zones:
+            for road, volumes in zone.roads():
+                rates[road] = volumes[volume]
+        return rates
+
+    def roads_on_route_at(self, name: str) -> list[str]:
+        """The roads on the test route when it reaches zone ``name`` (arriving on its main
+        approach): 'main', each merge's road after its merge until it leaves, each
+        roundabout's road that leaves by the east arm onto the test route, and each side road
+        that turns onto it at a T."""
+        on: list[str] = ["main"]
+        leaving: dict[str, str] = {}
+        for zone in self.zones:
+            if zone.name == name:
+                return on
+            if isinstance(zone, MergeZone):
+                on.append(zone.road_name)
+                if zone.ramp_leaves_after is not None:
+                    leaving[zone.road_name] = zone.ramp_leaves_after
+            elif isinstance(zone, RoundaboutZone) and zone.adjacent_exit_arm == "east":
+                on.append(zone.road_name)
+            elif isinstance(zone, IntersectionZone) and zone.turns:
+                on.append(zone.roads()[0][0])
+            on = [road for road in on if leaving.get(road) != zone.name]
+        raise KeyError(name)
+
+    # --- identity ---
+
+    def sections(self) -> Sections | None:
+        """The corridor in the three-section form, if that form expresses it exactly (one
+        merge, one SRZ, one roundabout, in this order, with those names and the roads 'ramp'
+        and 'roundabout', and a split of the adjacent volume that gives the road volumes bit
+        for bit); None otherwise. Such a corridor keeps the hash, the stored form and the
+        network ids it had before the zone sequence."""
+        if [z.kind for z in self.zones] != list(SECTIONS) or [z.name for z in self.zones] != list(
+            SECTIONS
+        ):
+            return None
+        merge, srz, rb = self.zones
+        if (merge.road, rb.road) != (SECTION_ROADS["merge"], SECTION_ROADS["roundabout"]):
+            return None
+        if merge.ramp_leaves_after not in (None, "speed_reduction"):
+            return None
+        levels = list(self.demand.volumes)
+        ramp = [merge.ramp_vph[k] for k in levels]
+        other = [rb.adjacent_vph[k] for k in levels]
+        totals = [r + o for r, o in zip(ramp, other, strict=True)]
+        first = next((i for i, t in enumerate(totals) if t > 0), None)
+        shares = [0.5] if first is None else [ramp[first] / totals[first]]
+        shares.append(round(shares[0], 12))
+        for share in shares:
+            adjacent = []
+            for r, o, t in zip(ramp, other, totals, strict=True):
+                found = next(
+                    (a for a in (t, round(t, 6)) if a * share == r and a * (1.0 - share) == o),
+                    None,
+                )
+                if found is None:
+                    break
+                adjacent.append(found)
+            else:
+                data = self.model_dump(mode="json", exclude={"zones", "exit_length_m", "demand"})
+                strip = {"kind", "name", "road"}
+                data["merge"] = merge.model_dump(
+                    mode="json", exclude=strip | {"ramp_vph", "ramp_leaves_after"}
+                )
+                data["speed_reduction"] = srz.model_dump(mode="json", exclude=strip)
+                data["roundabout"] = {
+                    **rb.model_dump(mode="json", exclude=strip | {"adjacent_vph"}),
+                    "exit_length_m": self.exit_length_m,
+                }
+                data["demand"] = {
+                    "volumes": {
+                        k: {"main_vph": self.demand.volumes[k].main_vph, "adjacent_vph": a}
+                        for k, a in zip(levels, adjacent, strict=True)
+                    },
+                    "ramp_share": share,
+                    "ramp_leaves_before_roundabout": merge.ramp_leaves_after is not None,
+                    "depart_speed": self.demand.depart_speed,
+                    "depart_pos": self.demand.depart_pos,
+                }
+                try:
+                    view = Sections.model_validate(data)
+                except ValidationError:
+                    return None
+                if view.to_scenario() == self:
+                    return view
+        return None
+
+    def stored_data(self) -> dict:
+        """The scenario as stored in run.json and study.json: the three-section form where it
+        expresses the corridor (`sections`), else the zone sequence; `scenario_from_dict`
+        reads both."""
+        view = self.sections()
+        return (view or self).model_dump(mode="json")
 
     def content_hash(self) -> str:
-        """SHA-256 of the scenario's canonical JSON (stable across runs and machines)."""
-        data = self.model_dump(mode="json")
+        """SHA-256 of the scenario's canonical JSON (`stored_data`; stable across runs and
+        machines)."""
+        data = self.stored_data()
         if self.communication == Communication():
             # (left out at its defaults: the section came later, and every run before it
             # keeps its identity)
@@ -782,7 +1322,7 @@ class Zone(_Frozen):
 
     index: int
     name: str
-    kind: Literal["merge", "speed_reduction", "roundabout"]
+    kind: ZoneKind
     control_start_m: float
     merge_start_m: float
     merge_end_m: float
@@ -875,6 +1415,11 @@ def _describe_error(error: dict) -> str:
         return f"'{key}' is {error.get('input')!r} but must be {allowed}"
     if kind == "literal_error":
         return f"'{key}' is {error.get('input')!r} but must be one of {ctx.get('expected')}"
+    if kind in ("union_tag_invalid", "union_tag_not_found"):
+        found = ctx.get("tag")
+        given = f"is {found!r}" if kind == "union_tag_invalid" else "is missing"
+        kinds = ", ".join(f"'{k}'" for k in get_args(ZoneKind))
+        return f"'{key}.kind' {given} but must be one of {kinds}"
     if kind == "value_error":
         message = str(ctx.get("error", error["msg"]))
         return message if not error["loc"] else f"'{key}': {message}"
@@ -888,14 +1433,53 @@ def validate_model(
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        first = exc.errors()[0]
+        first = dict(exc.errors()[0])
+        first["loc"] = _zone_locations(data, tuple(first["loc"]))
         more = len(exc.errors()) - 1
         suffix = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
         raise error(f"{source}: {_describe_error(first)}{suffix}.") from None
 
 
+def _zone_locations(data: dict, loc: tuple) -> tuple:
+    """An error's location in ``zones`` named by the zone: ``zones[<name>].<key>``."""
+    if len(loc) >= 2 and loc[0] == "zones" and isinstance(loc[1], int):
+        zones = data.get("zones")
+        entry = zones[loc[1]] if isinstance(zones, list) and loc[1] < len(zones) else None
+        name = entry.get("name") if isinstance(entry, dict) else None
+        if not isinstance(name, str):
+            kind = entry.get("kind") if isinstance(entry, dict) else None
+            name = (
+                kind
+                if isinstance(kind, str)
+                and not any(
+                    isinstance(z, dict) and z.get("kind") == kind and z is not entry for z in zones
+                )
+                else f"#{loc[1] + 1}"
+            )
+        rest = loc[2:]
+        if rest and rest[0] in get_args(ZoneKind):  # the tag of the union
+            rest = rest[1:]
+        return (f"zones[{name}]", *rest)
+    return loc
+
+
 def scenario_from_dict(data: dict, source: str) -> Scenario:
-    """Validate a parsed scenario mapping; errors name the source and the key."""
+    """Validate a parsed scenario mapping, in either form: a sequence of ``zones``, or the
+    three sections ``merge``, ``speed_reduction`` and ``roundabout`` (the layout before the
+    zone sequence; a file with neither is that layout at its defaults). Errors name the
+    source and the key."""
+    if not isinstance(data, dict) or "zones" not in data:
+        return validate_model(Sections, data, source).to_scenario()
+    both = [key for key in SECTIONS if key in data]
+    if both:
+        raise ScenarioError(
+            f"{source}: give the corridor either as 'zones' or as the sections merge, "
+            f"speed_reduction and roundabout, not both ('{both[0]}' is there too)."
+        )
+    if not isinstance(data["zones"], list):
+        raise ScenarioError(
+            f"{source}: 'zones' must be an array of tables ([[zones]]), one per zone."
+        )
     return validate_model(Scenario, data, source)
 
 
@@ -976,22 +1560,39 @@ def _apply_settings(
     scenario: Scenario, items: Sequence[tuple[list[str], object, str]], source: str
 ) -> Scenario:
     """Set each (path, value) in the scenario's data and validate the result; ``label``, the
-    third item, names the setting in errors about its path."""
-    data = scenario.model_dump(mode="json")
+    third item, names the setting in errors about its path.
+
+    A path's first part may name a zone (``merge.control_zone_length_m``). A corridor the
+    three-section form expresses is changed in that form when every path exists there (so
+    ``demand.ramp_share`` and the stored studies' variants keep working, and their hashes)."""
+    view = scenario.sections()
+    data = view.model_dump(mode="json") if view is not None else None
+    if data is None or not all(_has_path(data, path) for path, _, _ in items):
+        data = scenario.model_dump(mode="json")
+    zones = {z["name"]: z for z in data.get("zones", [])}
     for path, value, label in items:
         node = data
         for i, part in enumerate(path[:-1]):
-            child = node.get(part)
+            child = zones.get(part) if i == 0 and part not in data else node.get(part)
             if not isinstance(child, dict):
                 where = ".".join(path[: i + 1])
-                sections = ", ".join(k for k, v in data.items() if isinstance(v, dict))
+                sections = ", ".join(
+                    [k for k, v in data.items() if isinstance(v, dict)] + list(zones)
+                )
                 raise ScenarioError(
-                    f"{label}: '{where}' is not a section of the scenario "
-                    f"(its sections: {sections})."
+                    f"{label}: '{where}' is not a section or zone of the scenario "
+                    f"(its sections and zones: {sections})."
                 )
             node = child
         node[path[-1]] = value
     return scenario_from_dict(data, source)
+
+
+def _has_path(data: dict, path: list[str]) -> bool:
+    node = data
+    for part in path[:-1]:
+        node = node.get(part) if isinstance(node, dict) else None
+    return isinstance(node, dict) and path[-1] in node
 
 
 def scenario_to_toml(scenario: Scenario) -> str:

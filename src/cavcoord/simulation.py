@@ -471,7 +471,7 @@ def simulate(
     meta = {
         "format_version": OUTPUT_FORMAT_VERSION,
         **config.identity(),
-        "scenario": scenario.model_dump(mode="json"),
+        "scenario": scenario.stored_data(),
         "step_s": step_s,
         "cavcoord_version": __version__,
         "sumo_version": sumo_version(),

@@ -38,6 +38,7 @@ from cavcoord.scenario import (
     _Frozen,
     load_scenario,
     read_toml_spec,
+    scenario_from_dict,
     validate_model,
     with_overrides_table,
     with_policy,
@@ -442,7 +443,7 @@ class StudyStore:
         data = {
             "format_version": STUDY_FORMAT_VERSION,
             "study": resolved.study.model_dump(mode="json"),
-            "scenario": resolved.scenario.model_dump(mode="json"),
+            "scenario": resolved.scenario.stored_data(),
         }
         _write_atomic(self.definition_path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
@@ -451,7 +452,7 @@ class StudyStore:
             data = json.loads(self.definition_path.read_text())
             version = data["format_version"]
             study = Study.model_validate(data["study"])
-            scenario = Scenario.model_validate(data["scenario"])
+            scenario = scenario_from_dict(data["scenario"], str(self.definition_path))
         except (OSError, ValueError, KeyError) as exc:
             raise StudyError(
                 f"{self.definition_path} cannot be read ({type(exc).__name__}): "
@@ -592,8 +593,8 @@ def _longest_first(points: Iterable[GridPoint], resolved: ResolvedStudy) -> list
     """Order the runs so the slow ones (heavy traffic, many CAVs) start first."""
 
     def load(point: GridPoint) -> tuple[float, float]:
-        level = resolved.variants[point.variant].demand.volumes[point.volume]
-        return (-(level.main_vph + level.adjacent_vph), -point.penetration)
+        rates = resolved.variants[point.variant].road_rates_vph(point.volume)
+        return (-sum(rates.values()), -point.penetration)
 
     return sorted(points, key=load)
 

@@ -2092,7 +2092,7 @@ def build_control_layer(
     if channel is not None and scenario.communication.delays_answers:
         answer_s = channel.staleness_s
     zones = []
-    for zone in scenario.zones():
+    for zone in scenario.intervals():
         right_of_way = corridor.right_of_way[zone.name]
         zones.append(
             ZoneSpec(
@@ -2100,11 +2100,11 @@ def build_control_layer(
                 zone.kind,
                 zone.merging_length_m,
                 corridor.conflicts(zone.name),
-                # after the merge and the roundabout entry both approaches share one lane
-                joins_lane=True,
+                # after a merge, a roundabout entry and a T the approaches share one lane
+                joins_lane=corridor.joins_lane[zone.name],
                 vehicle_length_m=v.length_m,
                 priority=_inflexible_priority(zone, right_of_way, route_zones, slow_down, answer_s),
-                through=right_of_way,
+                through=corridor.through[zone.name],
                 right_of_way=right_of_way,
             )
         )
