@@ -16,7 +16,10 @@ times `floor_loop.py` on the same replay files: libsumo stepping and reading eve
 speed and odometer each step, the least any per-step Python controller pays.
 
     python benchmarks/bench_control.py [--repeats 3] [--duration 3600] [--penetrations 0,50,100]
-                                       [--policy full|legacy|both]
+                                       [--policy full|legacy|both] [--scenario NAME|FILE]
+
+``--scenario arterial`` measures the six-zone corridor (the any-corridor issue's scaling
+figures); the whole command's cost per vehicle-step is printed next to bare SUMO's.
 
 With ``--policy both`` the two coordination policies alternate too (the issue of full
 coordination asks that the full policy be no slower at 100 % than the legacy one).
@@ -49,6 +52,7 @@ def main() -> None:
     parser.add_argument("--record-interval", type=float, default=1.0)
     parser.add_argument("--penetrations", default="0,50,100", help="comma-separated [%%]")
     parser.add_argument("--policy", default="full", choices=["full", "legacy", "both"])
+    parser.add_argument("--scenario", default="mcity", help="built-in name or TOML file")
     args = parser.parse_args()
     penetrations = [float(p) for p in args.penetrations.split(",")]
     policies = ["full", "legacy"] if args.policy == "both" else [args.policy]
@@ -59,6 +63,7 @@ def main() -> None:
     def cavcoord(penetration: float, out: Path, policy: str = "full") -> list[str]:
         return [
             *(sys.executable, "-m", "cavcoord.cli", "run", "--quiet", "--policy", policy),
+            *("--scenario", args.scenario),
             *("--volume", args.volume, "--penetration", f"{penetration:g}"),
             *("--duration", f"{args.duration:g}", "--record-interval", f"{args.record_interval:g}"),
             *("--out", str(out)),
@@ -99,7 +104,8 @@ def main() -> None:
 
     median = statistics.median
     print(
-        f"{args.volume} volume, {args.duration:g} s simulated, recording every "
+        f"scenario {args.scenario}, {args.volume} volume, {args.duration:g} s simulated, "
+        f"recording every "
         f"{args.record_interval:g} s, median of {args.repeats} interleaved runs; "
         f"ratios are medians of per-pair ratios"
     )
@@ -128,7 +134,8 @@ def main() -> None:
     print(
         f"\n{'policy':>6} {'CAV %':>5} {'traffic x':>9} {'us/veh-step in our steps':>25} "
         f"{'bare whole':>10} "
-        f"{'whole / (sumo x traffic)':>25} {'floor / sumo':>12} {'whole / floor':>13}"
+        f"{'whole / (sumo x traffic)':>25} {'floor / sumo':>12} {'whole / floor':>13} "
+        f"{'whole us/veh-step':>17}"
     )
     for (policy, p), rows in runs.items():
         factor = [r["vehicle_steps"] / r["bare_vehicle_steps"] for r in rows]
@@ -137,9 +144,11 @@ def main() -> None:
         equal = [r["wall"] / (r["bare"] * f) for r, f in zip(rows, factor, strict=True)]
         floor = [r["floor"] / r["bare"] for r in rows]
         over_floor = [r["wall"] / r["floor"] for r in rows]
+        whole_step = [r["wall"] / r["vehicle_steps"] * 1e6 for r in rows]
         print(
             f"{policy:>6} {p:5g} {median(factor):9.2f} {median(ours):25.2f} {median(theirs):10.2f} "
-            f"{median(equal):25.2f} {median(floor):12.2f} {median(over_floor):13.2f}"
+            f"{median(equal):25.2f} {median(floor):12.2f} {median(over_floor):13.2f} "
+            f"{median(whole_step):17.2f}"
         )
     for policy in policies:
         if (policy, 100.0) in runs:

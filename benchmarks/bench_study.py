@@ -8,6 +8,10 @@ used per run. Targets: under 3 minutes
 on 2 cores, efficiency at 2 workers of at least 85 %.
 
     python benchmarks/bench_study.py [--repeats 3] [--duration 3600] [--seeds 1]
+                                     [--study NAME|FILE] [--volumes high] [--penetrations 0,100]
+
+``--study arterial --volumes high --penetrations 0,100`` times the six-zone corridor's study at
+its high volume (the any-corridor issue's scaling figures).
 """
 
 from __future__ import annotations
@@ -33,12 +37,24 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--duration", type=float, default=3600.0)
     parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--study", default="paper", help="built-in name or TOML file")
+    parser.add_argument("--volumes", default=None, help="comma-separated (default: the study's)")
+    parser.add_argument("--penetrations", default=None, help="comma-separated [%%]")
     args = parser.parse_args()
+    grid = ["--study", args.study]
+    if args.volumes:
+        grid += ["--volumes", args.volumes]
+    if args.penetrations:
+        grid += ["--penetrations", args.penetrations]
     work = Path(tempfile.mkdtemp(prefix="cavcoord-bench-study-"))
     os.environ.setdefault("CAVCOORD_CACHE", str(work / "cache"))
     cli = [sys.executable, "-m", "cavcoord.cli"]
     # Build the network once, so that no timed run pays for it.
-    timed([*cli, "run", "--out", str(work / "warm"), "--duration", "10", "--quiet"])
+    from cavcoord.study import load_study
+
+    scenario = load_study(args.study).scenario
+    timed([*cli, "run", "--out", str(work / "warm"), "--duration", "10", "--quiet",
+           "--scenario", scenario])  # fmt: skip
 
     walls: dict[int, list[float]] = {1: [], 2: []}
     serial: list[float] = []
@@ -50,7 +66,7 @@ def main() -> None:
         for workers in (1, 2):
             out = work / f"study-{repeat}-{workers}"
             command = [
-                *cli, "study", "--out", str(out), "--seeds", str(args.seeds),
+                *cli, "study", "--out", str(out), "--seeds", str(args.seeds), *grid,
                 "--duration", f"{args.duration:g}", "--workers", str(workers),
                 "--quiet", "--no-report",
             ]  # fmt: skip
@@ -74,7 +90,7 @@ def main() -> None:
     one, two = statistics.median(walls[1]), statistics.median(walls[2])
     efficiency = statistics.median(a / (2 * b) for a, b in zip(walls[1], walls[2], strict=True))
     print()
-    print(f"paper study, {args.seeds} seed(s), {args.duration:g} s per run, {runs} runs")
+    print(f"{args.study} study, {args.seeds} seed(s), {args.duration:g} s per run, {runs} runs")
     print(f"  1 worker : {one:7.1f} s  ({60 * runs / one:.1f} runs/min)")
     print(f"  2 workers: {two:7.1f} s  ({60 * runs / two:.1f} runs/min)")
     print(f"  parallel efficiency at 2 workers (median of pairs): {efficiency:.0%}")
