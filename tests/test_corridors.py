@@ -6,10 +6,12 @@ from __future__ import annotations
 import copy
 from dataclasses import replace
 
+import pandas as pd
 import pytest
 import sumolib
 import tomli_w
 
+from cavcoord.capacity import volume_capacity_table
 from cavcoord.network import (
     ROUTE_MAIN,
     NetworkError,
@@ -272,3 +274,55 @@ def test_an_hour_at_the_high_volume_has_no_collision(tmp_path, name, penetration
         coverage = result.meta["coverage"]
         assert coverage["coordinated_share"] >= 0.999, coverage
         assert set(coverage["zones"]) == {z.name for z in scenario.zones}
+
+
+def test_side_roads_of_a_priority_intersection_have_hcm_capacity_rows(tmp_path):
+    """Each side road yields to the roads on the test route there: the HCM's two-way-stop
+    capacity of a minor through movement at a crossing, of a left turn for a T's north road;
+    an all-way stop has no row."""
+    from cavcoord.capacity import gap_acceptance_capacity_vph
+
+    rows = {r["place"]: r for r in volume_capacity_table(load_scenario("arterial"), ["high"])}
+    crossing = rows["first_street:first_street_north"]
+    assert crossing["major_vph"] == 800.0  # the test route (500) and the first ramp (300)
+    assert crossing["hcm_capacity_vph"] == pytest.approx(gap_acceptance_capacity_vph(800, 6.5, 4))
+    tee = rows["side_street:side_street_north"]
+    assert tee["hcm_capacity_vph"] == pytest.approx(gap_acceptance_capacity_vph(800, 7.1, 3.5))
+    assert rows["second_ramp"]["major_vph"] == 950.0  # and the T's road that turned on
+    assert list(rows) == [
+        "onramp",
+        "first_street:first_street_north",
+        "first_street:first_street_south",
+        "circle",
+        "side_street:side_street_north",
+        "second_ramp",
+    ]
+    data = load_scenario("intersection").model_dump(mode="json", exclude_none=True)
+    data["zones"][0]["right_of_way"] = "all_way"
+    assert volume_capacity_table(load_scenario(_write(tmp_path, data)), ["high"]) == []
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("name", NEW)
+def test_the_study_of_a_new_scenario_runs_and_reports(tmp_path, name):
+    """The built-in study of each new scenario, shortened (high volume, 0 and 100 %, 5 min),
+    runs and writes its report: F1 of its corridor, the coverage of every zone, the
+    volume/capacity rows of its yield lines (none for an all-way stop: the table is empty)."""
+    from cavcoord.report import write_report
+    from cavcoord.study import execute_study, load_study, open_study, resolve_study
+
+    grid = {"volumes": ["high"], "penetrations_pct": [0.0, 100.0], "seeds": 1}
+    grid |= {"first_seed": 1, "duration_s": 300.0, "warmup_s": 60.0}
+    out = tmp_path / name
+    store, resolved = open_study(out, resolve_study(load_study(name, grid)), resume=False)
+    manifest = execute_study(store, resolved, workers=1)
+    assert (manifest["status"] == "ok").all()
+    write_report(out)
+    assert (out / "figures" / "F1.png").stat().st_size > 10_000
+    coverage = pd.read_csv(out / "tables" / "coverage.csv")
+    zones = {z.name for z in resolved.scenario.zones}
+    assert set(coverage["zone"]) == zones | {"all"}
+    ratios = pd.read_csv(out / "tables" / "volume_capacity.csv")
+    expected = len(volume_capacity_table(resolved.scenario, ["high"]))
+    assert len(ratios) == expected > 0
+    assert all(place in (out / "report.html").read_text() for place in ratios["place"])

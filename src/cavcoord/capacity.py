@@ -30,7 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from cavcoord.network import ROUTE_MAIN, build_network, load_corridor
-from cavcoord.scenario import MergeZone, RoundaboutZone, Scenario, scenario_from_dict
+from cavcoord.scenario import (
+    IntersectionZone,
+    MergeZone,
+    RoundaboutZone,
+    Scenario,
+    scenario_from_dict,
+)
 
 Place = str  # the name of a merge or roundabout zone
 PLACES: tuple[Place, ...] = ("roundabout", "merge")
@@ -47,6 +53,12 @@ HCM_ROUNDABOUT_B = 1.02e-3
 # right turn onto a two-lane major street [s]
 HCM_RIGHT_TURN_TC_S = 6.2
 HCM_RIGHT_TURN_TF_S = 3.3
+# ... of a minor-street through movement and of a minor-street left turn (a side road that
+# crosses the test route, a T's north road turning east) [s]
+HCM_THROUGH_TC_S = 6.5
+HCM_THROUGH_TF_S = 4.0
+HCM_LEFT_TURN_TC_S = 7.1
+HCM_LEFT_TURN_TF_S = 3.5
 
 
 def places(scenario: Scenario) -> list[Place]:
@@ -105,13 +117,42 @@ def volume_capacity_table(scenario: Scenario, volumes: list[str]) -> list[dict]:
 
     A roundabout's entry carries the roads on the test route there (the test route, and the
     ramps' vehicles that have not left) against its road's circulating flow; a merge carries
-    its ramp's against the roads on the test route there.
+    its ramp's against the roads on the test route there; at a priority intersection each side
+    road (place ``<zone>:<road>``) yields to the roads on the test route there, by the HCM's
+    two-way-stop capacity of a minor through movement (a crossing), a minor left turn (a T's
+    north road, turning east) or a minor right turn (a T's south road). An all-way stop has no
+    row (the HCM's all-way-stop method is not a gap-acceptance formula).
     """
     rows = []
     for name in volumes:
         rates = scenario.road_rates_vph(name)
-        for place in places(scenario):
-            zone = scenario.zone(place)
+        for zone in scenario.zones:
+            if isinstance(zone, IntersectionZone) and zone.right_of_way == "main":
+                through = sum(rates[road] for road in scenario.roads_on_route_at(zone.name))
+                for arm in zone.arms:
+                    road = zone.road_of(arm)
+                    movement = getattr(zone, arm)
+                    tc, tf = (HCM_THROUGH_TC_S, HCM_THROUGH_TF_S)
+                    if movement == "turn":
+                        tc, tf = (
+                            (HCM_LEFT_TURN_TC_S, HCM_LEFT_TURN_TF_S)
+                            if arm == "north"
+                            else (HCM_RIGHT_TURN_TC_S, HCM_RIGHT_TURN_TF_S)
+                        )
+                    capacity = gap_acceptance_capacity_vph(through, tc, tf)
+                    rows.append(
+                        {
+                            "volume": name,
+                            "place": f"{zone.name}:{road}",
+                            "demand_vph": rates[road],
+                            "major_vph": through,
+                            "hcm_capacity_vph": capacity,
+                            "volume_to_capacity": rates[road] / capacity,
+                        }
+                    )
+            if zone.name not in places(scenario):
+                continue
+            place = zone.name
             through = sum(rates[road] for road in scenario.roads_on_route_at(place))
             if isinstance(zone, RoundaboutZone):
                 demand, major = through, rates[zone.road_name]

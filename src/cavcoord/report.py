@@ -1062,7 +1062,11 @@ def write_report(folder: Path) -> Path:
             sensitivity_summary(results, sensitivity),
             sensitivity,
         )
-    ratios = pd.DataFrame(volume_capacity_table(results.resolved.scenario, volumes))
+    ratios = pd.DataFrame(
+        volume_capacity_table(results.resolved.scenario, volumes),
+        columns=["volume", "place", "demand_vph", "major_vph", "hcm_capacity_vph",
+                 "volume_to_capacity"],
+    )  # fmt: skip
     shown = ratios.assign(
         **{
             c: ratios[c].round(0).astype(int)
@@ -1074,7 +1078,8 @@ def write_report(folder: Path) -> Path:
         "volume_capacity",
         "Volume-to-capacity ratios of the yield lines by the HCM 6th ed. (roundabout entry: "
         "test route and ramp against the circulating flow; merge: the ramp against the test "
-        "route; capacities measured in SUMO: docs/capacity.md)",
+        "route; priority intersection: each side road against the test route; capacities "
+        "measured in SUMO: docs/capacity.md)",
         shown,
         ratios,
     )
