@@ -14,6 +14,7 @@ from cavcoord.capacity import (
     gap_acceptance_capacity_vph,
     hcm_roundabout_capacity_vph,
     measure_capacity,
+    places,
     volume_capacity_table,
 )
 from cavcoord.scenario import load_scenario
@@ -50,6 +51,16 @@ def test_the_capacity_scenario_saturates_the_minor_approach():
     assert merge.sections().demand.ramp_share == 1.0
     with pytest.raises(ValueError):
         capacity_scenario(base, "srz", 0)
+
+
+def test_the_capacity_scenario_of_a_corridor_with_intersections():
+    """On `arterial` (crossings and a T among the merges and the roundabout) only the chosen
+    place's two approaches carry vehicles; the side roads of the intersections none."""
+    base = load_scenario("arterial")
+    assert places(base) == ["onramp", "circle", "second_ramp"]
+    rates = capacity_scenario(base, "circle", 300).road_rates_vph("capacity")
+    assert rates.pop("main") == SATURATING_VPH and rates.pop("circle_road") == 300.0
+    assert rates and set(rates.values()) == {0.0}, rates
 
 
 def test_volume_to_capacity_ratios_of_the_built_in_volumes():

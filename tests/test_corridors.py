@@ -211,6 +211,12 @@ BAD = [
     (lambda d: d["zones"][2].update(name="tee"), ["two zones are named 'tee'"]),
     (lambda d: d["zones"][3].update(road="tee_south"), ["two roads are named 'tee_south'"]),
     (lambda d: d["zones"][3].update(ramp_leaves_after="tee"), ["zone 'm'", "later zone"]),
+    (
+        lambda d: d["zones"][3].update(ramp_leaves_after="stop"),
+        ["zone 'm'", "names an intersection", "speed reduction zone or a roundabout"],
+    ),
+    (lambda d: d["zones"][2].update(name="2slow"), ["zones[2slow].name", "start with a letter"]),
+    (lambda d: d.update(zones=[]), ["'zones' is empty", "at least one zone"]),
     (lambda d: d["zones"][4].update(speed_limit_mps=12.0), ["zone 'stop'", "must equal"]),
     (lambda d: d["zones"][3].pop("ramp_vph"), ["zone 'm'", "volumes"]),
     (lambda d: d["zones"][4].update(north="turn", south="cross"), ["zones[stop]", "a T"]),
@@ -246,6 +252,20 @@ def test_roads_that_do_not_connect_are_refused_naming_the_zone(tmp_path):
     _check_connected(files.net_file, layout)  # the real layout passes
 
 
+@pytest.mark.sumo
+def test_a_merging_zone_that_does_not_cover_the_crossing_is_refused(tmp_path):
+    """The coordinator lets a crossing vehicle in once its predecessor has left the merging
+    zone, so S must hold the junction's internal lanes plus a vehicle on every road through
+    it; the built network says how long they are."""
+    data = copy.deepcopy(GENERATED)
+    data["zones"][4].update(merging_zone_length_m=10.0)
+    scenario = load_scenario(_write(tmp_path, data))
+    with pytest.raises(NetworkError, match="zone 'stop': its merging zone \\(10 m\\) does not"):
+        load_corridor(scenario, build_network(scenario))
+    # the built-in S = 20 m covers the crossing (14.4 m on the test route plus 5 m)
+    load_corridor(load_scenario("intersection"), build_network(load_scenario("intersection")))
+
+
 def test_intersection_fields_are_checked_where_they_are():
     with pytest.raises(ValueError, match="needs a side road"):
         IntersectionZone(position_m=200.0, north="none", south="none")
@@ -257,15 +277,21 @@ def test_intersection_fields_are_checked_where_they_are():
 
 
 @pytest.mark.sumo
-@pytest.mark.parametrize("name", NEW)
+@pytest.mark.parametrize("name", [*NEW, "intersection:all_way"])
 @pytest.mark.parametrize("penetration", [0, 50, 100])
 def test_an_hour_at_the_high_volume_has_no_collision(tmp_path, name, penetration):
     """Zero collisions over an hour at the high volume; at 100 % CAVs (the optimal
     coordination case) at least 99.9 % of the CAV zone passages are coordinated; every
-    road's vehicles are served."""
+    road's vehicles are served. Also on the all-way stop, where SUMO's rule lets the human
+    drivers who have stopped go while planned CAVs drive through without SUMO's checks."""
+    from cavcoord.scenario import with_overrides_table
     from cavcoord.simulation import RunConfig, simulate
 
+    name, _, rule = name.partition(":")
     scenario = load_scenario(name)
+    if rule:
+        scenario = with_overrides_table(scenario, {"crossing.right_of_way": rule}, "test")
+        assert scenario.zone("crossing").right_of_way == rule
     result = simulate(RunConfig(scenario, "high", penetration, 1, 3600.0, 10.0), tmp_path)
     assert result.meta["collisions"] == 0
     routes = set(result.vehicles["route"])

@@ -869,12 +869,42 @@ def _route_zones(
     return out
 
 
+def _inside_junction(spans: list[LaneSpan], entry_m: float) -> float:
+    """Length of the junction's internal lanes that begin where a route enters it [m]."""
+    inside = 0.0
+    for span in spans:
+        if span.edge_id.startswith(":") and abs(span.start_m - (entry_m + inside)) < 0.05:
+            inside += span.length_m
+    return inside
+
+
+def _check_conflict_area(
+    route_zones: dict[str, list[Zone]], route_spans: dict[str, list[LaneSpan]], length_m: float
+) -> None:
+    """An intersection's merging zone must cover its conflict area: the coordinator lets a
+    conflicting vehicle enter once its predecessor has left the merging zone, so the
+    predecessor's rear must be out of the junction by then, on every route through it."""
+    for route, zones in route_zones.items():
+        for zone in zones:
+            if zone.kind != "intersection":
+                continue
+            needed = _inside_junction(route_spans[route], zone.merge_start_m) + length_m
+            if zone.merging_length_m < needed - 0.05:
+                raise NetworkError(
+                    f"zone '{zone.name}': its merging zone ({zone.merging_length_m:g} m) does "
+                    f"not cover the crossing for road '{route}' ({needed - length_m:.1f} m "
+                    f"inside the junction plus a vehicle of {length_m:g} m); make "
+                    f"merging_zone_length_m at least {math.ceil(needed * 10) / 10:g} m"
+                )
+
+
 def load_corridor(scenario: Scenario, files: NetworkFiles) -> Corridor:
     """Measure every route in the built network and attach the scenario's zones."""
     net = sumolib.net.readNet(str(files.net_file), withInternal=True)
     layout = _layout(scenario)
     route_spans = {name: _route_spans(net, edges) for name, edges in files.routes.items()}
     route_zones = _route_zones(scenario, layout, route_spans)
+    _check_conflict_area(route_zones, route_spans, scenario.vehicles.length_m)
     joins = {route: zone for route, (zone, _) in layout.joins.items()}
     approaches = {
         (route, zone.name): _approach(zone, route, joins.get(route) == zone.name)

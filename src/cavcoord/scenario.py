@@ -1030,9 +1030,9 @@ class Scenario(_ScenarioBase):
 
     The zones are ordered by position; each has a control zone of length L_z upstream of its
     merging zone (the SRZ: of its reduced section). The test route's speed limit: the road to
-    a merge or roundabout has that zone's limit (its control zone is on it), the road to an
-    SRZ keeps the limit of the road before it, and the road after the last zone has the last
-    merge's or roundabout's.
+    a merge, roundabout or intersection has that zone's limit (its control zone is on it), the
+    road to an SRZ keeps the limit of the road before it, and the road after the last zone has
+    the last merge's, roundabout's or intersection's.
     """
 
     zones: list[ZoneSpec] = Field(
@@ -1044,7 +1044,7 @@ class Scenario(_ScenarioBase):
         120.0,
         gt=0,
         description="length of the test route after its last zone's junction (a merge's merge "
-        "point, an SRZ's end, a roundabout's east exit) [m]",
+        "point, an SRZ's end, a roundabout's east exit, where it enters an intersection) [m]",
     )
     demand: Demand = Field(default_factory=Demand, description="traffic demand")
 
@@ -1102,6 +1102,16 @@ class Scenario(_ScenarioBase):
                     raise ValueError(
                         f"zone '{zone.name}': ramp_leaves_after = '{zone.ramp_leaves_after}' "
                         f"must name a later zone ({', '.join(later) or 'there is none'})"
+                    )
+                leaves = next((z for z in self.zones if z.name == zone.ramp_leaves_after), None)
+                if isinstance(leaves, MergeZone | IntersectionZone):
+                    # (its route would run on through the next zone's control zone, which
+                    # would not know these vehicles)
+                    raise ValueError(
+                        f"zone '{zone.name}': ramp_leaves_after = '{leaves.name}' names "
+                        f"{'a merge' if isinstance(leaves, MergeZone) else 'an intersection'}"
+                        "; the ramp's vehicles may leave after a speed reduction zone or a "
+                        "roundabout"
                     )
             if isinstance(zone, RoundaboutZone):
                 _check_roundabout_zone(zone, self.vehicles, zone.name)
@@ -1423,6 +1433,13 @@ def _describe_error(error: dict) -> str:
     if kind == "value_error":
         message = str(ctx.get("error", error["msg"]))
         return message if not error["loc"] else f"'{key}': {message}"
+    if kind == "string_pattern_mismatch" and ctx.get("pattern") == ZONE_NAME:
+        return (
+            f"'{key}' is {error.get('input')!r} but a name must start with a letter and hold "
+            "only letters, digits, '_' and '-'"
+        )
+    if kind == "too_short" and error["loc"] == ("zones",):
+        return "'zones' is empty: a corridor needs at least one zone"
     return f"'{key}' is {error.get('input')!r}: {error['msg'].lower()}"
 
 
