@@ -35,13 +35,11 @@ import sys
 import tempfile
 from pathlib import Path
 
-import sumolib
-
 from cavcoord.network import sumo_binary
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 FLOOR_LOOP = Path(__file__).resolve().parent / "floor_loop.py"
-from common import timed  # noqa: E402
+from common import timed, vehicle_steps  # noqa: E402
 
 
 def main() -> None:
@@ -163,18 +161,6 @@ def main() -> None:
         slower = median(f["wall"] / g["wall"] for f, g in pairs)
         verdict = "met" if slower <= 1.0 else "NOT met"
         print(f"full against legacy at 100 % (no slower, issue 11): {slower:.2f} x, {verdict}")
-
-
-def vehicle_steps(tripinfo: Path, step_s: float) -> int:
-    """Vehicle-steps of a SUMO run from its tripinfo (unfinished trips included)."""
-    return int(
-        round(
-            sum(
-                float(t.duration) / step_s
-                for t in sumolib.xml.parse_fast(str(tripinfo), "tripinfo", ["id", "duration"])
-            )
-        )
-    )
 
 
 if __name__ == "__main__":

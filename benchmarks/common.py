@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pyarrow.parquet as pq
+import sumolib
 
 
 def timed(command: list[str], env: dict[str, str] | None = None) -> tuple[float, float]:
@@ -35,3 +36,9 @@ def finished_manifest(out: Path):
     if not (manifest["status"] == "ok").all():
         raise SystemExit(f"failed runs in {out}: {manifest['error'].tolist()}")
     return manifest
+
+
+def vehicle_steps(tripinfo: Path, step_s: float) -> int:
+    """Vehicle-steps of a SUMO run from its tripinfo (unfinished trips included)."""
+    trips = sumolib.xml.parse_fast(str(tripinfo), "tripinfo", ["id", "duration"])
+    return int(round(sum(float(t.duration) / step_s for t in trips)))
