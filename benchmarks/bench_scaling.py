@@ -38,10 +38,9 @@ def scaled(name: str, level: str, factor: float, folder: Path) -> Path:
     volumes = data["demand"]["volumes"][level]
     for key, value in volumes.items():
         volumes[key] = value * factor
-    for zone in data["zones"]:
-        for key, value in zone.items():
-            if key.endswith("_vph") and isinstance(value, dict) and level in value:
-                value[level] = value[level] * factor
+    for spec, zone in zip(scenario.zones, data["zones"], strict=True):
+        for _, field in spec.road_fields():
+            zone[field][level] = zone[field][level] * factor
     data["name"] = f"{scenario.name}-x{factor:g}"
     path = folder / f"{data['name']}.toml"
     path.write_text(tomli_w.dumps(data))

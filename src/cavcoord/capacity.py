@@ -105,13 +105,8 @@ def capacity_scenario(scenario: Scenario, place: Place, major_vph: float) -> Sce
 
     data["demand"]["volumes"] = {CAPACITY_VOLUME: {"main_vph": rate(ROUTE_MAIN)}}
     for spec, entry in zip(scenario.zones, data["zones"], strict=True):
-        if isinstance(spec, IntersectionZone):  # (no flow from its side roads)
-            for arm in spec.arms:
-                entry[f"{arm}_vph"] = {CAPACITY_VOLUME: rate(spec.road_of(arm))}
-            continue
-        for road, _ in spec.roads():
-            key = "ramp_vph" if isinstance(spec, MergeZone) else "adjacent_vph"
-            entry[key] = {CAPACITY_VOLUME: rate(road)}
+        for road, field in spec.road_fields():
+            entry[field] = {CAPACITY_VOLUME: rate(road)}
     return scenario_from_dict(data, f"capacity run at the {place}")
 
 

@@ -222,7 +222,6 @@ def _layout(scenario: Scenario) -> _Layout:
     state: dict = {"previous": "start", "into_next": []}
     node_types: dict[str, str] = {}
     side_routes: dict[str, tuple[str, ...]] = {}  # crossing side roads: their edges
-    turning: dict[int, str] = {}  # zone -> the side road that turns onto the test route
     offset = 0.0  # corridor position - x, on the test route
 
     def add_link(i: int, to: str, target: float) -> str:
@@ -305,7 +304,6 @@ def _layout(scenario: Scenario) -> _Layout:
                     side_routes[road] = (z[f"{arm}_in"], z[f"{arm}_out"])
                 else:
                     state["into_next"].append((z[f"{arm}_in"], zone.side_visibility_m))
-                    turning[i] = road
             after_entry[i] = len(main)
             state["previous"] = z["node"]
         elif isinstance(zone, SpeedReduction):

@@ -355,11 +355,11 @@ class SafetyMeter:
         for zone, visits in sorted(by_zone.items()):
             name = self.zone_names[zone]
             approach_of = self._shared[name]
+            passing = self._compatible.get(name, frozenset())  # pairs whose paths never meet
             visits.sort()
             last_exit: dict[str, tuple[float, int]] = {}  # approach -> latest exit so far
             for entry, leave, k in visits:
                 mine = approach_of[self.route_names[self.route_code[k]]]
-                passing = self._compatible.get(name, frozenset())
                 others = [
                     e
                     for a, e in last_exit.items()

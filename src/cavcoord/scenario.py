@@ -195,9 +195,13 @@ class MergeZone(OnRampMerge):
     def road_name(self) -> str:
         return self.road or f"{self.name}_ramp"
 
+    def road_fields(self) -> list[tuple[str, str]]:
+        """The roads that join the test route here: (name, the field of its volumes)."""
+        return [(self.road_name, "ramp_vph")]
+
     def roads(self) -> list[tuple[str, RoadVolumes]]:
         """The roads that join the test route here: (name, arrivals per level)."""
-        return [(self.road_name, self.ramp_vph)]
+        return _roads(self)
 
 
 class SpeedReduction(SpeedReductionZone):
@@ -205,6 +209,9 @@ class SpeedReduction(SpeedReductionZone):
 
     kind: Literal["speed_reduction"] = "speed_reduction"
     name: str = Field("speed_reduction", pattern=ZONE_NAME, description="the zone's name (unique)")
+
+    def road_fields(self) -> list[tuple[str, str]]:
+        return []
 
     def roads(self) -> list[tuple[str, RoadVolumes]]:
         return []
@@ -229,8 +236,11 @@ class RoundaboutZone(_RoundaboutGeometry):
     def road_name(self) -> str:
         return self.road or f"{self.name}_road"
 
+    def road_fields(self) -> list[tuple[str, str]]:
+        return [(self.road_name, "adjacent_vph")]
+
     def roads(self) -> list[tuple[str, RoadVolumes]]:
-        return [(self.road_name, self.adjacent_vph)]
+        return _roads(self)
 
 
 SIDE_ARMS = ("north", "south")
@@ -326,8 +336,16 @@ class IntersectionZone(_Frozen):
         test route's lane after the junction)."""
         return any(getattr(self, arm) == "turn" for arm in SIDE_ARMS)
 
+    def road_fields(self) -> list[tuple[str, str]]:
+        return [(self.road_of(arm), f"{arm}_vph") for arm in self.arms]
+
     def roads(self) -> list[tuple[str, RoadVolumes]]:
-        return [(self.road_of(arm), getattr(self, f"{arm}_vph")) for arm in self.arms]
+        return _roads(self)
+
+
+def _roads(zone) -> list[tuple[str, RoadVolumes]]:
+    """A zone's roads with their volumes (its `road_fields`, read)."""
+    return [(road, getattr(zone, field)) for road, field in zone.road_fields()]
 
 
 AnyZone = MergeZone | SpeedReduction | RoundaboutZone | IntersectionZone
