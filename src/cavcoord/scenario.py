@@ -173,7 +173,19 @@ def _road_volumes(description: str) -> RoadVolumes:
     return Field(default_factory=dict, description=description)
 
 
-class MergeZone(OnRampMerge):
+class _Roads:
+    """A zone's roads, the ones that join or cross the test route there."""
+
+    def road_fields(self) -> list[tuple[str, str]]:
+        """Each road's name and the field that holds its arrivals per volume level."""
+        raise NotImplementedError
+
+    def roads(self) -> list[tuple[str, RoadVolumes]]:
+        """Each road's name and its arrivals per volume level [veh/h]."""
+        return [(road, getattr(self, field)) for road, field in self.road_fields()]
+
+
+class MergeZone(_Roads, OnRampMerge):
     """An on-ramp merge in a corridor: the ramp's road joins the test route at its merge point
     (and stays on it to the end of the route, or leaves after ``ramp_leaves_after``)."""
 
@@ -196,15 +208,10 @@ class MergeZone(OnRampMerge):
         return self.road or f"{self.name}_ramp"
 
     def road_fields(self) -> list[tuple[str, str]]:
-        """The roads that join the test route here: (name, the field of its volumes)."""
         return [(self.road_name, "ramp_vph")]
 
-    def roads(self) -> list[tuple[str, RoadVolumes]]:
-        """The roads that join the test route here: (name, arrivals per level)."""
-        return _roads(self)
 
-
-class SpeedReduction(SpeedReductionZone):
+class SpeedReduction(_Roads, SpeedReductionZone):
     """A speed reduction zone in a corridor (no crossing traffic, no road of its own)."""
 
     kind: Literal["speed_reduction"] = "speed_reduction"
@@ -213,11 +220,8 @@ class SpeedReduction(SpeedReductionZone):
     def road_fields(self) -> list[tuple[str, str]]:
         return []
 
-    def roads(self) -> list[tuple[str, RoadVolumes]]:
-        return []
 
-
-class RoundaboutZone(_RoundaboutGeometry):
+class RoundaboutZone(_Roads, _RoundaboutGeometry):
     """A single-lane roundabout in a corridor, with its adjacent road (the test route goes
     straight through it, west to east)."""
 
@@ -239,16 +243,13 @@ class RoundaboutZone(_RoundaboutGeometry):
     def road_fields(self) -> list[tuple[str, str]]:
         return [(self.road_name, "adjacent_vph")]
 
-    def roads(self) -> list[tuple[str, RoadVolumes]]:
-        return _roads(self)
-
 
 SIDE_ARMS = ("north", "south")
 """The arms of a signal-free intersection that side roads come from (the test route runs west
 to east through it)."""
 
 
-class IntersectionZone(_Frozen):
+class IntersectionZone(_Roads, _Frozen):
     """A signal-free single-lane intersection in a corridor: the test route goes straight
     through, west to east; side roads come from the north and the south arm and cross it to
     the opposite arm, or (at a T, one side arm) turn onto it towards the east. Human drivers
@@ -338,14 +339,6 @@ class IntersectionZone(_Frozen):
 
     def road_fields(self) -> list[tuple[str, str]]:
         return [(self.road_of(arm), f"{arm}_vph") for arm in self.arms]
-
-    def roads(self) -> list[tuple[str, RoadVolumes]]:
-        return _roads(self)
-
-
-def _roads(zone) -> list[tuple[str, RoadVolumes]]:
-    """A zone's roads with their volumes (its `road_fields`, read)."""
-    return [(road, getattr(zone, field)) for road, field in zone.road_fields()]
 
 
 AnyZone = MergeZone | SpeedReduction | RoundaboutZone | IntersectionZone
