@@ -790,16 +790,50 @@ def test_the_cli_runs_a_study_on_a_dask_scheduler_and_names_one_it_cannot_reach(
     )
 
 
-def test_dask_workers_with_several_threads_are_refused(tmp_path):
+@pytest.mark.sumo
+def test_a_dask_worker_with_two_threads_runs_two_simulations_with_the_local_results(
+    tiny_study, tmp_path
+):
+    """Most clusters start workers with several threads: such a worker takes one run per
+    thread, each in a child process of its own (libsumo holds one simulation per process),
+    with the results of the local pool."""
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(
+        n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None
+    ) as cluster:
+        manifest = _run_study(tmp_path / "threads", dask_address=cluster.scheduler_address)
+        with Client(cluster.scheduler_address) as client:  # the children are still there
+            children = client.run(lambda: sys.modules["cavcoord.study"]._WORKER_CHILDREN.count())
+    assert len(manifest) == 6 and (manifest["status"] == "ok").all()
+    _assert_same_results(tmp_path / "threads", tiny_study[0])
+    assert list(children.values()) == [2]  # one per thread, reused from run to run
+
+
+@pytest.mark.sumo
+def test_a_crash_on_a_two_thread_dask_worker_fails_only_its_run(tiny_study, tmp_path):
+    """A run that kills its simulation process every time, on a worker with two threads: the
+    crashing run is tried once more in a fresh child and then recorded as failed (with a log),
+    the other runs finish, and a resume on the local pool completes the study with the
+    results of an undisturbed one."""
+    import study_runners
     from distributed import LocalCluster
 
-    with (
-        LocalCluster(
-            n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None
-        ) as cluster,
-        pytest.raises(StudyError, match="start the workers with --nthreads 1"),
-    ):
-        _run_study(tmp_path / "threads", dask_address=cluster.scheduler_address)
+    out = tmp_path / "crash"
+    with LocalCluster(
+        n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None
+    ) as cluster:
+        manifest = _run_study(
+            out, dask_address=cluster.scheduler_address, runner=study_runners.crashing_runner
+        )
+    manifest = manifest.set_index(["volume", "penetration"])
+    lost = manifest.loc[("low", 50.0)]
+    assert lost["status"] == "failed" and "died twice" in lost["error"], lost["error"]
+    assert (manifest.drop(index=("low", 50.0))["status"] == "ok").all()
+    assert "died twice" in (out / "logs" / "low-p050-s1.txt").read_text()
+    store, resolved = open_study(out, None, resume=True)
+    assert (execute_study(store, resolved, workers=2)["status"] == "ok").all()
+    _assert_same_results(out, tiny_study[0])
 
 
 # ------------------------------------------------------------------------------ Python API

@@ -17,6 +17,7 @@ import multiprocessing
 import os
 import resource
 import shutil
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
@@ -845,15 +846,7 @@ class _Pool:
         if not threads:
             self._client.close()
             raise StudyError(f"the Dask scheduler at {dask_address} has no workers.")
-        crowded = {w: n for w, n in threads.items() if n != 1}
-        if crowded:
-            worker, n = next(iter(crowded.items()))
-            self._client.close()
-            raise StudyError(
-                f"Dask worker {worker} runs {n} threads, but libsumo runs one simulation per "
-                "process: start the workers with --nthreads 1."
-            )
-        self.slots = len(threads)
+        self.slots = sum(threads.values())  # one run per thread (`_on_dask_worker`)
         self._executor = self._client.get_executor(pure=False)
 
     def _local(self) -> cf.Executor:
@@ -866,6 +859,8 @@ class _Pool:
         )
 
     def submit(self, fn: Runner, task: RunTask) -> cf.Future:
+        if self._client is not None:
+            return self._executor.submit(_on_dask_worker, fn, task)
         return self._executor.submit(fn, task)
 
     def kill(self) -> None:
@@ -889,6 +884,34 @@ class _Pool:
             self._client.close()
         else:
             self._executor.shutdown(wait=True, cancel_futures=cancel)
+
+
+def _on_dask_worker(runner: Runner, task: RunTask) -> dict:
+    """One run as a Dask worker executes it: in the worker's own process if the worker has
+    one thread (as a local pool's worker does), else in a child process of the worker
+    (`cavcoord.children`), one per thread, since libsumo holds one simulation per process."""
+    from distributed import get_worker
+
+    from cavcoord import children
+
+    try:
+        threads = get_worker().state.nthreads
+    except ValueError:  # called outside a worker (a direct call): run it here
+        threads = 1
+    if threads == 1:
+        return runner(task)
+    global _WORKER_CHILDREN
+    with _CHILDREN_LOCK:
+        if _WORKER_CHILDREN is None:
+            _WORKER_CHILDREN = children.Children()
+    try:
+        return _WORKER_CHILDREN.call(runner, task)
+    except children.ChildDied as exc:
+        return manifest_row(task.point, task.run_dir, "failed", error=str(exc))
+
+
+_WORKER_CHILDREN = None  # a Dask worker's child processes (`_on_dask_worker`)
+_CHILDREN_LOCK = threading.Lock()
 
 
 def _row_of(future: cf.Future, task: RunTask) -> dict:
