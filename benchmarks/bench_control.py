@@ -77,13 +77,10 @@ def main() -> None:
                 meta = json.loads((out / "run.json").read_text())
                 replay = out / "sumo" / "replay.sumocfg"
                 tripinfo = work / f"bare-p{p:g}-{k}.xml"
-                bare, bare_memory = timed(
-                    [
-                        *(sumo_binary(), "-c", str(replay), "--tripinfo-output", str(tripinfo)),
-                        *("--tripinfo-output.write-unfinished", "true"),
-                    ]
-                )
-                floor, _ = timed([sys.executable, str(FLOOR_LOOP), str(replay)])
+                outputs = ["--tripinfo-output", str(tripinfo)]  # what the run writes, too
+                outputs += ["--tripinfo-output.write-unfinished", "true"]
+                bare, bare_memory = timed([sumo_binary(), "-c", str(replay), *outputs])
+                floor, _ = timed([sys.executable, str(FLOOR_LOOP), str(replay), *outputs])
                 runs[(policy, p)].append(
                     {
                         "wall": wall,
@@ -155,6 +152,15 @@ def main() -> None:
             print(
                 f"target (whole command at most 2x bare SUMO at 100 %), {policy}: "
                 f"{ratio:.2f} x, {verdict}"
+            )
+    for policy, p in cases:  # the speed issue's targets, against the libsumo floor
+        limit = {0.0: 1.25, 100.0: 1.5}.get(p)
+        if limit is not None:
+            ratio = median(r["wall"] / r["floor"] for r in runs[(policy, p)])
+            verdict = "met" if ratio <= limit else "NOT met"
+            print(
+                f"target (whole command at most {limit}x the floor loop at {p:g} %), "
+                f"{policy}: {ratio:.2f} x, {verdict}"
             )
     if len(policies) == 2 and ("full", 100.0) in runs:
         pairs = zip(runs[("full", 100.0)], runs[("legacy", 100.0)], strict=True)

@@ -359,6 +359,7 @@ class ControlLayer:
         # where each vehicle sits in the loop's current arrays (absent: not in the network)
         self._slot: dict[int, int] = {}
         self._index_seen = np.empty(0, dtype=np.int64)
+        self._described: np.ndarray | None = None  # the index `_describe` last saw
         self._is_cav = np.asarray(self.kinds) == "cav"
         self._any_guard = self.guard_hdvs or bool(self._is_cav.any())
         # the full policy's per-step work concerns CAVs only: none in an all-human run
@@ -627,7 +628,7 @@ class ControlLayer:
         # once it surely has left (`Margins`); CAVs know their own positions
         entered = left = heard_p
         if self.margins is not None:
-            m, hdv = self.margins, ~self._is_cav[index]
+            m, hdv = self.margins, ~self._describe(index)[1]
             entered = np.where(hdv, heard_p + m.ahead_m(heard_v), heard_p)
             left = np.where(hdv, heard_p - m.position_m, heard_p)
         for j in np.flatnonzero(entered >= self.next_boundary[index]):
@@ -672,6 +673,15 @@ class ControlLayer:
         self._pending = []
         return commands
 
+    def _describe(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per vehicle of ``index``: its route's code, and whether it is a CAV. These change
+        only with the set of vehicles in the network (a new index array), so they are worked
+        out once per set, not once per guard and step."""
+        if index is not self._described:
+            self._described = index
+            self._description = (self._route_code[index], self._is_cav[index])
+        return self._description
+
     def _ceiling(self, now: float) -> list[tuple[str, float, int]]:
         """Arrive coordinable without a plan (full policy): a CAV that drives W99 on the
         stretch before a speed reduction zone (it lost its plan in the zone before, or a hold
@@ -685,9 +695,9 @@ class ControlLayer:
         decel = self.srz_approach_decel or -self.u_min
         if now >= self._next_ceiling:  # new candidates every CEILING_INTERVAL_S
             self._next_ceiling = now + CEILING_INTERVAL_S
-            codes = self._route_code[index]
+            codes, cavs = self._describe(index)
             for code, start, end, arrival in self._ceilings:
-                mask = (codes == code) & self._is_cav[index]
+                mask = (codes == code) & cavs
                 mask &= (positions >= start) & (positions < end)
                 for j in np.flatnonzero(mask):
                     k = int(index[j])
@@ -781,7 +791,7 @@ class ControlLayer:
         slow = np.flatnonzero((speeds > 0.0) & (speeds < CREEP_SPEED_MPS))
         if not len(slow) and not self._guarded:
             return commands
-        keep = self._is_cav[index[slow]]
+        keep = self._describe(index)[1][slow]
         if self.guard_hdvs:
             keep |= speeds[slow] == previous_speeds[slow]
         # SUMO keeps a commanded speed until it is released, so a held vehicle gets one
@@ -821,9 +831,9 @@ class ControlLayer:
                 commands.append((vid, -1.0, MODE_RELEASE))
                 continue
             commands.append((vid, max(0.0, v - self.emergency_decel * self.step_s), MODE_PLAN))
-        accel = (speeds - previous_speeds) / self.step_s
-        limit = self._decel[index]
-        braking = np.flatnonzero(self._is_cav[index] & (speeds > 1.0) & (accel <= -0.95 * limit))
+        moving = np.flatnonzero(self._describe(index)[1] & (speeds > 1.0))
+        accel = (speeds[moving] - previous_speeds[moving]) / self.step_s
+        braking = moving[accel <= -0.95 * self._decel[index[moving]]]
         for j in braking:
             k = int(index[j])
             if self._held(k):
@@ -976,7 +986,7 @@ class ControlLayer:
             return cached[1]
         index, positions, speeds = self._network
         found = []
-        codes = self._route_code[index]
+        codes = self._describe(index)[0]
         for code, route, prz in priority:
             for j in np.flatnonzero((codes == code) & (positions < prz.control_start)):
                 found.append(
@@ -1028,9 +1038,9 @@ class ControlLayer:
         index, positions, speeds = self._network
         if now >= self._next_approach:
             self._next_approach = now + APPROACH_INTERVAL_S
-            codes = self._route_code[index]
+            codes, cavs = self._describe(index)
             for code, route, prz in self._approach_routes:
-                mask = (codes == code) & self._is_cav[index] & (positions < prz.control_start)
+                mask = (codes == code) & cavs & (positions < prz.control_start)
                 for j in np.flatnonzero(mask):
                     k, v = int(index[j]), float(speeds[j])
                     slowed = k in self._approaching
@@ -1081,14 +1091,11 @@ class ControlLayer:
         scheduled FIFO, as the study's zones are: so slowed, the approach can wait, and the
         order by earliest arrival with its reservations is not needed. A lone CAV is not
         slowed. A CAV that a guard holds (`_held`) is left to it and decides later."""
-        codes = self._route_code[index]
+        codes, cavs = self._describe(index)
         b = -self.u_min
         for code, rz, cap, other_codes, other_starts in self._waits:
             deciding = (
-                (codes == code)
-                & self._is_cav[index]
-                & ~self._decided[index]
-                & (positions < rz.control_start)
+                (codes == code) & cavs & ~self._decided[index] & (positions < rz.control_start)
             )
             if not deciding.any():
                 continue
@@ -1821,7 +1828,7 @@ class ControlLayer:
         last = max((c.tm for c in queue), default=-math.inf)
         ahead = [v for v in self._expected[nxt.name].values() if v[0] < entry_s]
         index, positions, speeds = self._network
-        codes = self._route_code[index]
+        codes = self._describe(index)[0]
         for code, prz in self._feeders[nxt.name]:
             for j in np.flatnonzero((codes == code) & (positions < prz.control_start)):
                 v = max(float(speeds[j]), prz.limits.v_min)

@@ -133,10 +133,9 @@ class Trajectory:
     def speed_at(self, t: float) -> float:
         """Speed at one time [m/s]: the scalar fast path of `state` (the same arithmetic, so
         the same bits), for the per-step loop."""
+        if t > self.arcs[-1].t_end:  # past tm
+            return self._terminal[1]
         arc = self._arc_at(t)
-        if t > self.tm:
-            _, v, _ = self.terminal_state()
-            return v
         tau = min(max(t - arc.t_start, 0.0), arc.t_end - arc.t_start)
         return arc.v0 + arc.u0 * tau + 0.5 * arc.jerk * tau**2
 
@@ -698,18 +697,21 @@ def earliest_feasible(
     probes_are_dense = probes is not PROBES
 
     within = []  # probes feasible within the limits alone (only for the dense search)
+    accepted: dict[float, Trajectory] = {}  # by merging time (attempts are pure: kept)
 
     def attempt(tm: float) -> Trajectory | None:
         found = solve(t0, p0, v0, tm, pz, limits, v_terminal_max, v_terminal_min, speed_up)
         if found is None:
             return None
         if accept is None or accept(found):
+            accepted[tm] = found
             return found
         if found.case.endswith("crossing_speed"):
             # the crossing speed is a preference: where it is refused (a slower vehicle
             # just ahead), the free terminal speed may still be accepted at this time
             free = solve(t0, p0, v0, tm, pz, limits, v_terminal_max)
             if free is not None and accept(free):
+                accepted[tm] = free
                 return free
         within.append(tm - t0)
         return None
@@ -759,7 +761,7 @@ def earliest_feasible(
             high = mid
         else:
             low = mid
-    found = attempt(t0 + high)
+    found = accepted.get(t0 + high) or attempt(t0 + high)  # (the one that set high)
     return Trajectory(found.arcs, f"delayed:{found.case}")
 
 
