@@ -10,6 +10,10 @@ bare run's, from its tripinfo), and the ratio of the two. The speed issue's scal
 
     python benchmarks/bench_scaling.py [--scenarios mcity,arterial] [--factors 0.5,1,1.5,2]
                                        [--penetrations 0,100] [--repeats 3] [--duration 3600]
+                                       [--plot docs/scaling.png]
+
+``--plot`` also draws the table: the cost per vehicle-step against the demand factor, ours per
+scenario and penetration and bare SUMO's, and the ratio of the two (the README's figure).
 """
 
 from __future__ import annotations
@@ -55,6 +59,7 @@ def main() -> None:
     parser.add_argument("--volume", default="high")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--duration", type=float, default=3600.0)
+    parser.add_argument("--plot", type=Path, help="write the figure to this PNG")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="cavcoord-bench-scaling-"))
     cases = [
@@ -98,6 +103,8 @@ def main() -> None:
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
+    if args.plot is not None:
+        _plot(runs, args.plot, args)
     median = statistics.median
     print(
         f"{args.volume} volume times a factor, {args.duration:g} s simulated, median of "
@@ -117,6 +124,50 @@ def main() -> None:
             f"{median(r['wall'] for r in rows):.1f} | {median(r['bare'] for r in rows):.1f} | "
             f"{median(ours):.2f} | {median(theirs):.2f} | {ratio:.2f} |"
         )
+
+
+def _plot(runs: dict[tuple[str, float, float], list[dict]], path: Path, args) -> None:
+    """Cost per vehicle-step and its ratio to bare SUMO's against the demand factor."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    median = statistics.median
+    fig, (cost, ratio) = plt.subplots(1, 2, figsize=(10, 4))
+    names = sorted({name for name, _, _ in runs})
+    markers = dict(zip(names, "os^v", strict=False))
+    styles = dict(zip(names, ["-", "--", "-.", ":"], strict=False))
+    for name, p in sorted({(n, p) for n, _, p in runs}):
+        style = styles[name]
+        keys = sorted(k for k in runs if k[0] == name and k[2] == p)
+        factors = [k[1] for k in keys]
+        ours = [median(r["wall"] / r["vehicle_steps"] * 1e6 for r in runs[k]) for k in keys]
+        theirs = [median(r["bare"] / r["bare_steps"] * 1e6 for r in runs[k]) for k in keys]
+        colour = "tab:blue" if p == 0 else "tab:red"
+        label = f"{name}, {p:g} % CAVs"
+        cost.plot(factors, ours, style, marker=markers[name], color=colour, label=label)
+        ratio.plot(
+            factors, [o / t for o, t in zip(ours, theirs, strict=True)], style,
+            marker=markers[name], color=colour, label=label,
+        )  # fmt: skip
+        if p == min(q for n, _, q in runs if n == name):
+            cost.plot(factors, theirs, style, marker=markers[name], color="grey",
+                      label=f"bare SUMO ({name})")  # fmt: skip
+    cost.set(xlabel="demand factor (x the high volume)", ylabel="wall time per vehicle-step [us]",
+             title="whole command and bare SUMO", ylim=(0, None))  # fmt: skip
+    ratio.set(xlabel="demand factor (x the high volume)", ylabel="ours / bare SUMO",
+              title="cost per vehicle-step, ours over SUMO's", ylim=(0, None))  # fmt: skip
+    cost.legend(fontsize=7)
+    ratio.legend(fontsize=7)
+    fig.suptitle(
+        f"{args.duration:g} s simulated, medians of {args.repeats}: "
+        "python benchmarks/bench_scaling.py",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
 
 
 if __name__ == "__main__":
