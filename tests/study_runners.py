@@ -41,3 +41,16 @@ def hanging_runner(task: RunTask) -> dict:
 
         time.sleep(3600.0)
     return run_task(task)
+
+
+def child_pid(_: object) -> int:
+    """The process it runs in (`cavcoord.children`)."""
+    return os.getpid()
+
+
+def child_raises(message: str) -> None:
+    raise ValueError(message)
+
+
+def child_dies(_: object) -> None:
+    os._exit(5)

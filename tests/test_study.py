@@ -790,6 +790,45 @@ def test_the_cli_runs_a_study_on_a_dask_scheduler_and_names_one_it_cannot_reach(
     )
 
 
+def test_child_processes_run_tasks_reuse_children_and_report_a_death():
+    """`cavcoord.children`, which a Dask worker with several threads hands its runs to: a
+    task's value and its exception come back, a child is reused by the next task, two
+    threads get two children, and a child that dies is replaced once, then reported."""
+    import threading
+
+    import study_runners
+
+    from cavcoord.children import ChildDied, Children
+
+    children = Children()
+    try:
+        first = children.call(study_runners.child_pid, None)
+        assert first != os.getpid()
+        assert children.call(study_runners.child_pid, None) == first  # reused
+        with pytest.raises(ValueError, match="bad input 7"):
+            children.call(study_runners.child_raises, "bad input 7")
+        assert children.call(study_runners.child_pid, None) == first  # it survived that
+        pids, barrier = [], threading.Barrier(2)
+
+        def two_at_once() -> None:
+            barrier.wait()
+            pids.append(children.call(study_runners.child_pid, None))
+
+        threads = [threading.Thread(target=two_at_once) for _ in range(2)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        assert len(set(pids)) == 2 and children.count() == 2
+        with pytest.raises(ChildDied, match=r"died twice \(exit code 5\)"):
+            children.call(study_runners.child_dies, None)
+        assert children.count() == 1  # the dead ones are gone, the idle one is kept
+        assert children.call(study_runners.child_pid, None) in pids
+    finally:
+        children.close()
+    assert children.count() == 0
+
+
 @pytest.mark.sumo
 def test_a_dask_worker_with_two_threads_runs_two_simulations_with_the_local_results(
     tiny_study, tmp_path

@@ -61,17 +61,20 @@ class _Child:
             env={**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)},
         )
 
-    def call(self, fn: Callable, arg: Any) -> Any:
-        """fn(arg) in the child: its value, or its exception raised here."""
+    def call(self, fn: Callable, arg: Any) -> tuple[bool, Any]:
+        """fn(arg) in the child: (True, its value) or (False, the exception it raised);
+        ChildDied if the child ended. Interrupted while it runs (the worker's thread gets an
+        exception), the child is killed: its answer could no longer be matched to a call."""
         try:
             _send(self.process.stdin, (fn, arg))
-            ok, value = _receive(self.process.stdout)
+            return _receive(self.process.stdout)
         except (EOFError, BrokenPipeError, OSError):
             code = self.process.wait()
             raise ChildDied(f"exit code {code}") from None
-        if not ok:
-            raise value
-        return value
+        except BaseException:
+            self.process.kill()
+            self.process.wait()
+            raise
 
     def close(self) -> None:
         try:
@@ -103,19 +106,17 @@ class Children:
         """fn(arg) in a child (tried once more in a fresh child if the first one dies);
         ChildDied if the second one dies too."""
         for attempt in range(2):
-            child = self._take()
+            child = self._take() if attempt == 0 else _Child()  # the retry: a fresh one
             try:
-                value = child.call(fn, arg)
+                ok, value = child.call(fn, arg)
             except ChildDied as exc:
                 if attempt == 1:
                     raise ChildDied(f"its simulation process died twice ({exc})") from None
                 continue
-            except BaseException:
-                with self._lock:
-                    self._idle.append(child)  # the task raised; the child is fine
-                raise
             with self._lock:
-                self._idle.append(child)
+                self._idle.append(child)  # (also when the task raised: the child is fine)
+            if not ok:
+                raise value
             return value
         raise AssertionError("unreachable")  # pragma: no cover
 
