@@ -361,6 +361,7 @@ class ControlLayer:
         self._index_seen = np.empty(0, dtype=np.int64)
         self._described: np.ndarray | None = None  # the index `_describe` last saw
         self._is_cav = np.asarray(self.kinds) == "cav"
+        self._cav_list = self._is_cav.tolist()  # (the same, faster to read one at a time)
         self._any_guard = self.guard_hdvs or bool(self._is_cav.any())
         # the full policy's per-step work concerns CAVs only: none in an all-human run
         self.full = self.full and bool(self._is_cav.any())
@@ -631,7 +632,7 @@ class ControlLayer:
             m, hdv = self.margins, ~self._describe(index)[1]
             entered = np.where(hdv, heard_p + m.ahead_m(heard_v), heard_p)
             left = np.where(hdv, heard_p - m.position_m, heard_p)
-        for j in np.flatnonzero(entered >= self.next_boundary[index]):
+        for j in (entered >= self.next_boundary[index]).nonzero()[0]:
             self._handle_boundaries(
                 now, int(index[j]), float(heard_p[j]), float(heard_v[j]),
                 float(entered[j]), float(left[j]),
@@ -699,7 +700,7 @@ class ControlLayer:
             for code, start, end, arrival in self._ceilings:
                 mask = (codes == code) & cavs
                 mask &= (positions >= start) & (positions < end)
-                for j in np.flatnonzero(mask):
+                for j in mask.nonzero()[0]:
                     k = int(index[j])
                     if k in self._capped or k in self._controlled:
                         continue
@@ -731,6 +732,7 @@ class ControlLayer:
         yield to them, the start of the roundabout's collapses."""
         commands = []
         index, positions, speeds = self._network
+        cavs = self._cav_list
         held = set()
         for (zone, approach), group in self._uncoordinated.items():
             priority = self.coordinators[zone].spec.right_of_way
@@ -738,8 +740,10 @@ class ControlLayer:
                 continue
             windows = None  # worked out once a CAV of the group may need them (HDVs do not)
             for k, act in group.items():
+                if not cavs[k]:
+                    continue
                 j = self._slot.get(k)
-                if j is None or not self._is_cav[k]:
+                if j is None:
                     continue
                 rz = act.route_zone
                 p, v = float(positions[j]), float(speeds[j])
@@ -788,7 +792,7 @@ class ControlLayer:
         commands = []
         if not self._any_guard:
             return commands
-        slow = np.flatnonzero((speeds > 0.0) & (speeds < CREEP_SPEED_MPS))
+        slow = ((speeds > 0.0) & (speeds < CREEP_SPEED_MPS)).nonzero()[0]
         if not len(slow) and not self._guarded:
             return commands
         keep = self._describe(index)[1][slow]
@@ -831,7 +835,7 @@ class ControlLayer:
                 commands.append((vid, -1.0, MODE_RELEASE))
                 continue
             commands.append((vid, max(0.0, v - self.emergency_decel * self.step_s), MODE_PLAN))
-        moving = np.flatnonzero(self._describe(index)[1] & (speeds > 1.0))
+        moving = (self._describe(index)[1] & (speeds > 1.0)).nonzero()[0]
         accel = (speeds[moving] - previous_speeds[moving]) / self.step_s
         braking = moving[accel <= -0.95 * self._decel[index[moving]]]
         for j in braking:
@@ -988,7 +992,7 @@ class ControlLayer:
         found = []
         codes = self._describe(index)[0]
         for code, route, prz in priority:
-            for j in np.flatnonzero((codes == code) & (positions < prz.control_start)):
+            for j in ((codes == code) & (positions < prz.control_start)).nonzero()[0]:
                 found.append(
                     self._reservation(now, int(index[j]), route, prz, positions[j], speeds[j])
                 )
@@ -1041,7 +1045,7 @@ class ControlLayer:
             codes, cavs = self._describe(index)
             for code, route, prz in self._approach_routes:
                 mask = (codes == code) & cavs & (positions < prz.control_start)
-                for j in np.flatnonzero(mask):
+                for j in mask.nonzero()[0]:
                     k, v = int(index[j]), float(speeds[j])
                     slowed = k in self._approaching
                     if not slowed and self._held(k):
@@ -1097,7 +1101,8 @@ class ControlLayer:
             deciding = (
                 (codes == code) & cavs & ~self._decided[index] & (positions < rz.control_start)
             )
-            if not deciding.any():
+            deciding = deciding.nonzero()[0]
+            if not len(deciding):
                 continue
             waits = False
             if len(other_codes):
@@ -1105,9 +1110,9 @@ class ControlLayer:
                 at = np.minimum(at, len(other_codes) - 1)
                 other = (other_codes[at] == codes) & (positions < other_starts[at])
                 waits = bool(other.any())
-            lane = np.flatnonzero((codes == code) & (positions < rz.merge_start))
+            lane = ((codes == code) & (positions < rz.merge_start)).nonzero()[0]
             lane = lane[np.argsort(positions[lane])]
-            for j in np.flatnonzero(deciding):
+            for j in deciding:
                 k, v, p = int(index[j]), float(speeds[j]), float(positions[j])
                 if self._held(k):
                     continue  # (the braking or creep guard has it; it decides after)
@@ -1830,7 +1835,7 @@ class ControlLayer:
         index, positions, speeds = self._network
         codes = self._describe(index)[0]
         for code, prz in self._feeders[nxt.name]:
-            for j in np.flatnonzero((codes == code) & (positions < prz.control_start)):
+            for j in ((codes == code) & (positions < prz.control_start)).nonzero()[0]:
                 v = max(float(speeds[j]), prz.limits.v_min)
                 enter = now + (prz.control_start - float(positions[j])) / v
                 if enter < entry_s:
