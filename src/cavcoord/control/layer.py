@@ -360,6 +360,8 @@ class ControlLayer:
         self._slot: dict[int, int] = {}
         self._index_seen = np.empty(0, dtype=np.int64)
         self._described: np.ndarray | None = None  # the index `_describe` last saw
+        # per-vehicle arrays for the present set of vehicles, by name (`_gathered`)
+        self._kept: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._is_cav = np.asarray(self.kinds) == "cav"
         self._cav_list = self._is_cav.tolist()  # (the same, faster to read one at a time)
         self._any_guard = self.guard_hdvs or bool(self._is_cav.any())
@@ -632,7 +634,8 @@ class ControlLayer:
             m, hdv = self.margins, ~self._describe(index)[1]
             entered = np.where(hdv, heard_p + m.ahead_m(heard_v), heard_p)
             left = np.where(hdv, heard_p - m.position_m, heard_p)
-        for j in (entered >= self.next_boundary[index]).nonzero()[0]:
+        upcoming = self._gathered("boundary", index, lambda: self.next_boundary[index])
+        for j in (entered >= upcoming).nonzero()[0]:
             self._handle_boundaries(
                 now, int(index[j]), float(heard_p[j]), float(heard_v[j]),
                 float(entered[j]), float(left[j]),
@@ -673,6 +676,17 @@ class ControlLayer:
         commands += self._pending  # the releases and decelerations of this step's switches
         self._pending = []
         return commands
+
+    def _gathered(self, name: str, index: np.ndarray, make: Callable[[], np.ndarray]):
+        """``make()``, a per-vehicle array for the vehicles of ``index``, kept until the set of
+        vehicles changes or what it is made of changes (`_forget`)."""
+        kept = self._kept.get(name)
+        if kept is None or kept[0] is not index:
+            kept = self._kept[name] = (index, make())
+        return kept[1]
+
+    def _forget(self, name: str) -> None:
+        self._kept.pop(name, None)
 
     def _describe(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per vehicle of ``index``: its route's code, and whether it is a CAV. These change
@@ -835,10 +849,13 @@ class ControlLayer:
                 commands.append((vid, -1.0, MODE_RELEASE))
                 continue
             commands.append((vid, max(0.0, v - self.emergency_decel * self.step_s), MODE_PLAN))
-        moving = (self._describe(index)[1] & (speeds > 1.0)).nonzero()[0]
-        accel = (speeds[moving] - previous_speeds[moving]) / self.step_s
-        braking = moving[accel <= -0.95 * self._decel[index[moving]]]
-        for j in braking:
+        # a CAV braking at 95 % of its deceleration or harder (HDVs: never)
+        cavs = self._describe(index)[1]
+        limit = self._gathered(
+            "braking", index, lambda: np.where(cavs, -0.95 * self._decel[index], -np.inf)
+        )
+        accel = (speeds - previous_speeds) / self.step_s
+        for j in ((speeds > 1.0) & (accel <= limit)).nonzero()[0]:
             k = int(index[j])
             if self._held(k):
                 continue
@@ -1097,11 +1114,11 @@ class ControlLayer:
         slowed. A CAV that a guard holds (`_held`) is left to it and decides later."""
         codes, cavs = self._describe(index)
         b = -self.u_min
-        for code, rz, cap, other_codes, other_starts in self._waits:
-            deciding = (
-                (codes == code) & cavs & ~self._decided[index] & (positions < rz.control_start)
+        for w, (code, rz, cap, other_codes, other_starts) in enumerate(self._waits):
+            undecided = self._gathered(
+                f"undecided {w}", index, lambda c=code: (codes == c) & cavs & ~self._decided[index]
             )
-            deciding = deciding.nonzero()[0]
+            deciding = (undecided & (positions < rz.control_start)).nonzero()[0]
             if not len(deciding):
                 continue
             waits = False
@@ -1120,11 +1137,17 @@ class ControlLayer:
                 slower = place < len(lane) and speeds[lane[place]] < v - SLOWER_AHEAD_MPS
                 if v > cap and (waits or slower):
                     self._approaching[k] = (cap, rz.control_start, True)
-                    self._decided[k] = True
+                    self._decide(k)
                 elif p + max(v * v - cap * cap, 0.0) / (2.0 * b) + 2.0 * v * self.step_s >= (
                     rz.control_start
                 ):
-                    self._decided[k] = True  # it passes at its speed
+                    self._decide(k)  # it passes at its speed
+
+    def _decide(self, k: int) -> None:
+        """A CAV before an inflexible zone has decided whether to slow down (`_slow_down`)."""
+        self._decided[k] = True
+        for w in range(len(self._waits)):
+            self._forget(f"undecided {w}")
 
     def _entry_speed(self, now, route, prz: _RouteZone, position, v, ceiling) -> float | None:
         """The highest entry speed into the control zone, up to ``ceiling``, from which a CAV
@@ -1478,6 +1501,7 @@ class ControlLayer:
         if decel is None or not self._is_cav[k] or self._decel[k] == decel:
             return
         self._decel[k] = decel
+        self._forget("braking")
         self._pending.append((self.vehicle_ids[k], decel, MODE_DECEL))
 
     def _acceleration(self, k: int, v: float) -> float:
@@ -1641,6 +1665,7 @@ class ControlLayer:
         self.next_boundary[k] = (
             points[self._cursor[k]][0] if self._cursor[k] < len(points) else math.inf
         )
+        self._forget("boundary")
 
     def _enter(self, now: float, k: int, rz: _RouteZone, position: float, speed: float) -> None:
         previous = self.active.get(k)
