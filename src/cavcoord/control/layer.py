@@ -438,6 +438,7 @@ class ControlLayer:
         # vehicles upstream of the control zone a CAV of the other approach leaves room for
         routes = sorted(self.route_zones)
         self._route_code = np.array([routes.index(r) for r in self.routes], dtype=np.int64)
+        self._route_codes = self._route_code.tolist()  # (the same, to read one at a time)
         self._priority_routes: dict[str, list[tuple[int, str, _RouteZone]]] = {}
         for route, zones in self.route_zones.items():
             for rz in zones:
@@ -1799,11 +1800,12 @@ class ControlLayer:
         """Record the feeder routes' vehicles that appeared since the last step."""
         if math.isnan(self._first_seen):
             self._first_seen = now
-        new = np.setdiff1d(index, self._index_seen, assume_unique=True)
-        for code in self._route_code[new].tolist():
-            times = self._insertions.get(code)
-            if times is not None:
-                times.append(now)
+        seen, codes = self._slot, self._route_codes  # (the slots of the last step's vehicles)
+        for k in index.tolist():
+            if k not in seen:
+                times = self._insertions.get(codes[k])
+                if times is not None:
+                    times.append(now)
 
     def _feeder_rate(self, code: int, now: float) -> float:
         """The flow of a feeder route over the last `RATE_WINDOW_S` (at least a vehicle a
