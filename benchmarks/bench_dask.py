@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import finished_manifest, timed  # noqa: E402
+from common import timed, timed_study  # noqa: E402
 
 SHAPES = {"2 workers x 1 thread": (2, 1), "1 worker x 2 threads": (1, 2)}
 
@@ -57,8 +57,7 @@ def main() -> None:
                     "--penetrations", args.penetrations, "--duration", f"{args.duration:g}",
                     "--quiet", "--no-report",
                 ]  # fmt: skip
-                wall, _ = timed(command)
-            manifest = finished_manifest(out)
+                wall, manifest = timed_study(command, out)
             runs = len(manifest)
             walls[name].append(wall)
             peaks[name] = max(peaks[name], float(manifest["worker_peak_rss_mb"].max()))

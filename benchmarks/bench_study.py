@@ -25,7 +25,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import finished_manifest, timed  # noqa: E402
+from common import timed, timed_study  # noqa: E402
 
 
 def _disk_mb(folder: Path) -> float:
@@ -70,8 +70,7 @@ def main() -> None:
                 "--duration", f"{args.duration:g}", "--workers", str(workers),
                 "--quiet", "--no-report",
             ]  # fmt: skip
-            wall, _ = timed(command)
-            manifest = finished_manifest(out)
+            wall, manifest = timed_study(command, out)
             runs = len(manifest)
             walls[workers].append(wall)
             peaks.append(float(manifest["worker_peak_rss_mb"].max()))

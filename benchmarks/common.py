@@ -38,6 +38,13 @@ def finished_manifest(out: Path):
     return manifest
 
 
+def timed_study(command: list[str], out: Path):
+    """Run a `cavcoord study` command writing to ``out``: its wall time [s] and its finished
+    manifest (exits if any run failed)."""
+    wall, _ = timed(command)
+    return wall, finished_manifest(out)
+
+
 def vehicle_steps(tripinfo: Path, step_s: float) -> int:
     """Vehicle-steps of a SUMO run from its tripinfo (unfinished trips included)."""
     trips = sumolib.xml.parse_fast(str(tripinfo), "tripinfo", ["id", "duration"])

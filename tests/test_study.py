@@ -740,32 +740,37 @@ ONE_RUN_CLI = ["--volumes", "low", "--penetrations", "0", "--seeds", "1", "--dur
 ONE_RUN_CLI += ["--warmup", "10", "-q"]
 
 
-@pytest.mark.sumo
-def test_a_dask_worker_that_dies_fails_only_its_run(tiny_study, tmp_path):
-    """A run that kills its Dask worker every time: the scheduler gives up on it (Dask's
-    KilledWorker) and it is recorded as failed; the cluster's other runs finish, and a resume
-    on the local pool completes the study with the results of an undisturbed one."""
-    import dask
+def _crash_on_dask(out: Path, baseline: Path, threads: int, error: str) -> None:
+    """A study on a local Dask cluster whose runner kills its process at one grid point: that
+    run is recorded as failed with ``error`` in the manifest and its log, the others finish,
+    and a resume on the local pool completes the study with an undisturbed one's results."""
     import study_runners
     from distributed import LocalCluster
 
-    out = tmp_path / "lost"
-    with (
-        dask.config.set({"distributed.scheduler.allowed-failures": 0}),  # give up at once
-        LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
-        ) as cluster,
-    ):
+    with LocalCluster(
+        n_workers=2 // threads, threads_per_worker=threads, processes=True, dashboard_address=None
+    ) as cluster:
         manifest = _run_study(
             out, dask_address=cluster.scheduler_address, runner=study_runners.crashing_runner
         )
     manifest = manifest.set_index(["volume", "penetration"])
     lost = manifest.loc[("low", 50.0)]
-    assert lost["status"] == "failed" and "KilledWorker" in lost["error"], lost["error"]
+    assert lost["status"] == "failed" and error in lost["error"], lost["error"]
     assert (manifest.drop(index=("low", 50.0))["status"] == "ok").all()
+    assert error in (out / "logs" / "low-p050-s1.txt").read_text()
     store, resolved = open_study(out, None, resume=True)
     assert (execute_study(store, resolved, workers=2)["status"] == "ok").all()
-    _assert_same_results(out, tiny_study[0])
+    _assert_same_results(out, baseline)
+
+
+@pytest.mark.sumo
+def test_a_dask_worker_that_dies_fails_only_its_run(tiny_study, tmp_path):
+    """A run that kills its Dask worker (one thread) every time: the scheduler gives up on it
+    (Dask's KilledWorker) and it is recorded as failed; the rest as `_crash_on_dask` says."""
+    import dask
+
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):  # give up at once
+        _crash_on_dask(tmp_path / "lost", tiny_study[0], threads=1, error="KilledWorker")
 
 
 @pytest.mark.sumo
@@ -851,28 +856,10 @@ def test_a_dask_worker_with_two_threads_runs_two_simulations_with_the_local_resu
 
 @pytest.mark.sumo
 def test_a_crash_on_a_two_thread_dask_worker_fails_only_its_run(tiny_study, tmp_path):
-    """A run that kills its simulation process every time, on a worker with two threads: the
-    crashing run is tried once more in a fresh child and then recorded as failed (with a log),
-    the other runs finish, and a resume on the local pool completes the study with the
-    results of an undisturbed one."""
-    import study_runners
-    from distributed import LocalCluster
-
-    out = tmp_path / "crash"
-    with LocalCluster(
-        n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None
-    ) as cluster:
-        manifest = _run_study(
-            out, dask_address=cluster.scheduler_address, runner=study_runners.crashing_runner
-        )
-    manifest = manifest.set_index(["volume", "penetration"])
-    lost = manifest.loc[("low", 50.0)]
-    assert lost["status"] == "failed" and "died twice" in lost["error"], lost["error"]
-    assert (manifest.drop(index=("low", 50.0))["status"] == "ok").all()
-    assert "died twice" in (out / "logs" / "low-p050-s1.txt").read_text()
-    store, resolved = open_study(out, None, resume=True)
-    assert (execute_study(store, resolved, workers=2)["status"] == "ok").all()
-    _assert_same_results(out, tiny_study[0])
+    """A run that kills its simulation process every time, on a worker with two threads: it
+    is tried once more in a fresh child, then recorded as failed; the worker goes on, and the
+    rest is as `_crash_on_dask` says."""
+    _crash_on_dask(tmp_path / "crash", tiny_study[0], threads=2, error="died twice")
 
 
 # ------------------------------------------------------------------------------ Python API
