@@ -1,9 +1,10 @@
 """Benchmark: where a worker's memory goes, against the speed issue's 200 MB per worker.
 
 In a fresh interpreter per row: the resident memory (peak RSS) after importing each group of
-libraries a run needs, and after one whole run (`run_to_directory`, as a study's worker runs
-it). Each group is measured alone and then on top of the run's other imports, so the table
-shows what each adds. Prints medians over ``--repeats`` interpreters.
+libraries a run needs, alone, then everything a run imports, then after one whole run
+(`run_to_directory`, as a study's worker runs it); and the interpreter's wall time, start-up
+included, which for the import rows is what the imports cost a `cavcoord run`. Prints
+medians over ``--repeats`` interpreters.
 
     python benchmarks/bench_memory.py [--penetration 100] [--duration 3600] [--repeats 3]
 """
@@ -15,6 +16,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 
 GROUPS = {
     "python": "",
@@ -36,11 +38,12 @@ run_to_directory(config, Path({out!r}))
 PEAK = "import resource; print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)"
 
 
-def _peak_mb(code: str) -> float:
+def _peak_mb_and_s(code: str) -> tuple[float, float]:
+    started = time.perf_counter()
     found = subprocess.run(
         [sys.executable, "-c", f"{code}\n{PEAK}"], check=True, capture_output=True, text=True
     )
-    return float(found.stdout.strip().splitlines()[-1])
+    return float(found.stdout.strip().splitlines()[-1]), time.perf_counter() - started
 
 
 def main() -> None:
@@ -55,15 +58,19 @@ def main() -> None:
             penetration=args.penetration, duration=args.duration, out=f"{work}/run"
         )
         peaks = {name: [] for name in rows}
+        walls = {name: [] for name in rows}
         for k in range(args.repeats):
             for name, code in rows.items():
                 if "run_to_directory" in code:
                     code = code.replace(f"{work}/run", f"{work}/run{k}")
-                peaks[name].append(_peak_mb(code))
-    print(f"peak resident memory of a fresh interpreter, median of {args.repeats}")
-    print(f"{'':44s} {'peak MB':>8}")
+                peak, wall = _peak_mb_and_s(code)
+                peaks[name].append(peak)
+                walls[name].append(wall)
+    print(f"a fresh interpreter's peak resident memory and wall time, median of {args.repeats}")
+    print(f"{'':52s} {'peak MB':>8} {'wall s':>7}")
     for name, values in peaks.items():
-        print(f"{name:44s} {statistics.median(values):8.0f}")
+        median = statistics.median
+        print(f"{name:52s} {median(values):8.0f} {median(walls[name]):7.2f}")
     run = statistics.median(list(peaks.values())[-1])
     verdict = "met" if run < 200.0 else "NOT met"
     print(f"target (a worker under 200 MB): {run:.0f} MB, {verdict}")

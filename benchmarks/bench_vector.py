@@ -2,13 +2,14 @@
 NumPy evaluation over a table of all their arcs (the speed issue's item 1).
 
 Plans n CAVs' trajectories with the planner (entry speeds 12-30 m/s, 150 m to the merging
-zone, requested merging times at 1.0-1.6x the fastest), then times, per step of 0.1 s over
-their control zone, (a) `Trajectory.speed_at` for each vehicle, as the control layer does
-today, and (b) one NumPy evaluation of the same speeds from a padded table of every vehicle's
-arcs (find each vehicle's arc, gather its coefficients, evaluate the quadratic). Prints the
-cost per step of each, their ratio, and whether the two give the same bits. The study's high
-volume at 100 % CAVs has about 11 CAVs under the layer's commands per step on average
-(`controlled_vehicle_steps` / steps in run.json).
+zone, requested merging times 1.0-1.6 times the larger of the time at v_max and 0.8 times
+the time at the entry speed; the planner delays the infeasible ones), then times, per step
+of 0.1 s over their control zone, (a) `Trajectory.speed_at` for each vehicle, as the
+control layer does today, and (b) one NumPy evaluation of the same speeds from a padded
+table of every vehicle's arcs (find each vehicle's arc, gather its coefficients, evaluate
+the quadratic). Prints the cost per step of each, their ratio, and whether the two give the
+same bits. The study's high volume at 100 % CAVs has about 11 CAVs under the layer's
+commands per step on average (`controlled_vehicle_steps` / steps in run.json).
 
     python benchmarks/bench_vector.py [--sizes 5,11,25,50,100,200] [--repeats 5]
 """

@@ -11,6 +11,22 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import sumolib
 
+REPO = Path(__file__).resolve().parent.parent
+
+
+def worktree(revision: str, where: Path) -> Path:
+    """A detached git worktree of this repository at ``revision``, in ``where``."""
+    subprocess.run(
+        ["git", "-C", str(REPO), "worktree", "add", "--detach", "-q", str(where), revision],
+        check=True,
+    )
+    return where
+
+
+def remove_worktree(where: Path) -> None:
+    command = ["git", "-C", str(REPO), "worktree", "remove", "--force", str(where)]
+    subprocess.run(command, check=False)
+
 
 def timed(command: list[str], env: dict[str, str] | None = None) -> tuple[float, float]:
     """Wall time [s] and peak resident memory [MB] of a child process (``env``: its

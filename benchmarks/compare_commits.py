@@ -26,17 +26,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import timed  # noqa: E402
-
-REPO = Path(__file__).resolve().parent.parent
-
-
-def _worktree(revision: str, where: Path) -> Path:
-    subprocess.run(
-        ["git", "-C", str(REPO), "worktree", "add", "--detach", "-q", str(where), revision],
-        check=True,
-    )
-    return where
+from common import remove_worktree, timed, worktree  # noqa: E402
 
 
 def main() -> None:
@@ -55,7 +45,7 @@ def main() -> None:
     trees = {}
     try:
         for label, revision in (("before", args.before), ("after", args.after)):
-            trees[label] = _worktree(revision, work / label)
+            trees[label] = worktree(revision, work / label)
 
         def run(label: str, out: Path) -> dict:
             env = dict(os.environ, PYTHONPATH=str(trees[label] / "src"))
@@ -103,9 +93,7 @@ def main() -> None:
             print(f"after / before, {name}: {statistics.median(ratios):.2f} (per-pair median)")
     finally:
         for tree in trees.values():
-            subprocess.run(
-                ["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=False
-            )
+            remove_worktree(tree)
         subprocess.run(["rm", "-rf", str(work)], check=False)
 
 

@@ -17,7 +17,6 @@ import multiprocessing
 import os
 import resource
 import shutil
-import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
@@ -32,6 +31,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from pydantic import Field, field_validator, model_validator
 
+from cavcoord.children import ChildDied, Children
 from cavcoord.errors import UserError
 from cavcoord.scenario import (
     Scenario,
@@ -892,26 +892,19 @@ def _on_dask_worker(runner: Runner, task: RunTask) -> dict:
     (`cavcoord.children`), one per thread, since libsumo holds one simulation per process."""
     from distributed import get_worker
 
-    from cavcoord import children
-
     try:
         threads = get_worker().state.nthreads
     except ValueError:  # called outside a worker (a direct call): run it here
         threads = 1
     if threads == 1:
         return runner(task)
-    global _WORKER_CHILDREN
-    with _CHILDREN_LOCK:
-        if _WORKER_CHILDREN is None:
-            _WORKER_CHILDREN = children.Children()
     try:
         return _WORKER_CHILDREN.call(runner, task)
-    except children.ChildDied as exc:
+    except ChildDied as exc:
         return manifest_row(task.point, task.run_dir, "failed", error=str(exc))
 
 
-_WORKER_CHILDREN = None  # a Dask worker's child processes (`_on_dask_worker`)
-_CHILDREN_LOCK = threading.Lock()
+_WORKER_CHILDREN = Children()  # a Dask worker's child processes (none until it needs one)
 
 
 def _row_of(future: cf.Future, task: RunTask) -> dict:

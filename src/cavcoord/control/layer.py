@@ -64,6 +64,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Any
 
 import numpy as np
 
@@ -359,9 +360,8 @@ class ControlLayer:
         # where each vehicle sits in the loop's current arrays (absent: not in the network)
         self._slot: dict[int, int] = {}
         self._index_seen = np.empty(0, dtype=np.int64)
-        self._described: np.ndarray | None = None  # the index `_describe` last saw
         # per-vehicle arrays for the present set of vehicles, by name (`_gathered`)
-        self._kept: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._kept: dict[str, tuple[np.ndarray, Any]] = {}
         self._is_cav = np.asarray(self.kinds) == "cav"
         self._cav_list = self._is_cav.tolist()  # (the same, faster to read one at a time)
         self._any_guard = self.guard_hdvs or bool(self._is_cav.any())
@@ -678,9 +678,9 @@ class ControlLayer:
         self._pending = []
         return commands
 
-    def _gathered(self, name: str, index: np.ndarray, make: Callable[[], np.ndarray]):
-        """``make()``, a per-vehicle array for the vehicles of ``index``, kept until the set of
-        vehicles changes or what it is made of changes (`_forget`)."""
+    def _gathered(self, name: str, index: np.ndarray, make: Callable[[], Any]):
+        """``make()``, per-vehicle arrays for the vehicles of ``index``, kept until the set of
+        vehicles changes or what they are made of changes (`_forget`)."""
         kept = self._kept.get(name)
         if kept is None or kept[0] is not index:
             kept = self._kept[name] = (index, make())
@@ -693,10 +693,9 @@ class ControlLayer:
         """Per vehicle of ``index``: its route's code, and whether it is a CAV. These change
         only with the set of vehicles in the network (a new index array), so they are worked
         out once per set, not once per guard and step."""
-        if index is not self._described:
-            self._described = index
-            self._description = (self._route_code[index], self._is_cav[index])
-        return self._description
+        return self._gathered(
+            "description", index, lambda: (self._route_code[index], self._is_cav[index])
+        )
 
     def _ceiling(self, now: float) -> list[tuple[str, float, int]]:
         """Arrive coordinable without a plan (full policy): a CAV that drives W99 on the

@@ -761,7 +761,7 @@ def earliest_feasible(
             high = mid
         else:
             low = mid
-    found = accepted.get(t0 + high) or attempt(t0 + high)  # (the one that set high)
+    found = accepted[t0 + high]  # (the attempt that set high; attempts are pure)
     return Trajectory(found.arcs, f"delayed:{found.case}")
 
 
