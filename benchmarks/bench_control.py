@@ -13,7 +13,8 @@ command against bare SUMO scaled by the traffic factor: the overhead on equal tr
 per-vehicle-step figures are our time inside SUMO's steps, and the bare process's whole wall
 time, start-up and output included, so they compare only roughly). And it
 times `floor_loop.py` on the same replay files: libsumo stepping and reading every vehicle's
-speed and odometer each step, the least any per-step Python controller pays.
+speed and odometer each step, the least any per-step Python controller pays. Last, it prints
+where the whole command's time goes, stage by stage (`run.json`'s ``stage_wall_s``).
 
     python benchmarks/bench_control.py [--repeats 3] [--duration 3600] [--penetrations 0,50,100]
                                        [--policy full|legacy|both] [--scenario NAME|FILE]
@@ -145,6 +146,7 @@ def main() -> None:
             f"{median(equal):25.2f} {median(floor):12.2f} {median(over_floor):13.2f} "
             f"{median(whole_step):17.2f}"
         )
+    print_stages(runs)
     for policy in policies:
         if (policy, 100.0) in runs:
             ratio = median(r["wall"] / r["bare"] for r in runs[(policy, 100.0)])
@@ -167,6 +169,43 @@ def main() -> None:
         slower = median(f["wall"] / g["wall"] for f, g in pairs)
         verdict = "met" if slower <= 1.0 else "NOT met"
         print(f"full against legacy at 100 % (no slower, issue 11): {slower:.2f} x, {verdict}")
+
+
+STAGES = (  # run.json's stage_wall_s, in the order of a run, and what each one holds
+    ("prepare", "network, demand, control layer, SUMO's input files"),
+    ("start", "SUMO's start-up (network and routes loaded)"),
+    ("sumo_step", "SUMO's own simulation steps"),
+    ("read", "departures, arrivals, ids, odometers and speeds"),
+    ("measures", "fuel, safety measures, trajectory recorder"),
+    ("control", "the control layer and its commands to SUMO"),
+    ("loop_other", "the rest of the loop: collisions, progress"),
+    ("close", "SUMO's shutdown"),
+    ("tables", "the run's tables and run.json's summaries"),
+    ("write", "writing the Parquet tables"),
+)
+
+
+def print_stages(runs: dict[tuple[str, float], list[dict]]) -> None:
+    """Where the whole command's time goes, per stage (medians; "outside" is the whole
+    command less every stage: the interpreter, the imports, the summary, the exit), with the
+    floor loop's own time for comparison."""
+    median = statistics.median
+    cases = list(runs)
+    print("\nwhere the whole command's time goes [s] (run.json stage_wall_s, medians)")
+    print(f"{'stage':>10} " + " ".join(f"{f'{pol} {p:g} %':>12}" for pol, p in cases))
+    for stage, meaning in STAGES:
+        cells = " ".join(
+            f"{median(r['stage_wall_s'][stage] for r in runs[case]):12.2f}" for case in cases
+        )
+        print(f"{stage:>10} {cells}  {meaning}")
+    outside = " ".join(
+        f"{median(r['wall'] - sum(r['stage_wall_s'].values()) for r in runs[c]):12.2f}"
+        for c in cases
+    )
+    print(f"{'outside':>10} {outside}  interpreter, imports, summary, exit")
+    for label, key in (("whole", "wall"), ("floor loop", "floor"), ("bare SUMO", "bare")):
+        cells = " ".join(f"{median(r[key] for r in runs[c]):12.2f}" for c in cases)
+        print(f"{label:>10} {cells}")
 
 
 if __name__ == "__main__":

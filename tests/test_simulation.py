@@ -257,6 +257,13 @@ def test_run_directory_follows_the_output_contract(high_run, scenario):
     # the cost figures of the benchmarks: SUMO's own share of the wall time, and the traffic
     # it simulated, which equals the vehicles' time in the network step by step
     assert 0 < meta["sumo_step_wall_s"] < meta["wall_s"]
+    # the stages up to SUMO's shutdown partition wall_s; the tables and their writing follow
+    stages = meta["stage_wall_s"]
+    assert stages["sumo_step"] == meta["sumo_step_wall_s"]
+    assert stages["control"] == meta["control_wall_s"]
+    assert min(stages.values()) >= 0 and stages["tables"] > 0 and stages["write"] > 0
+    inside = ("prepare", "start", "sumo_step", "read", "measures", "control", "loop_other")
+    assert sum(stages[k] for k in (*inside, "close")) == pytest.approx(meta["wall_s"], abs=1e-9)
     v = result.vehicles
     served = v[~v["unserved"]]
     end = np.where(served["status"] == "arrived", served["arrival_s"], meta["simulated_s"])

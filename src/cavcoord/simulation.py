@@ -326,6 +326,8 @@ def simulate(
     commanded_vehicle_steps = 0  # commands sent (speed, release, mode, deceleration)
     controlled_vehicle_steps = 0  # vehicles under our speed commands, summed over the steps
     sumo_step_s = 0.0  # wall time inside SUMO's own simulation steps [s]
+    read_s = 0.0  # reading the state: departures, arrivals, ids, odometers and speeds [s]
+    measures_s = 0.0  # fuel, safety measures and the trajectory recorder [s]
     vehicle_steps = 0  # vehicles in the network, summed over the steps
     # SUMO's leader gap leaves out the follower's own minGap (W99's CC0: gamma for CAVs)
     types = vehicle_types(scenario)
@@ -338,6 +340,7 @@ def simulate(
             return None
         return found[0], found[1] + min_gap_of[vid]  # the net bumper gap
 
+    prepared = time.perf_counter()
     backend.start(
         [
             "-n",
@@ -368,13 +371,15 @@ def simulate(
         departed: tuple[str, ...] = ()
         slot_of = {}.__getitem__
         report_every = max(1, int(round(10.0 / step_s)))
+        loop_started = perf_counter()
         for step in range(1, steps + 1):
             # SUMO labels a step with the time at its start (tripinfo, FCD): insertions,
             # arrivals and the states after this step's movement all carry that time.
             now = (step - 1) * step_s
             step_started = perf_counter()
             sumo_step()
-            sumo_step_s += perf_counter() - step_started
+            read_started = perf_counter()
+            sumo_step_s += read_started - step_started
             departed = get_departed()
             arrived = get_arrived()
             if arrived:
@@ -396,6 +401,8 @@ def simulate(
                 count_now = len(ids)
                 vehicle_steps += count_now
                 odometer, speed = read(ids)
+                measures_started = perf_counter()
+                read_s += measures_started - read_started
                 position = odometer + offset[index]
                 previous = last_speed[index]  # 0 for a vehicle inserted in this step
                 start_speed = previous
@@ -418,6 +425,7 @@ def simulate(
                     buffer.append(index, now, position, speed, accel)
                 last_speed[index] = speed
                 control_started = perf_counter()
+                measures_s += control_started - measures_started
                 # the creep guard compares with the raw previous speeds: an inserted vehicle
                 # (previous 0, speed > 0) never looks like a constant-speed creeper
                 commands = layer.step(now, index, position, speed, leader, previous)
@@ -446,6 +454,7 @@ def simulate(
                 gui.step(now, departed, arrived)
             if progress is not None and step % report_every == 0:
                 progress(step * step_s, config.duration_s)
+        loop_s = perf_counter() - loop_started
         if progress is not None:
             progress(config.duration_s, config.duration_s)
         if ids:
@@ -468,6 +477,23 @@ def simulate(
     safety_table = safety.table(encroachments)
     for column, values in safety.per_vehicle().items():
         vehicles[column] = values
+    summaries = {
+        "coverage": coverage_summary(events.to_pandas()),
+        "queues": queues(vehicles, trajectories),
+        "safety": safety_summary(safety_table.to_pandas()),
+    }
+    loop_ended = loop_started + loop_s
+    stages = {
+        "prepare": prepared - started,
+        "start": loop_started - prepared,
+        "sumo_step": sumo_step_s,
+        "read": read_s,
+        "measures": measures_s,
+        "control": control_s,
+        "loop_other": loop_s - sumo_step_s - read_s - measures_s - control_s,
+        "close": started + wall_s - loop_ended,
+        "tables": time.perf_counter() - started - wall_s,
+    }
     meta = {
         "format_version": OUTPUT_FORMAT_VERSION,
         **config.identity(),
@@ -490,9 +516,8 @@ def simulate(
         "backend": backend.name + ("-gui" if gui is not None else ""),
         "controller": getattr(layer.controller, "name", type(layer.controller).__name__),
         "coordination_policy": scenario.coordination.policy,
-        "coverage": coverage_summary(events.to_pandas()),
-        "queues": queues(vehicles, trajectories),
-        "safety": safety_summary(safety_table.to_pandas()),
+        "stage_wall_s": stages,
+        **summaries,
     }
     return RunResult(
         vehicles=vehicles,
@@ -801,7 +826,9 @@ def run_to_directory(
 
 
 def write_tables(result: RunResult, folder: Path) -> None:
-    """Write the Parquet tables and run.json of a result into a folder."""
+    """Write the Parquet tables and run.json of a result into a folder (the tables' writing
+    time goes into run.json's ``stage_wall_s``)."""
+    writing = time.perf_counter()
     pq.write_table(
         pa.Table.from_pandas(result.vehicles, preserve_index=False), folder / "vehicles.parquet"
     )
@@ -813,6 +840,7 @@ def write_tables(result: RunResult, folder: Path) -> None:
     if result.safety is not None:
         pq.write_table(result.safety, folder / "safety.parquet")
         pq.write_table(result.encroachments, folder / "encroachments.parquet")
+    result.meta.setdefault("stage_wall_s", {})["write"] = time.perf_counter() - writing
     (folder / "run.json").write_text(json.dumps(result.meta, indent=2, sort_keys=True) + "\n")
 
 
