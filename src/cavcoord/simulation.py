@@ -676,32 +676,59 @@ def _fuel_segment_table(
 def _trajectory_table(
     buffer: TrajectoryBuffer, demand: pd.DataFrame, corridor: Corridor
 ) -> pa.Table:
-    columns = buffer.columns()
-    vehicle = columns["vehicle"]
-    routes = demand["route"].to_numpy()
-    row_route = routes[vehicle]
-    edges = np.empty(len(vehicle), dtype=object)
-    for route in np.unique(routes):
-        mask = row_route == route
-        edges[mask] = corridor.edges_at(route, columns["position_m"][mask])
-    ids = demand["vehicle_id"].to_numpy()
-    kinds = demand["kind"].to_numpy()
+    """The recorded rows as a table, without copying the buffer's numeric columns (each of
+    its chunks becomes a chunk of the table) and without a Python string per row: the
+    vehicle, kind, route and edge columns are dictionary-encoded from integer codes, each
+    dictionary in the order of first appearance (as ``dictionary_encode`` of the strings
+    gives it)."""
+    chunks = buffer.chunks()
+    route_names, route_of = np.unique(demand["route"].to_numpy().astype(str), return_inverse=True)
+    kind_names, kind_of = np.unique(demand["kind"].to_numpy().astype(str), return_inverse=True)
+    # every route's spans as codes into one table of edge names
+    edge_code: dict[str, int] = {}
+    span_starts, span_codes = [], []
+    for route in route_names:
+        spans = corridor.route_spans[str(route)]
+        span_starts.append(np.array([span.start_m for span in spans]))
+        span_codes.append(
+            np.array([edge_code.setdefault(span.edge_id, len(edge_code)) for span in spans])
+        )
+    edge_names = list(edge_code)
+    routes, kinds, edges = [], [], []
+    for chunk in chunks:
+        route = route_of[chunk["vehicle"]]
+        edge = np.empty(len(route), dtype=np.int64)
+        for code, (starts, codes) in enumerate(zip(span_starts, span_codes, strict=True)):
+            rows = (route == code).nonzero()[0]
+            if len(rows):
+                found = np.searchsorted(starts, chunk["position_m"][rows], side="right") - 1
+                edge[rows] = codes[np.clip(found, 0, len(starts) - 1)]
+        routes.append(route)
+        kinds.append(kind_of[chunk["vehicle"]])
+        edges.append(edge)
 
-    def dictionary(values: np.ndarray) -> pa.DictionaryArray:
-        return pa.array(values, type=pa.string()).dictionary_encode()
+    def encoded(codes: list[np.ndarray], names) -> pa.DictionaryArray:
+        found = pa.array(np.concatenate(codes)).dictionary_encode()
+        dictionary = np.asarray(names, dtype=object)[found.dictionary.to_numpy()]
+        return pa.DictionaryArray.from_arrays(found.indices, pa.array(dictionary, pa.string()))
+
+    ids = pa.array(demand["vehicle_id"].to_numpy(), pa.string())
+
+    def column(name: str) -> pa.ChunkedArray:
+        return pa.chunked_array([chunk[name] for chunk in chunks])
 
     return pa.table(
         {
-            "vehicle_id": pa.DictionaryArray.from_arrays(
-                pa.array(vehicle, pa.int32()), pa.array(ids, pa.string())
+            "vehicle_id": pa.chunked_array(
+                [pa.DictionaryArray.from_arrays(chunk["vehicle"], ids) for chunk in chunks]
             ),
-            "kind": dictionary(kinds[vehicle]),
-            "route": dictionary(row_route),
-            "time_s": columns["time_s"],
-            "position_m": columns["position_m"],
-            "speed_mps": columns["speed_mps"],
-            "accel_mps2": columns["accel_mps2"],
-            "edge": dictionary(edges),
+            "kind": encoded(kinds, kind_names),
+            "route": encoded(routes, route_names),
+            "time_s": column("time_s"),
+            "position_m": column("position_m"),
+            "speed_mps": column("speed_mps"),
+            "accel_mps2": column("accel_mps2"),
+            "edge": encoded(edges, edge_names),
         }
     )
 
@@ -825,6 +852,16 @@ def run_to_directory(
     return result
 
 
+# The trajectories, the largest table, are written with Parquet's dictionary encoding only
+# where values repeat (ids, kinds, routes, edges, times): on the continuous positions, speeds
+# and accelerations the writer's dictionary attempt fails after buffering the whole row group.
+# With row groups of 2^17 rows, writing needs a few MB whatever the run's size. (On the 1 h
+# run at the high volume recorded every step, 590,875 rows: about 1 MB of writer memory
+# instead of 29 MB with pyarrow's defaults, and a 7 % smaller file.)
+TRAJECTORY_DICTIONARY_COLUMNS = ["vehicle_id", "kind", "route", "edge", "time_s"]
+TRAJECTORY_ROW_GROUP_ROWS = 1 << 17
+
+
 def write_tables(result: RunResult, folder: Path) -> None:
     """Write the Parquet tables and run.json of a result into a folder (the tables' writing
     time goes into run.json's ``stage_wall_s``)."""
@@ -832,7 +869,12 @@ def write_tables(result: RunResult, folder: Path) -> None:
     pq.write_table(
         pa.Table.from_pandas(result.vehicles, preserve_index=False), folder / "vehicles.parquet"
     )
-    pq.write_table(result.trajectories, folder / "trajectories.parquet")
+    pq.write_table(
+        result.trajectories,
+        folder / "trajectories.parquet",
+        use_dictionary=TRAJECTORY_DICTIONARY_COLUMNS,
+        row_group_size=TRAJECTORY_ROW_GROUP_ROWS,
+    )
     pq.write_table(result.events, folder / "events.parquet")
     pq.write_table(result.collisions, folder / "collisions.parquet")
     if result.fuel_segments is not None:
