@@ -655,18 +655,26 @@ def _fuel_segment_table(
     keep = ~unserved[k]
     k, j = k[keep], j[keep]
     routes = demand["route"].to_numpy()[k]
-    lookup = pieces.set_index(["route", "piece"])
-    at = lookup.loc[list(zip(routes, j, strict=True))] if len(k) else lookup.iloc[:0]
+    # the pieces table holds each route's pieces in order: piece j of a route is j rows
+    # below the route's first
+    first: dict[str, int] = {}
+    for row, route in enumerate(pieces["route"].tolist()):
+        first.setdefault(route, row)
+    at = np.fromiter((first[r] for r in routes), dtype=np.int64, count=len(routes)) + j
+
+    def column(name: str) -> np.ndarray:
+        return pieces[name].to_numpy()[at]
+
     return pa.table(
         {
             "vehicle_id": demand["vehicle_id"].to_numpy()[k].astype(str),
             "kind": demand["kind"].to_numpy()[k].astype(str),
             "route": routes.astype(str),
-            "start_m": at["start_m"].to_numpy(dtype=float),
-            "end_m": at["end_m"].to_numpy(dtype=float),
-            "segment_m": at["segment_m"].to_numpy(dtype=float),
-            "zone": at["zone"].to_numpy().astype(str),
-            "part": at["part"].to_numpy().astype(str),
+            "start_m": column("start_m").astype(float),
+            "end_m": column("end_m").astype(float),
+            "segment_m": column("segment_m").astype(float),
+            "zone": column("zone").astype(str),
+            "part": column("part").astype(str),
             "fuel_cruise_ml": fuel.piece_cruise_ml[k, j],
             "fuel_traction_ml": fuel.piece_traction_ml[k, j],
         }
