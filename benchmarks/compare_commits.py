@@ -9,7 +9,11 @@ A change that moves the traffic (fewer vehicles queueing) also moves the number 
 vehicle-steps: compare the per-step cost for the control layer, the whole command for the user.
 
     python benchmarks/compare_commits.py BEFORE AFTER [--repeats 3] [--penetration 100]
-        [--volume high] [--seed 1] [--duration 3600] [--policy full]
+        [--volume high] [--seed 1] [--duration 3600] [--policy full] [--scenario mcity]
+        [--record-interval 1|step]
+
+It prints each commit's peak memory (the largest over its runs) too; ``--record-interval
+step`` records every step, as `cavcoord run` does by default (the largest tables).
 
 BEFORE and AFTER are anything `git worktree add` takes (a commit, a branch, HEAD).
 """
@@ -39,6 +43,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--duration", type=float, default=3600.0)
     parser.add_argument("--policy", default="full")
+    parser.add_argument("--scenario", default="mcity", help="built-in name or TOML file")
+    parser.add_argument("--record-interval", default="1", help="[s], or 'step'")
     args = parser.parse_args()
 
     work = Path(tempfile.mkdtemp(prefix="cavcoord-compare-"))
@@ -47,16 +53,20 @@ def main() -> None:
         for label, revision in (("before", args.before), ("after", args.after)):
             trees[label] = worktree(revision, work / label)
 
+        interval = args.record_interval
+        every = () if interval == "step" else ("--record-interval", interval)
+
         def run(label: str, out: Path) -> dict:
             env = dict(os.environ, PYTHONPATH=str(trees[label] / "src"))
             command = [
                 *(sys.executable, "-m", "cavcoord.cli", "run", "--quiet"),
                 *("--policy", args.policy, "--volume", args.volume),
                 *("--penetration", f"{args.penetration:g}", "--seed", str(args.seed)),
-                *("--duration", f"{args.duration:g}", "--record-interval", "1"),
+                *("--duration", f"{args.duration:g}", "--scenario", args.scenario),
+                *every,
                 *("--out", str(out)),
             ]
-            wall, _ = timed(command, env=env)
+            wall, memory = timed(command, env=env)
             meta = json.loads((out / "run.json").read_text())
             steps = max(meta["controlled_vehicle_steps"], 1)
             return {
@@ -64,6 +74,7 @@ def main() -> None:
                 "control_s": meta["control_wall_s"],
                 "us_per_step": 1e6 * meta["control_wall_s"] / steps,
                 "steps": steps,
+                "peak_mb": memory,
             }
 
         run("after", work / "warm")  # warm the network cache
@@ -74,11 +85,14 @@ def main() -> None:
                 print(f"{label} {k + 1}/{args.repeats}: {runs[label][-1]['wall_s']:.2f} s",
                       file=sys.stderr)  # fmt: skip
         print(
-            f"{args.volume} volume, {args.penetration:g} % CAVs, seed {args.seed}, "
-            f"{args.duration:g} s, policy {args.policy}; medians of {args.repeats} alternated runs"
+            f"{args.scenario}, {args.volume} volume, {args.penetration:g} % CAVs, "
+            f"seed {args.seed}, {args.duration:g} s, policy {args.policy}, "
+            f"recording every {interval}; "
+            f"medians of {args.repeats} alternated runs"
         )
         print(
             f"{'commit':>8} {'whole s':>8} {'control s':>10} {'ctl steps':>10} {'us/ctl-step':>12}"
+            f" {'peak MB':>8}"
         )
         for label, revision in (("before", args.before), ("after", args.after)):
             rows = runs[label]
@@ -86,7 +100,8 @@ def main() -> None:
                 f"{revision[:8]:>8} {statistics.median(r['wall_s'] for r in rows):8.2f} "
                 f"{statistics.median(r['control_s'] for r in rows):10.2f} "
                 f"{statistics.median(r['steps'] for r in rows):10.0f} "
-                f"{statistics.median(r['us_per_step'] for r in rows):12.2f}"
+                f"{statistics.median(r['us_per_step'] for r in rows):12.2f} "
+                f"{max(r['peak_mb'] for r in rows):8.0f}"
             )
         for key, name in (("wall_s", "whole command"), ("us_per_step", "per controlled step")):
             ratios = [a[key] / b[key] for a, b in zip(runs["after"], runs["before"], strict=True)]
