@@ -562,3 +562,64 @@ def test_a_sumo_output_cut_short_on_a_full_disk_says_so(tmp_path, monkeypatch):
     monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(1 << 40, 0, 1 << 40))
     with pytest.raises(RunError, match="is not well-formed XML"):
         sumo_fuel_ml(cut)
+
+
+def test_trajectory_table_matches_strings_per_row_in_any_chunking(high_run, scenario, corridor):
+    """The trajectory table is built from integer codes over the recorder's chunks; it must
+    equal the table of one string per row, dictionary-encoded (each dictionary in the order
+    of first appearance), whatever the chunk size, and the file the run wrote."""
+    import pyarrow as pa
+
+    from cavcoord.demand import generate_demand
+    from cavcoord.recorder import TrajectoryBuffer
+    from cavcoord.simulation import _trajectory_table
+
+    out, _ = high_run
+    written = pq.read_table(out / "trajectories.parquet")
+    demand = generate_demand(scenario, "high", 0.0, 1, 3600.0)
+    vehicle = written.column("vehicle_id").combine_chunks().indices.to_numpy()
+    assert len(vehicle) > 2 * 100_003  # several chunks below
+    columns = {
+        name: written.column(name).to_numpy()
+        for name in ("time_s", "position_m", "speed_mps", "accel_mps2")
+    }
+    routes = demand["route"].to_numpy()[vehicle]
+    edges = np.empty(len(vehicle), dtype=object)
+    for route in np.unique(routes):
+        rows = routes == route
+        edges[rows] = corridor.edges_at(route, columns["position_m"][rows])
+
+    def encoded(values) -> pa.DictionaryArray:
+        return pa.array(values, type=pa.string()).dictionary_encode()
+
+    reference = pa.table(
+        {
+            "vehicle_id": pa.DictionaryArray.from_arrays(
+                pa.array(vehicle, pa.int32()), pa.array(demand["vehicle_id"], pa.string())
+            ),
+            "kind": encoded(demand["kind"].to_numpy()[vehicle]),
+            "route": encoded(routes),
+            **columns,
+            "edge": encoded(edges),
+        }
+    )
+    for chunk_rows in (100_003, 1 << 18):
+        buffer = TrajectoryBuffer(chunk_rows=chunk_rows)
+        step = 977  # appended in uneven pieces, as steps are
+        for start in range(0, len(vehicle), step):
+            rows = slice(start, start + step)
+            buffer.append(
+                vehicle[rows].astype(np.int32),
+                0.0,
+                columns["position_m"][rows],
+                columns["speed_mps"][rows],
+                columns["accel_mps2"][rows],
+            )
+        table = _trajectory_table(buffer, demand, corridor)
+        table = table.set_column(3, "time_s", pa.array(columns["time_s"]))  # (appended as 0)
+        assert table.schema == reference.schema
+        assert table.equals(reference)
+        for name in ("kind", "route", "edge"):
+            got = table.column(name).combine_chunks().dictionary
+            assert got.equals(reference.column(name).chunk(0).dictionary)
+    assert written.equals(reference)
