@@ -173,13 +173,13 @@ def main() -> None:
 
 STAGES = (  # run.json's stage_wall_s, in the order of a run, and what each one holds
     ("prepare", "network, demand, control layer, SUMO's input files"),
-    ("start", "SUMO's start-up (network and routes loaded)"),
+    ("start", "SUMO's start-up (network and routes loaded; the GUI view opened)"),
     ("sumo_step", "SUMO's own simulation steps"),
     ("read", "departures, arrivals, ids, odometers and speeds"),
     ("measures", "fuel, safety measures, trajectory recorder"),
     ("control", "the control layer and its commands to SUMO"),
-    ("loop_other", "the rest of the loop: collisions, progress"),
-    ("close", "SUMO's shutdown"),
+    ("loop_other", "the rest of the loop: collisions, the GUI view, progress"),
+    ("close", "SUMO's shutdown, the last progress report"),
     ("tables", "the run's tables and run.json's summaries"),
     ("write", "writing the Parquet tables"),
 )

@@ -42,7 +42,7 @@ from cavcoord.simulation import RunConfig, run_to_directory
 config = RunConfig(load_scenario("mcity"), "high", {penetration}, 1, {duration}, {interval})
 loop = []
 def progress(done, total):
-    if done >= total:  # (called once more after the last step)
+    if done >= total:  # the last step's report (loop[0]; a last call follows the loop)
         loop.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
 run_to_directory(config, Path({out!r}), progress=progress)
 status = dict(line.split(":", 1) for line in open("/proc/self/status"))

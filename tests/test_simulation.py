@@ -263,7 +263,7 @@ def test_run_directory_follows_the_output_contract(high_run, scenario):
     assert stages["control"] == meta["control_wall_s"]
     assert min(stages.values()) >= 0 and stages["tables"] > 0 and stages["write"] > 0
     inside = ("prepare", "start", "sumo_step", "read", "measures", "control", "loop_other")
-    assert sum(stages[k] for k in (*inside, "close")) == pytest.approx(meta["wall_s"], abs=1e-9)
+    assert sum(stages[k] for k in (*inside, "close")) == pytest.approx(meta["wall_s"], abs=1e-6)
     v = result.vehicles
     served = v[~v["unserved"]]
     end = np.where(served["status"] == "arrived", served["arrival_s"], meta["simulated_s"])

@@ -66,8 +66,3 @@ class TrajectoryBuffer:
         chunk is the filled part of the current one)."""
         last = {k: v[: self._fill] for k, v in self._current.items()}
         return [*self._full, last] if self._fill or not self._full else list(self._full)
-
-    def columns(self) -> dict[str, np.ndarray]:
-        """All recorded rows as one array per column (a copy)."""
-        parts = self.chunks()
-        return {name: np.concatenate([p[name] for p in parts]) for name in _COLUMNS}

@@ -446,6 +446,8 @@ def simulate(
                 control_s += perf_counter() - control_started
                 commanded_vehicle_steps += len(commands)
                 controlled_vehicle_steps += len(controlled)
+            else:  # no vehicle in the network: only the departures and arrivals were read
+                read_s += perf_counter() - read_started
             for c in get_collisions():
                 key = (c.collider, c.victim)
                 if key not in collisions:
@@ -477,6 +479,7 @@ def simulate(
     safety_table = safety.table(encroachments)
     for column, values in safety.per_vehicle().items():
         vehicles[column] = values
+    collision_table = _collision_table(list(collisions.values()))
     summaries = {
         "coverage": coverage_summary(events.to_pandas()),
         "queues": queues(vehicles, trajectories),
@@ -523,7 +526,7 @@ def simulate(
         vehicles=vehicles,
         trajectories=trajectories,
         events=events,
-        collisions=_collision_table(list(collisions.values())),
+        collisions=collision_table,
         meta=meta,
         fuel_segments=fuel_segments,
         safety=safety_table,
