@@ -4,8 +4,9 @@ For each repetition, `cavcoord study --seeds 1 --no-report` runs with 1 worker a
 2 workers (alternating, on the same network cache), then `cavcoord report` on the result.
 Prints medians of the total wall time, runs per minute, parallel efficiency T1 / (2 T2) and
 the report's time; the largest peak memory of any worker over all repetitions; and the disk
-used per run. Targets: under 3 minutes
-on 2 cores, efficiency at 2 workers of at least 85 %.
+used per run. Targets (the speed issue's, printed with their verdicts): under 30 s on 2 cores,
+efficiency at 2 workers of at least 90 %, under 200 MB per worker (an earlier issue asked
+for 3 minutes and 85 %).
 
     python benchmarks/bench_study.py [--repeats 3] [--duration 3600] [--seeds 1]
                                      [--study NAME|FILE] [--volumes high] [--penetrations 0,100]
@@ -98,6 +99,12 @@ def main() -> None:
     print(f"  peak memory per worker: {max(peaks):.0f} MB")
     print(f"  disk per run: {statistics.median(disk):.2f} MB")
     print(f"  (work folder {work})")
+    for name, met in (
+        (f"under 30 s on 2 workers: {two:.1f} s", two < 30.0),
+        (f"parallel efficiency at least 90 %: {efficiency:.0%}", efficiency >= 0.9),
+        (f"under 200 MB per worker: {max(peaks):.0f} MB", max(peaks) < 200.0),
+    ):
+        print(f"target ({name}), {'met' if met else 'NOT met'}")
 
 
 if __name__ == "__main__":
