@@ -100,7 +100,7 @@ def main() -> None:
                 if name in runs:
                     extras[name].append(extra)
             replay = Path(work) / f"{k}-run-1s" / "sumo" / "replay.sumocfg"
-            floor.append(_peak_mb_and_s(FLOOR.format(replay=str(replay)))[0])
+            floor.append(_peak_mb_and_s(_floor_code(replay))[0])
     print(
         f"a fresh interpreter's peak resident memory and wall time, median of {args.repeats}; "
         "for the runs also the peak when the simulation loop ended (before the tables), and "
@@ -122,11 +122,13 @@ def main() -> None:
     print(f"target (a worker under 200 MB, a study's run): {run:.0f} MB, {verdict}")
 
 
-FLOOR = """
-import runpy, sys
-sys.argv = ["floor_loop.py", {replay!r}]
-runpy.run_path({script!r}, run_name="__main__")
-""".replace("{script!r}", repr(str(Path(__file__).resolve().parent / "floor_loop.py")))
+def _floor_code(replay: Path) -> str:
+    """`floor_loop.py` on ``replay``, as code for a fresh interpreter."""
+    script = str(Path(__file__).resolve().parent / "floor_loop.py")
+    return (
+        f"import runpy, sys\nsys.argv = ['floor_loop.py', {str(replay)!r}]\n"
+        f"runpy.run_path({script!r}, run_name='__main__')"
+    )
 
 
 if __name__ == "__main__":

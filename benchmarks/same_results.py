@@ -4,7 +4,8 @@ Checks both commits out into temporary git worktrees and runs, on each, a set of
 exercises the policies, the corridors and the guards: mcity 20 min at 0, 50 and 100 % CAVs
 (seed 1), 100 % with seed 2, the legacy policy at 100 %, arterial at 50 and 100 %, the all-way
 stop at 50 %, and with ``--long`` also 1 h runs (mcity high 100 %, arterial 50 %, mcity low
-50 %). Then compares every Parquet table (NaN equal to NaN, every other value exactly) and
+50 %). Then compares every Parquet table (NaN equal to NaN, every other value exactly,
+the order of each dictionary's categories too) and
 `run.json` (wall times aside), prints each difference, and exits with 1 if there is any.
 
     python benchmarks/same_results.py BEFORE AFTER [--long]
@@ -49,7 +50,14 @@ def _differences(a: Path, b: Path) -> list[str]:
     for table in sorted(p.name for p in a.glob("*.parquet")):
         left = pq.read_table(a / table).to_pandas()
         right = pq.read_table(b / table).to_pandas()
-        if not left.equals(right):  # (NaN equal to NaN, exact otherwise)
+        # (NaN equal to NaN, exact otherwise; pandas ignores the order of a dictionary's
+        # categories, which a reader sees, so it is compared too)
+        categories = [
+            (name, list(left[name].cat.categories), list(right[name].cat.categories))
+            for name in left.columns
+            if left[name].dtype == "category" and name in right and right[name].dtype == "category"
+        ]
+        if not left.equals(right) or any(a != b for _, a, b in categories):
             found.append(table)
     meta_a, meta_b = (json.loads((d / "run.json").read_text()) for d in (a, b))
     for key in sorted(set(meta_a) | set(meta_b)):

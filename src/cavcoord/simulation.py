@@ -866,9 +866,8 @@ def run_to_directory(
 # The trajectories, the largest table, are written with Parquet's dictionary encoding only
 # where values repeat (ids, kinds, routes, edges, times): on the continuous positions, speeds
 # and accelerations the writer's dictionary attempt fails after buffering the whole row group.
-# With row groups of 2^17 rows, writing needs a few MB whatever the run's size. (On the 1 h
-# run at the high volume recorded every step, 590,875 rows: about 1 MB of writer memory
-# instead of 29 MB with pyarrow's defaults, and a 7 % smaller file.)
+# With row groups of 2^17 rows, the writer's buffer stays small whatever the run's size
+# (the peaks before and after: docs/speed-plan.md, third session).
 TRAJECTORY_DICTIONARY_COLUMNS = ["vehicle_id", "kind", "route", "edge", "time_s"]
 TRAJECTORY_ROW_GROUP_ROWS = 1 << 17
 

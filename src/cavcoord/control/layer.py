@@ -491,6 +491,8 @@ class ControlLayer:
                 codes = np.array([c for c, _ in others], dtype=np.int64)
                 starts = np.array([m for _, m in others], dtype=float)
                 self._waits.append((routes.index(route), rz, cap, codes, starts))
+        # the `_gathered` names of each wait's undecided CAVs (made once, not every step)
+        self._undecided_names = [f"undecided {w}" for w in range(len(self._waits))]
         self._decided = np.zeros(len(self.routes), dtype=bool)
         # those that reached that speed: driving W99 with it as their maximum speed up to
         # their control zone
@@ -1114,9 +1116,11 @@ class ControlLayer:
         slowed. A CAV that a guard holds (`_held`) is left to it and decides later."""
         codes, cavs = self._describe(index)
         b = -self.u_min
-        for w, (code, rz, cap, other_codes, other_starts) in enumerate(self._waits):
+        for name, (code, rz, cap, other_codes, other_starts) in zip(
+            self._undecided_names, self._waits, strict=True
+        ):
             undecided = self._gathered(
-                f"undecided {w}", index, lambda c=code: (codes == c) & cavs & ~self._decided[index]
+                name, index, lambda c=code: (codes == c) & cavs & ~self._decided[index]
             )
             deciding = (undecided & (positions < rz.control_start)).nonzero()[0]
             if not len(deciding):
@@ -1146,8 +1150,8 @@ class ControlLayer:
     def _decide(self, k: int) -> None:
         """A CAV before an inflexible zone has decided whether to slow down (`_slow_down`)."""
         self._decided[k] = True
-        for w in range(len(self._waits)):
-            self._forget(f"undecided {w}")
+        for name in self._undecided_names:
+            self._forget(name)
 
     def _entry_speed(self, now, route, prz: _RouteZone, position, v, ceiling) -> float | None:
         """The highest entry speed into the control zone, up to ``ceiling``, from which a CAV
